@@ -1,0 +1,144 @@
+"""The one place that builds Zenoh configurations and sessions, and the attachment every sample carries."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import struct
+from dataclasses import dataclass, field
+from typing import Final
+
+import zenoh
+
+from hil.errors import BusError, ConfigError
+from hil.keys import DEFAULT_NS
+
+__all__ = [
+    "DEFAULT_ROUTER",
+    "Attachment",
+    "BusConfig",
+    "add_bus_arguments",
+    "bus_config_from_args",
+    "open_session",
+    "zenoh_config",
+]
+
+DEFAULT_ROUTER: Final = "tcp/127.0.0.1:7447"
+MODES: Final = ("peer", "client", "router")
+_RUST_LOCATION = re.compile(r"\s+at /\S+\.rs:\d+\.?")
+_NS = re.compile(r"[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*")
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """How a process joins the bus: its Zenoh mode, endpoints and the arm's namespace."""
+
+    mode: str = "peer"
+    connect: tuple[str, ...] = (DEFAULT_ROUTER,)
+    listen: tuple[str, ...] = field(default=())
+    ns: str = DEFAULT_NS
+    connect_timeout_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ConfigError("mode", f"must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if not _NS.fullmatch(self.ns):
+            raise ConfigError("ns", f"must be slash-separated names without wildcards, got {self.ns!r}")
+        if self.mode == "router" and not self.listen:
+            raise ConfigError("listen", "a router needs at least one listen endpoint")
+        if not self.connect_timeout_s > 0:
+            raise ConfigError("connect_timeout", "must be positive")
+
+
+def zenoh_config(bus: BusConfig) -> zenoh.Config:
+    """Zenoh configuration: multicast scouting off, explicit endpoints, fail fast if none is reachable.
+
+    Peers connect to the router to discover each other, then talk over direct links (gossip), which
+    halves the round trip compared with routing every sample through the router.
+    """
+    conf = zenoh.Config()
+    try:
+        conf.insert_json5("mode", json.dumps(bus.mode))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("connect/endpoints", json.dumps(list(bus.connect)))
+        listen = list(bus.listen) or (["tcp/127.0.0.1:0"] if bus.mode == "peer" else [])
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+        if bus.connect and bus.mode != "router":
+            conf.insert_json5("connect/exit_on_failure", "true")
+            conf.insert_json5("connect/timeout_ms", str(int(bus.connect_timeout_s * 1000)))
+    except zenoh.ZError as exc:
+        raise ConfigError("endpoint", _clean(exc)) from None
+    return conf
+
+
+def open_session(bus: BusConfig) -> zenoh.Session:
+    try:
+        return zenoh.open(zenoh_config(bus))
+    except zenoh.ZError as exc:
+        raise BusError(f"cannot join the bus: {_clean(exc)}") from None
+
+
+def _clean(exc: Exception) -> str:
+    """Zenoh's message without the Rust source location it appends."""
+    text = str(exc)
+    if "Endpoints must be" in text:
+        return text.split(" at /")[0].split('msg: "')[-1]
+    return _RUST_LOCATION.sub("", text).strip()
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser, mode: str = "peer") -> None:
+    group = parser.add_argument_group("bus")
+    group.add_argument("--ns", default=DEFAULT_NS, help="namespace of the arm's keys (default %(default)s)")
+    group.add_argument("--mode", choices=MODES, default=mode, help="Zenoh mode (default %(default)s)")
+    group.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint to connect to, repeatable (default {DEFAULT_ROUTER}; none for a router)",
+    )
+    group.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh endpoint to listen on, repeatable")
+    group.add_argument(
+        "--connect-timeout",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="give up if no connect endpoint answers within this time, s (default %(default)s)",
+    )
+
+
+def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
+    connect = args.connect if args.connect is not None else ([] if args.mode == "router" else [DEFAULT_ROUTER])
+    return BusConfig(
+        mode=args.mode,
+        connect=tuple(connect),
+        listen=tuple(args.listen or ()),
+        ns=args.ns,
+        connect_timeout_s=args.connect_timeout,
+    )
+
+
+_ATTACHMENT = struct.Struct("<qq")
+
+
+@dataclass(frozen=True, slots=True)
+class Attachment:
+    """Sequence numbers carried as the Zenoh attachment of every sample.
+
+    Two little-endian int64, the zenoh-ext serialization of an (int64, int64) tuple:
+    `seq` counts the publisher's samples on its key; `command_seq` is, on a command, its own
+    sequence number, and on a state sample the sequence of the last command the state reflects
+    (-1 before the first).
+    """
+
+    seq: int
+    command_seq: int = -1
+
+    def to_bytes(self) -> bytes:
+        return _ATTACHMENT.pack(self.seq, self.command_seq)
+
+    @classmethod
+    def from_bytes(cls, data: bytes | None) -> Attachment | None:
+        if data is None or len(data) != _ATTACHMENT.size:
+            return None
+        return cls(*_ATTACHMENT.unpack(data))

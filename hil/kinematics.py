@@ -1,0 +1,37 @@
+"""Forward kinematics with Pinocchio: for the emulator (the arm's truth) and model-based baselines."""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+import pinocchio as pin
+
+from hil.errors import ConfigError
+from hil.robot import EE_FRAME
+
+__all__ = ["Kinematics"]
+
+Vector = npt.NDArray[np.float64]
+
+
+class Kinematics:
+    """A Pinocchio model of the arm and its data, with the flange frame looked up once."""
+
+    def __init__(self, urdf: str, ee_frame: str = EE_FRAME) -> None:
+        self.model = pin.buildModelFromXML(urdf)
+        self.data = self.model.createData()
+        if not self.model.existFrame(ee_frame):
+            raise ConfigError("ee_frame", f"URDF has no frame {ee_frame!r}")
+        self.ee_id = self.model.getFrameId(ee_frame)
+
+    @property
+    def dof(self) -> int:
+        return int(self.model.nq)
+
+    def ee_pose(self, q: Vector) -> pin.SE3:
+        """oMee: the flange pose in the world frame at configuration q."""
+        pin.forwardKinematics(self.model, self.data, q)
+        return pin.updateFramePlacement(self.model, self.data, self.ee_id)
+
+    def ee_position(self, q: Vector) -> Vector:
+        return np.array(self.ee_pose(q).translation)

@@ -1,0 +1,138 @@
+"""Builders and readers for the messages the services exchange, in SI units."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Final
+
+import numpy as np
+import numpy.typing as npt
+
+from hil.codec import MsgType, codec, typestore
+from hil.errors import MessageError
+
+__all__ = [
+    "WORLD_FRAME",
+    "FaultCode",
+    "controller_status",
+    "fault",
+    "joint_positions",
+    "joint_state",
+    "pose_position",
+    "pose_stamped",
+    "stamp_ns",
+    "string",
+]
+
+Vector = npt.NDArray[np.float64]
+
+WORLD_FRAME = "world"
+
+_store_types = typestore().types
+_Time = _store_types["builtin_interfaces/msg/Time"]
+_Header = _store_types["std_msgs/msg/Header"]
+_Point = _store_types["geometry_msgs/msg/Point"]
+_Quaternion = _store_types["geometry_msgs/msg/Quaternion"]
+_Pose = _store_types["geometry_msgs/msg/Pose"]
+_EMPTY = np.zeros(0, dtype=np.float64)
+
+
+class FaultCode:
+    """Values of `hil_msgs/msg/Fault.code` (the constants of Fault.msg)."""
+
+    UNDECODABLE: Final = "undecodable"
+    WRONG_JOINT_COUNT: Final = "wrong_joint_count"
+    WRONG_JOINT_NAMES: Final = "wrong_joint_names"
+    NOT_FINITE: Final = "not_finite"
+    MEASUREMENT_TIMEOUT: Final = "measurement_timeout"
+
+
+def _header(t_ns: int, frame_id: str = "") -> Any:
+    sec, nanosec = divmod(t_ns, 1_000_000_000)
+    return _Header(stamp=_Time(sec=sec, nanosec=nanosec), frame_id=frame_id)
+
+
+def stamp_ns(msg: Any) -> int:
+    """The header stamp of `msg` in nanoseconds."""
+    stamp = msg.header.stamp
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def pose_stamped(t_ns: int, position: Vector, quat_xyzw: Vector, frame_id: str = WORLD_FRAME) -> Any:
+    p, q = position, quat_xyzw
+    return codec(MsgType.POSE_STAMPED).cls(
+        header=_header(t_ns, frame_id),
+        pose=_Pose(
+            position=_Point(x=float(p[0]), y=float(p[1]), z=float(p[2])),
+            orientation=_Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])),
+        ),
+    )
+
+
+def pose_position(msg: Any) -> Vector:
+    """Position of a PoseStamped, m; MessageError if it is not finite."""
+    p = msg.pose.position
+    x = np.array((p.x, p.y, p.z), dtype=np.float64)
+    if not np.all(np.isfinite(x)):
+        raise MessageError(FaultCode.NOT_FINITE, "pose position must be finite (got NaN or infinity)")
+    return x
+
+
+def joint_state(t_ns: int, names: Sequence[str], position: Vector) -> Any:
+    return codec(MsgType.JOINT_STATE).cls(
+        header=_header(t_ns),
+        name=list(names),
+        position=np.asarray(position, dtype=np.float64),
+        velocity=_EMPTY,
+        effort=_EMPTY,
+    )
+
+
+def joint_positions(msg: Any, joint_names: Sequence[str]) -> Vector:
+    """Positions of a JointState in the arm's joint order; MessageError if they do not fit the arm.
+
+    Names may be empty (positions in the arm's order) or a permutation of the arm's joint names.
+    """
+    position = np.asarray(msg.position, dtype=np.float64)
+    names = list(msg.name)
+    m = len(joint_names)
+    if position.shape != (m,):
+        raise MessageError(FaultCode.WRONG_JOINT_COUNT, f"expected {m} joint positions, got {position.size}")
+    if names:
+        if sorted(names) != sorted(joint_names):
+            raise MessageError(
+                FaultCode.WRONG_JOINT_NAMES, f"joint names {names} are not a permutation of {list(joint_names)}"
+            )
+        order = [names.index(n) for n in joint_names]
+        position = position[order]
+    if not np.all(np.isfinite(position)):
+        raise MessageError(FaultCode.NOT_FINITE, "joint positions must be finite (got NaN or infinity)")
+    return position
+
+
+def string(text: str) -> Any:
+    return codec(MsgType.STRING).cls(data=text)
+
+
+def fault(t_ns: int, source: str, key: str, code: str, reason: str, command_seq: int = -1) -> Any:
+    return codec(MsgType.FAULT).cls(
+        header=_header(t_ns), source=source, key=key, code=code, reason=reason, command_seq=command_seq
+    )
+
+
+def controller_status(t_ns: int, controller: str, iteration: int, result: Any, duration: float) -> Any:
+    """Status of one step; `result` is a controller's StepResult."""
+    return codec(MsgType.CONTROLLER_STATUS).cls(
+        header=_header(t_ns),
+        controller=controller,
+        iteration=iteration,
+        objective=result.objective,
+        antenna_length=result.antenna_length,
+        step_size=result.step_size,
+        accepted=result.accepted,
+        motions=result.motions,
+        duration=duration,
+        g_left=result.g_left,
+        g_right=result.g_right,
+        g_new=result.g_new,
+    )

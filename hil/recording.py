@@ -1,0 +1,68 @@
+"""Reading a recording back: messages of chosen keys, decoded with the project's codec."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+
+from hil.codec import codec
+from hil.errors import RecordingError
+
+__all__ = ["RecordedMessage", "message_counts", "metadata", "read_messages"]
+
+
+@dataclass(frozen=True)
+class RecordedMessage:
+    key: str
+    log_time_ns: int
+    publish_time_ns: int
+    msg: Any
+
+
+def _topic(key: str) -> str:
+    return "/" + key
+
+
+def read_messages(path: str | Path, keys: Iterable[str]) -> Iterator[RecordedMessage]:
+    """Decoded messages on `keys`, in log-time order."""
+    topics = [_topic(k) for k in keys]
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            for schema, channel, message in reader.iter_messages(topics=topics):
+                if schema is None:
+                    continue
+                yield RecordedMessage(
+                    channel.topic[1:],
+                    message.log_time,
+                    message.publish_time,
+                    codec(schema.name).decode(message.data, channel.topic[1:]),
+                )
+    except (OSError, McapError) as exc:
+        raise RecordingError(f"cannot read {path}: {exc}") from None
+
+
+def message_counts(path: str | Path) -> dict[str, int]:
+    """Messages per key, from the recording's statistics."""
+    try:
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+    except (OSError, McapError) as exc:
+        raise RecordingError(f"cannot read {path}: {exc}") from None
+    if summary is None or summary.statistics is None:
+        raise RecordingError(f"{path} has no summary section (was the recorder stopped cleanly?)")
+    counts = summary.statistics.channel_message_counts
+    return {channel.topic[1:]: counts.get(cid, 0) for cid, channel in summary.channels.items()}
+
+
+def metadata(path: str | Path) -> dict[str, dict[str, str]]:
+    try:
+        with open(path, "rb") as f:
+            return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+    except (OSError, McapError) as exc:
+        raise RecordingError(f"cannot read {path}: {exc}") from None

@@ -1,0 +1,93 @@
+"""What every service process shares: logging, stop signals, sequenced publishers, fault reports."""
+
+from __future__ import annotations
+
+import logging
+import signal
+import sys
+import threading
+import time
+from typing import Any
+
+import zenoh
+
+from hil.bus import Attachment
+from hil.codec import MsgType, codec
+from hil.keys import Keys
+from hil.messages import fault
+
+__all__ = ["FaultReporter", "SeqPublisher", "payload_of", "setup_logging", "stop_on_signals"]
+
+
+def setup_logging(service: str, level: int = logging.INFO) -> logging.Logger:
+    logging.basicConfig(
+        level=level,
+        stream=sys.stderr,
+        format=f"%(asctime)s.%(msecs)03d {service} %(levelname)s %(message)s",
+        datefmt="%H:%M:%S",
+    )
+    zenoh.init_log_from_env_or("error")
+    return logging.getLogger(service)
+
+
+def stop_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM, so loops end and sessions close in an orderly way."""
+    stop = threading.Event()
+
+    def handler(signum: int, _frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return stop
+
+
+class SeqPublisher:
+    """A publisher for one key and type that attaches a running sequence number to every sample.
+
+    Congestion control is BLOCK: Zenoh's default (DROP after 1 ms of a full queue) lost bursts of
+    samples on this machine whenever a process was descheduled, and the recorder must lose nothing.
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, typename: str) -> None:
+        self.key = key
+        self._codec = codec(typename)
+        self._pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        self.seq = 0
+
+    def put(self, msg: object, command_seq: int = -1) -> None:
+        self.put_raw(self._codec.encode(msg), command_seq)
+
+    def put_raw(self, payload: bytes, command_seq: int = -1) -> None:
+        self._pub.put(payload, attachment=Attachment(self.seq, command_seq).to_bytes())
+        self.seq += 1
+
+
+class FaultReporter:
+    """Publishes every fault on `<ns>/faults` and logs it, at most one log line per code per second."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, source: str, log: logging.Logger) -> None:
+        self.source = source
+        self._pub = SeqPublisher(session, keys.faults, MsgType.FAULT)
+        self._log = log
+        self._last_logged: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+        self.count = 0
+
+    def report(self, t_ns: int, key: str, code: str, reason: str, command_seq: int = -1) -> None:
+        self.count += 1
+        self._pub.put(fault(t_ns, self.source, key, code, reason, command_seq))
+        now = time.monotonic()
+        if now - self._last_logged.get(code, -1.0) >= 1.0:
+            more = self._suppressed.pop(code, 0)
+            suffix = f" (+{more} more since last report)" if more else ""
+            self._log.warning("fault %s on %s: %s%s", code, key, reason, suffix)
+            self._last_logged[code] = now
+        else:
+            self._suppressed[code] = self._suppressed.get(code, 0) + 1
+
+
+def payload_of(sample: Any) -> tuple[bytes, bytes | None]:
+    """Raw payload and attachment bytes of a Zenoh sample."""
+    attachment = sample.attachment
+    return sample.payload.to_bytes(), (attachment.to_bytes() if attachment is not None else None)

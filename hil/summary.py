@@ -1,0 +1,89 @@
+"""The figures of a run, from its recording: tracking error against the emulator's true pose, step rate."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from hil.keys import Keys
+from hil.messages import pose_position, stamp_ns
+from hil.recording import message_counts, read_messages
+
+__all__ = ["CONVERGENCE_THRESHOLD_M", "STEADY_STATE_FROM", "RunSummary", "summarize", "tracking_error"]
+
+STEADY_STATE_FROM = 0.2
+"""Steady state is the last 80% of the run."""
+CONVERGENCE_THRESHOLD_M = 0.010
+
+Vector = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    duration_s: float
+    """From the first to the last reference sample."""
+    rms_error_m: float | None
+    max_error_m: float | None
+    convergence_time_s: float | None
+    """First time after which the true position error stays under 10 mm; None if never."""
+    iteration_rate_hz: float
+    """Controller steps per second over the run."""
+    iterations: int
+    recorded_messages: dict[str, int]
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def tracking_error(t_ref: Vector, x_ref: Vector, t: Vector, x: Vector) -> tuple[Vector, Vector]:
+    """||x_r - x|| at the times `t` within the reference's span, pairing each with the newest reference."""
+    inside = (t >= t_ref[0]) & (t <= t_ref[-1])
+    t, x = t[inside], x[inside]
+    idx = np.searchsorted(t_ref, t, side="right") - 1
+    return t, np.linalg.norm(x - x_ref[idx], axis=1)
+
+
+def convergence_time(t: Vector, err: Vector, threshold: float = CONVERGENCE_THRESHOLD_M) -> float | None:
+    """Time of the first sample after which every error stays under `threshold`."""
+    above = np.flatnonzero(err >= threshold)
+    if above.size == 0:
+        return float(t[0]) if t.size else None
+    last = above[-1]
+    return float(t[last + 1]) if last + 1 < t.size else None
+
+
+def _stamped_positions(path: str | Path, key: str) -> tuple[Vector, Vector]:
+    rows = [(stamp_ns(m.msg), pose_position(m.msg)) for m in read_messages(path, [key])]
+    if not rows:
+        return np.zeros(0), np.zeros((0, 3))
+    order = np.argsort([r[0] for r in rows], kind="stable")
+    return np.array([rows[i][0] for i in order], dtype=np.float64), np.array([rows[i][1] for i in order])
+
+
+def summarize(path: str | Path, ns: str) -> RunSummary:
+    keys = Keys(ns)
+    counts = message_counts(path)
+    t_ref, x_ref = _stamped_positions(path, keys.reference_pose)
+    t_true, x_true = _stamped_positions(path, keys.truth_ee_pose)
+    if t_ref.size < 2 or t_true.size == 0:
+        return RunSummary(0.0, None, None, None, 0.0, 0, counts)
+    t0 = t_ref[0]
+    duration = (t_ref[-1] - t0) * 1e-9
+    t, err = tracking_error((t_ref - t0) * 1e-9, x_ref, (t_true - t0) * 1e-9, x_true)
+    steady = err[t >= STEADY_STATE_FROM * duration]
+    status_t = np.array([stamp_ns(m.msg) for m in read_messages(path, [keys.status])], dtype=np.float64)
+    iterations = int(np.count_nonzero((status_t >= t0) & (status_t <= t_ref[-1])))
+    return RunSummary(
+        duration_s=duration,
+        rms_error_m=float(math.sqrt(np.mean(steady**2))) if steady.size else None,
+        max_error_m=float(steady.max()) if steady.size else None,
+        convergence_time_s=convergence_time(t, err),
+        iteration_rate_hz=iterations / duration if duration > 0 else 0.0,
+        iterations=iterations,
+        recorded_messages=counts,
+    )

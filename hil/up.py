@@ -1,0 +1,325 @@
+"""`hil up`: a local router and the four services as separate processes, run, stopped, summarised.
+
+`service_argv` is the one definition of each process's command line; docker-compose.yml holds the same
+commands (a test checks it), so a compose deployment and a local run are the same system.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Final
+
+import zenoh
+
+from hil import __version__
+from hil.bus import DEFAULT_ROUTER, BusConfig, open_session
+from hil.codec import MsgType, codec
+from hil.errors import ConfigError, HilError
+from hil.keys import DEFAULT_NS, Keys
+from hil.runtime import stop_on_signals
+from hil.summary import RunSummary, summarize
+from services.recorder.service import RecorderConfig, resolve_output
+
+__all__ = ["COMPOSE_PLAN", "SERVICE_ORDER", "Plan", "add_arguments", "run", "service_argv"]
+
+SERVICE_ORDER: Final = ("router", "recorder", "emulator", "controller", "trajectory")
+"""Start order; processes stop in reverse, the recorder after everything it records, the router last."""
+_STOP_ORDER: Final = ("trajectory", "controller", "emulator", "recorder", "router")
+START_TIMEOUT_S: Final = 20.0
+STOP_TIMEOUT_S: Final = 5.0
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Everything that decides the processes' command lines."""
+
+    scenario: str = "rectangle"
+    seed: int = 0
+    ns: str = DEFAULT_NS
+    router_listen: str = DEFAULT_ROUTER
+    connect: str = DEFAULT_ROUTER
+    peer_listen: str | None = None
+    """Endpoint the services' peer sessions listen on; None for an ephemeral loopback port."""
+    record: str = "runs/rectangle.mcap"
+    force: bool = False
+    metadata: dict[str, str] = field(default_factory=dict)
+
+
+COMPOSE_PLAN: Final = Plan(
+    router_listen="tcp/0.0.0.0:7447",
+    connect="tcp/router:7447",
+    peer_listen="tcp/0.0.0.0:0",
+    record="/data/hil-{time}.mcap",
+    metadata={"scenario": "rectangle", "seed": "0", "controller": "baornn"},
+)
+"""The plan docker-compose.yml runs: services reach the router by its service name, recordings go to ./runs."""
+
+
+def service_argv(name: str, plan: Plan) -> list[str]:
+    """Arguments of `hil` that run service `name` under `plan`."""
+    if name == "router":
+        return ["router", "--listen", plan.router_listen]
+    bus = ["--ns", plan.ns, "--connect", plan.connect]
+    if plan.peer_listen:
+        bus += ["--listen", plan.peer_listen]
+    if name == "recorder":
+        meta = [arg for k, v in sorted(plan.metadata.items()) for arg in ("--meta", f"{k}={v}")]
+        return ["recorder", *bus, "--out", plan.record, *(["--force"] if plan.force else []), *meta]
+    if name in ("emulator", "controller"):
+        return [name, *bus, "--seed", str(plan.seed)]
+    if name == "trajectory":
+        return ["trajectory", *bus, "--scenario", plan.scenario]
+    raise ValueError(f"unknown service {name!r}")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", default="rectangle", help="rectangle, circle or FILE.csv (default %(default)s)")
+    parser.add_argument(
+        "--duration", type=float, default=30.0, help="seconds of trajectory to run (default %(default)s)"
+    )
+    parser.add_argument("--record", help="MCAP file to record into (default runs/SCENARIO-TIME.mcap)")
+    parser.add_argument("--force", action="store_true", help="overwrite an existing recording")
+    parser.add_argument("--summary-json", help="JSON file for the run's summary (default: beside the recording)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the emulator's noise and the controller's search")
+    parser.add_argument("--ns", default=DEFAULT_NS, help="namespace of the arm's keys (default %(default)s)")
+    parser.add_argument(
+        "--router",
+        default=DEFAULT_ROUTER,
+        metavar="ENDPOINT",
+        help="endpoint of the local router the services join (default %(default)s)",
+    )
+
+
+@dataclass
+class Child:
+    name: str
+    process: subprocess.Popen[bytes]
+    log_path: Path
+
+    def last_log_line(self) -> str:
+        try:
+            lines = [ln for ln in self.log_path.read_text(errors="replace").splitlines() if ln.strip()]
+        except OSError:
+            return ""
+        return lines[-1] if lines else ""
+
+    def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> int:
+        """SIGINT the child's process group, then SIGKILL if it has not exited within the timeout."""
+        if self.process.poll() is None:
+            _signal_group(self.process, signal.SIGINT)
+            try:
+                self.process.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                _signal_group(self.process, signal.SIGKILL)
+                self.process.wait()
+        return self.process.returncode
+
+
+def _signal_group(process: subprocess.Popen[bytes], sig: int) -> None:
+    try:
+        os.killpg(process.pid, sig)
+    except ProcessLookupError:
+        pass
+
+
+class ServiceDiedError(HilError):
+    def __init__(self, child: Child) -> None:
+        detail = child.last_log_line()
+        super().__init__(
+            f"{child.name} exited early with code {child.process.returncode}"
+            + (f": {detail}" if detail else "")
+            + f" (log: {child.log_path})"
+        )
+
+
+class Run:
+    """The processes of one `hil up`, started in order and always stopped in reverse."""
+
+    def __init__(self, plan: Plan, log_dir: Path) -> None:
+        self.plan = plan
+        self.log_dir = log_dir
+        self.children: dict[str, Child] = {}
+        self._logs: list[IO[bytes]] = []
+
+    def start(self, name: str) -> Child:
+        log_path = self.log_dir / f"{name}.log"
+        log = open(log_path, "wb")
+        self._logs.append(log)
+        process = subprocess.Popen(
+            [sys.executable, "-m", "hil", *service_argv(name, self.plan)],
+            stdin=subprocess.DEVNULL,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
+        child = Child(name, process, log_path)
+        self.children[name] = child
+        return child
+
+    def check(self) -> None:
+        for child in self.children.values():
+            if child.process.poll() is not None:
+                raise ServiceDiedError(child)
+
+    def stop(self) -> dict[str, int]:
+        codes: dict[str, int] = {name: self.children[name].stop() for name in _STOP_ORDER if name in self.children}
+        for log in self._logs:
+            log.close()
+        return codes
+
+
+def _wait_for_port(endpoint: str, run: Run, stop: threading.Event) -> None:
+    host, _, port = endpoint.split("/", 1)[1].rpartition(":")
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while not stop.is_set():
+        run.check()
+        try:
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=0.2):
+                return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise HilError(
+                    f"router did not accept connections on {endpoint} within {START_TIMEOUT_S:.0f} s"
+                ) from None
+            stop.wait(0.05)
+
+
+def _wait_alive(session: zenoh.Session, keys: Keys, names: list[str], run: Run, stop: threading.Event) -> None:
+    """Block until every named service has declared its liveliness token."""
+    deadline = time.monotonic() + START_TIMEOUT_S
+    wanted = {keys.alive(n) for n in names}
+    while not stop.is_set():
+        run.check()
+        alive = {str(r.ok.key_expr) for r in session.liveliness().get(keys.key("alive/*"), timeout=0.5) if r.ok}
+        if wanted <= alive:
+            return
+        if time.monotonic() > deadline:
+            missing = sorted(n for n in names if keys.alive(n) not in alive)
+            raise HilError(f"{', '.join(missing)} did not come up within {START_TIMEOUT_S:.0f} s")
+        stop.wait(0.05)
+
+
+class Progress:
+    """The newest controller status, kept by a callback and shown once a second."""
+
+    def __init__(self) -> None:
+        self.payload: bytes | None = None
+        self._codec = codec(MsgType.CONTROLLER_STATUS)
+        self._tty = sys.stdout.isatty()
+        self._last_print = 0.0
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        self.payload = sample.payload.to_bytes()
+
+    def show(self, elapsed: float, duration: float, final: bool = False) -> None:
+        now = time.monotonic()
+        if not final and now - self._last_print < (1.0 if self._tty else 5.0):
+            return
+        self._last_print = now
+        text = f"  t {elapsed:5.1f}/{duration:.0f} s"
+        if self.payload is not None:
+            status = self._codec.decode(self.payload)
+            text += f"  measured error {1e3 * status.objective**0.5:7.2f} mm  steps {status.iteration:6d}"
+            if elapsed >= 1.0:
+                text += f" ({status.iteration / elapsed:4.0f}/s)"
+        if self._tty:
+            print("\r" + text, end="\n" if final else "", flush=True)
+        elif not final:
+            print(text, flush=True)
+
+
+def _format(summary: RunSummary, record: Path) -> str:
+    def mm(v: float | None) -> str:
+        return "n/a" if v is None else f"{v * 1e3:.2f} mm"
+
+    conv = "never" if summary.convergence_time_s is None else f"{summary.convergence_time_s:.2f} s"
+    lines = [
+        f"recording: {record}",
+        f"tracking error (true pose, last 80% of {summary.duration_s:.1f} s): "
+        f"RMS {mm(summary.rms_error_m)}, max {mm(summary.max_error_m)}",
+        f"convergence (error stays under 10 mm from): {conv}",
+        f"controller: {summary.iterations} steps, {summary.iteration_rate_hz:.1f} steps/s",
+        "recorded messages:",
+    ]
+    width = max((len(k) for k in summary.recorded_messages), default=0)
+    lines += [f"  {k:<{width}}  {n:8d}" for k, n in sorted(summary.recorded_messages.items())]
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    if not (args.duration > 0):
+        raise ConfigError("duration", f"must be positive, got {args.duration}")
+    from services.trajectory.service import TrajectoryConfig
+
+    TrajectoryConfig(scenario=args.scenario)  # refuse a bad scenario before starting anything
+    stem = Path(args.scenario).stem
+    record = resolve_output(RecorderConfig(out=args.record or f"runs/{stem}-{{time}}.mcap", force=args.force))
+    summary_json = Path(args.summary_json) if args.summary_json else record.with_suffix(".json")
+    if summary_json.is_dir():
+        raise ConfigError("summary-json", f"{summary_json} is a directory")
+    metadata = {
+        "scenario": args.scenario,
+        "seed": str(args.seed),
+        "controller": "baornn",
+        "duration_s": str(args.duration),
+        "hil_version": __version__,
+    }
+    plan = Plan(
+        scenario=args.scenario,
+        seed=args.seed,
+        ns=args.ns,
+        router_listen=args.router,
+        connect=args.router,
+        record=str(record),
+        force=args.force,
+        metadata=metadata,
+    )
+    BusConfig(ns=plan.ns, connect=(plan.connect,))  # validates the namespace
+    log_dir = record.with_name(record.stem + "-logs")
+    log_dir.mkdir(parents=True, exist_ok=True)
+    stop = stop_on_signals()
+    keys = Keys(plan.ns)
+    processes = Run(plan, log_dir)
+    print(f"hil up: {args.scenario} for {args.duration:g} s, seed {args.seed}, logs in {log_dir}", flush=True)
+    interrupted = False
+    try:
+        processes.start("router")
+        _wait_for_port(plan.router_listen, processes, stop)
+        with open_session(BusConfig(connect=(plan.connect,), ns=plan.ns)) as session:
+            processes.start("recorder")
+            _wait_alive(session, keys, ["recorder"], processes, stop)
+            for name in ("emulator", "controller"):
+                processes.start(name)
+            _wait_alive(session, keys, ["emulator", "controller"], processes, stop)
+            progress = Progress()
+            _status = session.declare_subscriber(keys.status, progress)
+            processes.start("trajectory")
+            _wait_alive(session, keys, ["trajectory"], processes, stop)
+            started = time.monotonic()
+            while not stop.is_set() and (elapsed := time.monotonic() - started) < args.duration:
+                processes.check()
+                progress.show(elapsed, args.duration)
+                stop.wait(0.1)
+            interrupted = stop.is_set()
+            progress.show(min(time.monotonic() - started, args.duration), args.duration, final=True)
+    finally:
+        codes = processes.stop()
+    failed = {name: code for name, code in codes.items() if code not in (0, -signal.SIGINT)}
+    if failed and not interrupted:
+        raise HilError(f"processes did not stop cleanly: {failed} (logs in {log_dir})")
+    summary = summarize(record, plan.ns)
+    print(_format(summary, record))
+    report = {**summary.to_json(), "recording": str(record), "scenario": args.scenario, "seed": args.seed}
+    summary_json.write_text(json.dumps(report, indent=2) + "\n")
+    print(f"summary: {summary_json}")
+    return 130 if interrupted else 0

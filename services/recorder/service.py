@@ -1,0 +1,106 @@
+"""The recorder process: every sample under the namespace, as the raw bytes that crossed the bus, into MCAP."""
+
+from __future__ import annotations
+
+import argparse
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import BinaryIO
+
+import zenoh
+
+from hil.bus import Attachment, BusConfig, open_session
+from hil.clock import Clock, RealClock
+from hil.errors import ConfigError
+from hil.keys import Keys
+from hil.runtime import setup_logging
+from services.recorder.sink import McapSink
+
+__all__ = ["RecorderConfig", "add_arguments", "config_from_args", "main", "resolve_output"]
+
+NAME = "recorder"
+DRAIN_PERIOD_S = 0.001
+INBOX_CAPACITY = 1 << 16
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    out: str
+    """Output path; `{time}` is replaced by the start time, YYYYmmdd-HHMMSS."""
+    force: bool = False
+    """Overwrite an existing file."""
+    metadata: dict[str, str] = field(default_factory=dict)
+    """Run configuration, stored as the MCAP metadata record `hil_run`."""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, help="MCAP file to write; {time} expands to the start time")
+    parser.add_argument("--force", action="store_true", help="overwrite an existing file")
+    parser.add_argument(
+        "--meta", action="append", default=[], metavar="KEY=VALUE", help="run metadata to store, repeatable"
+    )
+
+
+def config_from_args(args: argparse.Namespace) -> RecorderConfig:
+    metadata: dict[str, str] = {}
+    for item in args.meta:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ConfigError("meta", f"expected KEY=VALUE, got {item!r}")
+        metadata[key] = value
+    return RecorderConfig(out=args.out, force=args.force, metadata=metadata)
+
+
+def resolve_output(config: RecorderConfig) -> Path:
+    """The file to write, checked before anything is recorded: refuses to overwrite without `force`."""
+    path = Path(config.out.replace("{time}", time.strftime("%Y%m%d-%H%M%S")))
+    if path.suffix != ".mcap":
+        raise ConfigError("out", f"expected a .mcap file, got {str(path)!r}")
+    if path.exists() and not config.force:
+        raise ConfigError("out", f"{path} exists; pass --force to overwrite it")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError("out", f"cannot create {path.parent}: {exc.strerror}") from None
+    return path
+
+
+def _create(path: Path, force: bool) -> BinaryIO:
+    try:
+        return open(path, "wb" if force else "xb")
+    except OSError as exc:
+        raise ConfigError("out", f"cannot write {path}: {exc.strerror}") from None
+
+
+def main(config: RecorderConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
+    log = setup_logging(NAME)
+    clock = clock or RealClock()
+    path = resolve_output(config)
+    keys = Keys(bus.ns)
+    with open_session(bus) as session, _create(path, config.force) as stream:
+        sink = McapSink(stream, bus.ns, config.metadata)
+        subscriber = session.declare_subscriber(keys.all, zenoh.handlers.FifoChannel(INBOX_CAPACITY))
+        _token = session.liveliness().declare_token(keys.alive(NAME))
+        log.info("recording %s into %s", keys.all, path)
+
+        def drain() -> None:
+            log_time = clock.now_ns()
+            while (sample := subscriber.try_recv()) is not None:
+                raw = sample.attachment
+                att = Attachment.from_bytes(raw.to_bytes() if raw is not None else None)
+                sink.write(str(sample.key_expr), log_time, sample.payload.to_bytes(), att.seq if att else None)
+
+        try:
+            while not stop.wait(DRAIN_PERIOD_S):
+                drain()
+            drain()
+        finally:
+            sink.close()
+    total = sum(s.count for s in sink.stats.values())
+    gaps = {k: s.gaps for k, s in sink.stats.items() if s.gaps}
+    log.info(
+        "wrote %d messages on %d keys to %s%s", total, len(sink.stats), path, f"; sequence gaps {gaps}" if gaps else ""
+    )
+    return 0

@@ -1,0 +1,101 @@
+"""Writing bus samples into MCAP, free of Zenoh: one channel per key with its ROS 2 schema, raw CDR bytes."""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass, field
+from typing import IO, Final
+
+from mcap.writer import CompressionType, Writer
+
+import hil
+from hil.codec import msgdef, typestore
+from hil.keys import TOPICS, Keys, type_of
+
+__all__ = ["KeyStats", "McapSink", "header_stamp_ns"]
+
+PROFILE: Final = "ros2"
+MESSAGE_ENCODING: Final = "cdr"
+SCHEMA_ENCODING: Final = "ros2msg"
+_STAMP = struct.Struct("<iI")
+_CDR_LE: Final = b"\x00\x01"
+
+
+def _has_header(typename: str) -> bool:
+    """Whether the type's first field is a std_msgs/Header, so its stamp opens the CDR payload."""
+    _, fields = typestore().fielddefs[typename]
+    return bool(fields) and fields[0][1][1] == "std_msgs/msg/Header"
+
+
+def header_stamp_ns(payload: bytes) -> int | None:
+    """Header stamp of a little-endian CDR message whose first field is a std_msgs/Header."""
+    if len(payload) < 4 + _STAMP.size or payload[:2] != _CDR_LE:
+        return None
+    sec, nanosec = _STAMP.unpack_from(payload, 4)
+    return sec * 1_000_000_000 + nanosec if nanosec < 1_000_000_000 else None
+
+
+@dataclass
+class KeyStats:
+    """Messages recorded on one key and the gaps in its publisher's sequence numbers."""
+
+    count: int = 0
+    first_seq: int | None = None
+    last_seq: int | None = None
+    gaps: int = 0
+
+    def add(self, seq: int | None) -> None:
+        self.count += 1
+        if seq is None:
+            return
+        if self.last_seq is not None and seq > self.last_seq + 1:
+            self.gaps += seq - self.last_seq - 1
+        if self.first_seq is None:
+            self.first_seq = seq
+        self.last_seq = seq if self.last_seq is None else max(seq, self.last_seq)
+
+
+@dataclass
+class McapSink:
+    """An MCAP writer for the samples of namespace `ns`; `close` writes the summary and indexes."""
+
+    stream: IO[bytes]
+    ns: str
+    metadata: dict[str, str] = field(default_factory=dict)
+    stats: dict[str, KeyStats] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self._writer = Writer(self.stream, compression=CompressionType.ZSTD)
+        self._writer.start(profile=PROFILE, library=f"baornn-hil/{hil.__version__}")
+        self._writer.add_metadata("hil_run", {"project_version": hil.__version__, **self.metadata})
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, tuple[int, bool]] = {}
+        keys = Keys(self.ns)
+        for topic in TOPICS:  # every key of the contract has its channel, even one that stays silent
+            self._channel(keys.key(topic.suffix))
+
+    def _channel(self, key: str) -> tuple[int, bool]:
+        typename = type_of(self.ns, key)
+        if typename is None:
+            schema_id, stamped = 0, False  # outside the contract: kept, but without a schema
+        else:
+            if typename not in self._schemas:
+                self._schemas[typename] = self._writer.register_schema(
+                    typename, SCHEMA_ENCODING, msgdef(typename).encode()
+                )
+            schema_id, stamped = self._schemas[typename], _has_header(typename)
+        channel = (self._writer.register_channel("/" + key, MESSAGE_ENCODING, schema_id), stamped)
+        self._channels[key] = channel
+        self.stats[key] = KeyStats()
+        return channel
+
+    def write(self, key: str, log_time_ns: int, payload: bytes, seq: int | None) -> None:
+        channel_id, stamped = self._channels.get(key) or self._channel(key)
+        publish_time = (header_stamp_ns(payload) if stamped else None) or log_time_ns
+        self._writer.add_message(
+            channel_id, log_time=log_time_ns, data=payload, publish_time=publish_time, sequence=max(seq or 0, 0)
+        )
+        self.stats[key].add(seq)
+
+    def close(self) -> None:
+        self._writer.finish()  # type: ignore[no-untyped-call]

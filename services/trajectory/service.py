@@ -1,0 +1,73 @@
+"""The trajectory process: publishes the reference pose x_r(t) at a fixed rate."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+from hil.bus import BusConfig, open_session
+from hil.clock import Clock, RealClock
+from hil.codec import MsgType
+from hil.errors import ConfigError
+from hil.keys import Keys
+from hil.messages import pose_stamped
+from hil.runtime import SeqPublisher, setup_logging
+from services.trajectory.paths import load_scenario
+
+__all__ = ["TrajectoryConfig", "add_arguments", "config_from_args", "main"]
+
+NAME = "trajectory"
+IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class TrajectoryConfig:
+    scenario: str = "rectangle"
+    """`rectangle`, `circle`, or a waypoint CSV file."""
+    rate_hz: float = 1000.0
+    period_s: float | None = None
+    """Period of the rectangle (default 30 s) or circle (default 15 s)."""
+    radius_m: float = 0.2
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.rate_hz) and 0 < self.rate_hz <= 10_000):
+            raise ConfigError("rate", f"must be within (0, 10000] Hz, got {self.rate_hz}")
+        load_scenario(self.scenario, self.period_s, self.radius_m)  # refuse a bad path at start-up
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    d = TrajectoryConfig()
+    parser.add_argument("--scenario", default=d.scenario, help="rectangle, circle or FILE.csv (default %(default)s)")
+    parser.add_argument("--rate", type=float, default=d.rate_hz, help="publish rate, Hz (default %(default)s)")
+    parser.add_argument("--period", type=float, help="period of the rectangle (30 s) or circle (15 s), s")
+    parser.add_argument("--radius", type=float, default=d.radius_m, help="circle radius, m (default %(default)s)")
+
+
+def config_from_args(args: argparse.Namespace) -> TrajectoryConfig:
+    return TrajectoryConfig(scenario=args.scenario, rate_hz=args.rate, period_s=args.period, radius_m=args.radius)
+
+
+def main(config: TrajectoryConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
+    log = setup_logging(NAME)
+    clock = clock or RealClock()
+    path = load_scenario(config.scenario, config.period_s, config.radius_m)
+    keys = Keys(bus.ns)
+    period = round(1e9 / config.rate_hz)
+    with open_session(bus) as session:
+        pub = SeqPublisher(session, keys.reference_pose, MsgType.POSE_STAMPED)
+        _token = session.liveliness().declare_token(keys.alive(NAME))
+        log.info("publishing %s on %s at %.0f Hz", config.scenario, keys.reference_pose, config.rate_hz)
+        t0 = t_next = clock.now_ns()
+        while not stop.is_set():
+            now = clock.now_ns()
+            pub.put(pose_stamped(now, path.position((now - t0) * 1e-9), IDENTITY))
+            t_next += period
+            if t_next < now:
+                t_next = now + period
+            clock.sleep_until(t_next, stop)
+        log.info("stopping after %d references", pub.seq)
+    return 0

@@ -1,0 +1,67 @@
+"""Bad arguments and unreachable endpoints: one ERROR line, a non-zero exit, no traceback."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import free_port, hil_command
+
+
+def run_hil(*args: str, timeout: float = 30.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(hil_command(*args), capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL)
+
+
+def assert_one_error_line(result: subprocess.CompletedProcess[str], *fragments: str) -> None:
+    assert result.returncode != 0
+    lines = [ln for ln in result.stderr.splitlines() if ln.strip()]
+    errors = [ln for ln in lines if ln.startswith("ERROR:")]
+    assert len(errors) == 1, result.stderr
+    assert "Traceback" not in result.stderr
+    for fragment in fragments:
+        assert fragment in errors[0], errors[0]
+
+
+@pytest.mark.parametrize(
+    "args, fragments",
+    [
+        (["bogus"], ["invalid choice"]),
+        (["up", "--duration", "soon"], ["--duration"]),
+        (["up", "--duration", "-1"], ["duration"]),
+        (["up", "--scenario", "triangle"], ["scenario"]),
+        (["emulator", "--latency", "-0.001"], ["latency"]),
+        (["emulator", "--sensor-rate", "0"], ["sensor_rate"]),
+        (["controller", "--c1", "0"], ["c1"]),
+        (["trajectory", "--rate", "nan"], ["rate"]),
+        (["trajectory", "--connect", "bogus"], ["endpoint"]),
+        (["recorder", "--out", "run.txt"], ["out", ".mcap"]),
+        (["recorder", "--out", "x.mcap", "--meta", "novalue"], ["meta"]),
+        (["controller", "--ns", "hil/*"], ["ns"]),
+    ],
+)
+def test_bad_arguments_give_one_error_line(args: list[str], fragments: list[str]) -> None:
+    result = run_hil(*args)
+    assert result.returncode == 2
+    assert_one_error_line(result, *fragments)
+
+
+def test_a_bad_waypoint_file_names_its_line(tmp_path: Path) -> None:
+    path = tmp_path / "path.csv"
+    path.write_text("t,x,y,z\n0,0,0.5,0.5\n0,0,0.5,0.6\n")
+    assert_one_error_line(run_hil("trajectory", "--scenario", str(path)), "path.csv:3", "increase")
+
+
+def test_an_unreachable_router_gives_one_error_line() -> None:
+    result = run_hil("emulator", "--connect", f"tcp/127.0.0.1:{free_port()}", "--connect-timeout", "0.5")
+    assert result.returncode == 1
+    assert_one_error_line(result, "cannot join the bus", "Unable to connect")
+
+
+def test_the_recorder_refuses_to_overwrite(tmp_path: Path) -> None:
+    existing = tmp_path / "keep.mcap"
+    existing.write_bytes(b"precious")
+    result = run_hil("recorder", "--out", str(existing), "--connect", f"tcp/127.0.0.1:{free_port()}")
+    assert_one_error_line(result, "exists", "--force")
+    assert existing.read_bytes() == b"precious"

@@ -1,0 +1,80 @@
+"""CDR messages: round trips, schemas an independent ROS 2 decoder accepts, the attachment layout."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from mcap.records import Schema
+from mcap_ros2.decoder import DecoderFactory
+from zenoh import ZBytes
+from zenoh.ext import Int64, z_deserialize, z_serialize
+
+from hil.bus import Attachment
+from hil.codec import MsgType, codec, msgdef
+from hil.errors import DecodeError, MessageError
+from hil.keys import TOPICS
+from hil.messages import FaultCode, fault, joint_positions, joint_state, pose_position, pose_stamped, stamp_ns
+
+
+def ros2_decoder(typename: str):  # type: ignore[no-untyped-def]
+    """mcap-ros2-support's decoder for `typename`, built from the schema text the recorder writes."""
+    schema = Schema(id=1, name=typename, encoding="ros2msg", data=msgdef(typename).encode())
+    return DecoderFactory().decoder_for("cdr", schema)
+
+
+NAMES = tuple(f"iiwa_joint_{i}" for i in range(1, 8))
+
+
+def test_pose_round_trips_and_an_independent_decoder_reads_it() -> None:
+    msg = pose_stamped(1_700_000_000_123_456_789, np.array([0.1, 0.2, 0.3]), np.array([0.0, 0.0, 0.0, 1.0]))
+    data = codec(MsgType.POSE_STAMPED).encode(msg)
+    back = codec(MsgType.POSE_STAMPED).decode(data)
+    assert stamp_ns(back) == 1_700_000_000_123_456_789
+    np.testing.assert_array_equal(pose_position(back), [0.1, 0.2, 0.3])
+    decoded = ros2_decoder(MsgType.POSE_STAMPED)(data)
+    assert decoded.pose.position.z == 0.3 and decoded.header.stamp.nanosec == 123_456_789
+
+
+@pytest.mark.parametrize("typename", sorted({t.typename for t in TOPICS}))
+def test_every_contract_type_has_a_schema_the_ros2_decoder_accepts(typename: str) -> None:
+    assert ros2_decoder(typename) is not None
+
+
+def test_fault_codes_are_the_constants_of_fault_msg() -> None:
+    cls = codec(MsgType.FAULT).cls
+    for name in ("UNDECODABLE", "WRONG_JOINT_COUNT", "WRONG_JOINT_NAMES", "NOT_FINITE", "MEASUREMENT_TIMEOUT"):
+        assert getattr(FaultCode, name) == getattr(cls, name)
+    msg = fault(5, "emulator", "hil/iiwa14/command/joint_position", FaultCode.NOT_FINITE, "NaN", 7)
+    back = codec(MsgType.FAULT).decode(codec(MsgType.FAULT).encode(msg))
+    assert (back.code, back.command_seq, back.source) == ("not_finite", 7, "emulator")
+
+
+@pytest.mark.parametrize("data", [b"", b"\x00\x01\x00\x00", b"\xff" * 7, b"\x00\x01\x00\x00" + b"\xff" * 64])
+def test_garbage_is_a_decode_error_naming_the_key(data: bytes) -> None:
+    with pytest.raises(DecodeError, match="hil/x"):
+        codec(MsgType.JOINT_STATE).decode(data, "hil/x")
+
+
+def test_joint_positions_reorders_by_name_and_refuses_what_does_not_fit() -> None:
+    q = np.arange(7, dtype=float)
+    shuffled = joint_state(0, NAMES[::-1], q[::-1])
+    np.testing.assert_array_equal(joint_positions(shuffled, NAMES), q)
+    np.testing.assert_array_equal(joint_positions(joint_state(0, [], q), NAMES), q)
+    cases = [
+        (joint_state(0, [], q[:6]), FaultCode.WRONG_JOINT_COUNT),
+        (joint_state(0, ["a"] * 7, q), FaultCode.WRONG_JOINT_NAMES),
+        (joint_state(0, [], np.r_[q[:6], np.nan]), FaultCode.NOT_FINITE),
+        (joint_state(0, [], np.r_[q[:6], np.inf]), FaultCode.NOT_FINITE),
+    ]
+    for msg, code in cases:
+        with pytest.raises(MessageError) as info:
+            joint_positions(msg, NAMES)
+        assert info.value.code == code
+
+
+def test_attachment_is_the_zenoh_ext_serialization_of_two_int64() -> None:
+    att = Attachment(seq=41, command_seq=-1)
+    assert att.to_bytes() == z_serialize((Int64(41), Int64(-1))).to_bytes()
+    assert z_deserialize(tuple[Int64, Int64], ZBytes(att.to_bytes())) == (41, -1)
+    assert Attachment.from_bytes(att.to_bytes()) == att
+    assert Attachment.from_bytes(b"short") is None and Attachment.from_bytes(None) is None

@@ -1,0 +1,70 @@
+"""docker-compose.yml describes exactly the processes `hil up` runs, and those commands work together."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from hil.recording import message_counts
+from hil.up import COMPOSE_PLAN, SERVICE_ORDER, service_argv
+from tests.conftest import Processes, free_port, hil_command, wait_for_port
+
+ROOT = Path(__file__).resolve().parents[1]
+COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+
+
+def test_compose_runs_the_commands_hil_up_runs() -> None:
+    services = COMPOSE["services"]
+    assert list(services) == list(SERVICE_ORDER)
+    for name in SERVICE_ORDER:
+        assert services[name]["command"] == service_argv(name, COMPOSE_PLAN), name
+        assert services[name]["restart"] == "unless-stopped"
+        assert services[name]["build"] == "."
+
+
+def test_the_dockerfile_runs_hil() -> None:
+    text = (ROOT / "Dockerfile").read_text()
+    assert 'ENTRYPOINT ["hil"]' in text and "FROM python:3.11" in text
+
+
+@pytest.mark.skipif(shutil.which("docker-compose") is None, reason="docker-compose not installed")
+def test_compose_file_is_valid() -> None:
+    subprocess.run(["docker-compose", "-f", str(ROOT / "docker-compose.yml"), "config", "-q"], check=True)
+
+
+def test_compose_commands_talk_to_each_other_as_local_processes(processes: Processes, tmp_path: Path) -> None:
+    """Every compose service's command, with the router's host name mapped to loopback."""
+    port = free_port()
+
+    def localise(arg: str) -> str:
+        return (
+            arg.replace("tcp/router:7447", f"tcp/127.0.0.1:{port}")
+            .replace("tcp/0.0.0.0:7447", f"tcp/127.0.0.1:{port}")
+            .replace("tcp/0.0.0.0:0", "tcp/127.0.0.1:0")
+            .replace("/data/", f"{tmp_path}/")
+        )
+
+    for name in SERVICE_ORDER:
+        processes.start(name, hil_command(*(localise(a) for a in COMPOSE["services"][name]["command"])))
+        if name == "router":
+            wait_for_port(port)
+    time.sleep(6.0)
+    for name in reversed(SERVICE_ORDER):
+        assert processes.stop(name) == 0, processes.log(name)
+    [recording] = tmp_path.glob("hil-*.mcap")
+    counts = message_counts(recording)
+    for suffix in (
+        "reference/pose",
+        "command/joint_position",
+        "state/joints",
+        "state/ee_pose",
+        "truth/ee_pose",
+        "controller/status",
+        "robot_description",
+    ):
+        assert counts[f"hil/iiwa14/{suffix}"] > 0, suffix

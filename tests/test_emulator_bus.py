@@ -1,0 +1,119 @@
+"""The real emulator process over a real Zenoh session: commands, latency pairing, bad input, description."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from hil.bus import Attachment
+from hil.codec import MsgType, codec
+from hil.keys import Keys
+from hil.kinematics import Kinematics
+from hil.messages import FaultCode, joint_state, pose_position
+from hil.robot import read_urdf
+from hil.runtime import SeqPublisher
+from tests.conftest import Processes, hil_command, wait_alive
+
+KEYS = Keys()
+NAMES = [f"iiwa_joint_{i}" for i in range(1, 8)]
+
+
+class Collector:
+    """Decoded samples of one key with their attachments."""
+
+    def __init__(self, typename: str) -> None:
+        self.codec = codec(typename)
+        self.items: list[tuple[Any, Attachment | None]] = []
+        self.lock = threading.Lock()
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        raw = sample.attachment
+        item = (self.codec.decode(sample.payload.to_bytes()), Attachment.from_bytes(raw.to_bytes() if raw else None))
+        with self.lock:
+            self.items.append(item)
+
+    def wait_for(self, predicate: Callable[[Any, Attachment | None], bool], timeout_s: float = 3.0) -> Any:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self.lock:
+                for msg, att in self.items:
+                    if predicate(msg, att):
+                        return msg
+            time.sleep(0.01)
+        raise AssertionError("expected sample did not arrive")
+
+
+def test_emulator_follows_valid_commands_and_refuses_bad_ones(
+    router: str, session: zenoh.Session, processes: Processes
+) -> None:
+    faults, joints = Collector(MsgType.FAULT), Collector(MsgType.JOINT_STATE)
+    subs = [session.declare_subscriber(KEYS.faults, faults), session.declare_subscriber(KEYS.joints, joints)]
+    processes.start("emulator", hil_command("emulator", "--connect", router, "--latency", "0.002"))
+    wait_alive(session, KEYS.alive("emulator"))
+    pub = SeqPublisher(session, KEYS.command, MsgType.JOINT_STATE)
+    time.sleep(0.3)  # let the emulator's subscription reach this session
+
+    home = joints.wait_for(lambda m, a: a is not None and a.command_seq == -1)
+    np.testing.assert_array_equal(home.position, np.zeros(7))  # holds home until the first command
+
+    target = np.linspace(0.1, 0.7, 7)
+    sent_at = time.monotonic()
+    pub.put(joint_state(time.time_ns(), NAMES, target), command_seq=0)
+    moved = joints.wait_for(lambda m, a: a is not None and a.command_seq == 0)
+    assert time.monotonic() - sent_at >= 0.002  # not before the actuation latency
+    np.testing.assert_array_equal(moved.position, target)
+
+    bad: list[tuple[bytes | Any, str]] = [
+        (joint_state(0, NAMES[:6], target[:6]), FaultCode.WRONG_JOINT_COUNT),
+        (joint_state(0, [], np.r_[target[:6], np.nan]), FaultCode.NOT_FINITE),
+        (joint_state(0, [], np.r_[target[:6], np.inf]), FaultCode.NOT_FINITE),
+        (joint_state(0, ["elbow"] * 7, target), FaultCode.WRONG_JOINT_NAMES),
+        (b"\x00\x01\x00\x00garbage", FaultCode.UNDECODABLE),
+    ]
+    for seq, (msg, code) in enumerate(bad, start=1):
+        if isinstance(msg, bytes):
+            pub.put_raw(msg, command_seq=seq)
+        else:
+            pub.put(msg, command_seq=seq)
+        fault = faults.wait_for(lambda m, a, s=seq: m.command_seq == s)
+        assert fault.code == code and fault.source == "emulator" and fault.key == KEYS.command
+        assert fault.reason
+
+    # still running, still publishing, still holding the last valid configuration
+    with joints.lock:
+        n_before = len(joints.items)
+    time.sleep(0.2)
+    latest = joints.items[-1]
+    assert len(joints.items) > n_before + 100
+    np.testing.assert_array_equal(latest[0].position, target)
+    assert latest[1] is not None and latest[1].command_seq == 0
+    assert processes.children["emulator"].poll() is None
+    del subs
+
+
+def test_pose_samples_say_which_command_they_reflect(router: str, session: zenoh.Session, processes: Processes) -> None:
+    poses = Collector(MsgType.POSE_STAMPED)
+    _sub = session.declare_subscriber(KEYS.ee_pose, poses)
+    processes.start("emulator", hil_command("emulator", "--connect", router, "--noise-position", "0"))
+    wait_alive(session, KEYS.alive("emulator"))
+    pub = SeqPublisher(session, KEYS.command, MsgType.JOINT_STATE)
+    time.sleep(0.3)
+    for seq, value in enumerate([0.3, -0.3, 0.6]):
+        pub.put(joint_state(time.time_ns(), NAMES, np.full(7, value)), command_seq=seq)
+        first = poses.wait_for(lambda m, a, s=seq: a is not None and a.command_seq == s)
+        expected = Kinematics(read_urdf()).ee_position(np.full(7, value))
+        np.testing.assert_allclose(pose_position(first), expected, atol=1e-12)
+
+
+def test_robot_description_answers_queries(router: str, session: zenoh.Session, processes: Processes) -> None:
+    processes.start("emulator", hil_command("emulator", "--connect", router))
+    wait_alive(session, KEYS.alive("emulator"))
+    replies = [r.ok for r in session.get(KEYS.robot_description, timeout=2.0) if r.ok]
+    assert replies
+    text = codec(MsgType.STRING).decode(replies[0].payload.to_bytes()).data
+    assert text == read_urdf()

@@ -1,0 +1,70 @@
+"""The reference paths against eqs. 20-21 and the project's reading of them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.errors import ConfigError
+from services.trajectory.paths import RECTANGLE_CORNERS, Polyline, circle, load_scenario, rectangle
+
+A, B, C, D = RECTANGLE_CORNERS
+
+
+def test_rectangle_passes_its_corners_at_constant_speed() -> None:
+    path = rectangle()
+    # perimeter 2.6 m in 30 s: corners b, c, d at 1.0, 1.3 and 2.3 m along it
+    for t, corner in [(0.0, A), (30 * 1.0 / 2.6, B), (15.0, C), (30 * 2.3 / 2.6, D), (30.0, A)]:
+        np.testing.assert_allclose(path.position(t), corner, atol=1e-12)
+    ts = np.linspace(0, 30, 3001)
+    speeds = np.linalg.norm(np.diff([path.position(t) for t in ts], axis=0), axis=1) / np.diff(ts)
+    at_speed = np.isclose(speeds, 2.6 / 30, rtol=1e-9)
+    assert np.count_nonzero(~at_speed) <= 3  # only the chords that cut the three inner corners
+    assert np.all(speeds <= 2.6 / 30 * (1 + 1e-9))
+
+
+def test_rectangle_stays_in_the_plane_y_05_and_repeats() -> None:
+    path = rectangle()
+    for t in np.linspace(0, 60, 97):
+        p = path.position(t)
+        assert p[1] == pytest.approx(0.5)
+        assert -0.5 - 1e-12 <= p[0] <= 0.5 + 1e-12 and 0.3 - 1e-12 <= p[2] <= 0.6 + 1e-12
+        np.testing.assert_allclose(path.position(t + 30.0), p, atol=1e-12)
+
+
+def test_circle_is_eq_21_in_the_xz_plane() -> None:
+    path = circle(radius=0.2, period_s=15.0)
+    np.testing.assert_allclose(path.position(0.0), [0.2, 0.5, 0.5], atol=1e-12)
+    np.testing.assert_allclose(path.position(15.0 / 4), [0.0, 0.5, 0.7], atol=1e-12)
+    for t in np.linspace(0, 15, 31):
+        p = path.position(t)
+        assert np.linalg.norm(p - [0.0, 0.5, 0.5]) == pytest.approx(0.2)
+        assert p[1] == pytest.approx(0.5)
+
+
+def test_waypoint_csv_interpolates_linearly_and_holds_the_end(tmp_path: Path) -> None:
+    f = tmp_path / "path.csv"
+    f.write_text("t,x,y,z\n0,0,0.5,0.5\n2,0.2,0.5,0.5\n4,0.2,0.5,0.7\n")
+    path = load_scenario(str(f))
+    np.testing.assert_allclose(path.position(1.0), [0.1, 0.5, 0.5])
+    np.testing.assert_allclose(path.position(3.0), [0.2, 0.5, 0.6])
+    np.testing.assert_allclose(path.position(10.0), [0.2, 0.5, 0.7])
+
+
+@pytest.mark.parametrize(
+    "text, where",
+    [("0,0,0\n", ":1"), ("0,0,0,0\n0,1,1,1\n", ":2"), ("0,a,0,0\n", ":1"), ("0,nan,0,0\n", ":1"), ("", "path")],
+)
+def test_a_bad_waypoint_file_is_refused_with_its_line(tmp_path: Path, text: str, where: str) -> None:
+    f = tmp_path / "path.csv"
+    f.write_text(text)
+    with pytest.raises(ConfigError) as info:
+        Polyline.from_csv(f)
+    assert where in str(info.value)
+
+
+def test_an_unknown_scenario_is_refused() -> None:
+    with pytest.raises(ConfigError, match="scenario"):
+        load_scenario("triangle")

@@ -1,0 +1,147 @@
+"""`hil up` end to end: the four services and a router as real processes, the recording read back independently."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from hil.keys import TOPICS
+from hil.recording import metadata
+from tests.conftest import free_port, hil_command
+
+NS = "hil/iiwa14"
+
+
+def decoded_messages(path: Path) -> dict[str, list[tuple[int, object]]]:
+    """Every message of the recording, decoded by mcap-ros2-support (not the project's codec)."""
+    by_topic: dict[str, list[tuple[int, object]]] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for schema, channel, message, decoded in reader.iter_decoded_messages():
+            assert schema is not None and schema.encoding == "ros2msg" and channel.message_encoding == "cdr"
+            by_topic.setdefault(channel.topic, []).append((message.log_time, decoded))
+    return by_topic
+
+
+def stamp(msg: object) -> float:
+    s = msg.header.stamp  # type: ignore[attr-defined]
+    return float(s.sec) + float(s.nanosec) * 1e-9
+
+
+def positions(items: list[tuple[int, object]]) -> tuple[np.ndarray, np.ndarray]:
+    t = np.array([stamp(m) for _, m in items])
+    x = np.array([[m.pose.position.x, m.pose.position.y, m.pose.position.z] for _, m in items])  # type: ignore[attr-defined]
+    order = np.argsort(t, kind="stable")
+    return t[order], x[order]
+
+
+def test_rectangle_is_tracked_under_10_mm_and_everything_is_recorded(tmp_path: Path) -> None:
+    """The walking skeleton's acceptance run: the paper's rectangle, 30 s, default settings."""
+    record, summary_path = tmp_path / "rectangle.mcap", tmp_path / "summary.json"
+    result = subprocess.run(
+        hil_command(
+            "up",
+            "--scenario",
+            "rectangle",
+            "--duration",
+            "30",
+            "--record",
+            str(record),
+            "--summary-json",
+            str(summary_path),
+            "--router",
+            f"tcp/127.0.0.1:{free_port()}",
+        ),
+        capture_output=True,
+        text=True,
+        timeout=120,
+        stdin=subprocess.DEVNULL,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    summary = json.loads(summary_path.read_text())
+    assert summary["rms_error_m"] < 0.010, summary
+    assert summary["max_error_m"] >= summary["rms_error_m"]
+    assert summary["iteration_rate_hz"] > 50
+    assert summary["convergence_time_s"] is None or 0 <= summary["convergence_time_s"] <= 30.5
+    assert "RMS" in result.stdout and "recorded messages" in result.stdout
+
+    messages = decoded_messages(record)
+    for topic in TOPICS:
+        key = f"{NS}/{topic.suffix}"
+        assert key in summary["recorded_messages"], key
+        assert len(messages.get("/" + key, [])) == summary["recorded_messages"][key], key
+    for suffix in ("reference/pose", "state/ee_pose", "state/joints", "truth/ee_pose"):
+        assert summary["recorded_messages"][f"{NS}/{suffix}"] > 25_000, suffix  # 1 kHz for 30 s
+    assert summary["recorded_messages"][f"{NS}/faults"] == 0
+
+    # the summary's RMS, recomputed from the independently decoded messages
+    t_ref, x_ref = positions(messages[f"/{NS}/reference/pose"])
+    t_true, x_true = positions(messages[f"/{NS}/truth/ee_pose"])
+    inside = (t_true >= t_ref[0]) & (t_true <= t_ref[-1])
+    idx = np.searchsorted(t_ref, t_true[inside], side="right") - 1
+    err = np.linalg.norm(x_true[inside] - x_ref[idx], axis=1)
+    steady = err[t_true[inside] - t_ref[0] >= 0.2 * (t_ref[-1] - t_ref[0])]
+    assert math.sqrt(np.mean(steady**2)) == pytest.approx(summary["rms_error_m"], rel=1e-3)  # stamps as float s
+
+    # commands carry the arm's joint names; status says what each step did
+    _, command = messages[f"/{NS}/command/joint_position"][0]
+    assert list(command.name) == [f"iiwa_joint_{i}" for i in range(1, 8)]  # type: ignore[attr-defined]
+    steps = [m for _, m in messages[f"/{NS}/controller/status"]]
+    assert {s.motions for s in steps} <= {3, 4}  # type: ignore[attr-defined]
+    _, description = messages[f"/{NS}/robot_description"][0]
+    assert description.data.startswith("<?xml")  # type: ignore[attr-defined]
+    run_info = metadata(record)["hil_run"]
+    assert run_info["scenario"] == "rectangle" and run_info["seed"] == "0"
+
+
+def test_ctrl_c_stops_every_process_and_keeps_the_recording(tmp_path: Path) -> None:
+    waypoints = tmp_path / "line.csv"
+    waypoints.write_text("t,x,y,z\n0,0.0,0.5,0.6\n5,0.2,0.5,0.6\n")
+    record = tmp_path / "line.mcap"
+    up = subprocess.Popen(
+        hil_command(
+            "up",
+            "--scenario",
+            str(waypoints),
+            "--duration",
+            "60",
+            "--record",
+            str(record),
+            "--router",
+            f"tcp/127.0.0.1:{free_port()}",
+        ),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
+    try:
+        assert up.stdout is not None
+        for line in up.stdout:  # wait until the run is under way
+            if "steps" in line:
+                break
+        time.sleep(1.0)
+        sent = time.monotonic()
+        os.killpg(up.pid, signal.SIGINT)
+        output = up.communicate(timeout=20)[0]
+        assert time.monotonic() - sent < 10
+        assert up.returncode == 130, output
+    finally:
+        if up.poll() is None:
+            os.killpg(up.pid, signal.SIGKILL)
+    leftover = subprocess.run(["pgrep", "-f", str(record)], capture_output=True, text=True)
+    assert leftover.stdout == "", leftover.stdout
+    with open(record, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None  # finalized: summary section present
+    assert summary.statistics.message_count > 1000
