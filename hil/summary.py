@@ -31,6 +31,8 @@ class RunSummary:
     max_error_m: float | None
     convergence_time_s: float | None
     """First time after which the true position error stays under 10 mm; None if never."""
+    reached_time_s: float | None
+    """First time the true position error is under 10 mm; None if never."""
     iteration_rate_hz: float
     """Controller steps per second over the run."""
     iterations: int
@@ -71,7 +73,7 @@ def summarize(path: str | Path, ns: str) -> RunSummary:
     t_ref, x_ref = _stamped_positions(path, keys.reference_pose)
     t_true, x_true = _stamped_positions(path, keys.truth_ee_pose)
     if t_ref.size < 2 or t_true.size == 0:
-        return RunSummary(0.0, None, None, None, 0.0, 0, counts)
+        return RunSummary(0.0, None, None, None, None, 0.0, 0, counts)
     t0 = t_ref[0]
     duration = (t_ref[-1] - t0) * 1e-9
     t, err = tracking_error((t_ref - t0) * 1e-9, x_ref, (t_true - t0) * 1e-9, x_true)
@@ -83,6 +85,7 @@ def summarize(path: str | Path, ns: str) -> RunSummary:
         rms_error_m=float(math.sqrt(np.mean(steady**2))) if steady.size else None,
         max_error_m=float(steady.max()) if steady.size else None,
         convergence_time_s=convergence_time(t, err),
+        reached_time_s=float(t[np.argmax(below)]) if (below := err < CONVERGENCE_THRESHOLD_M).any() else None,
         iteration_rate_hz=iterations / duration if duration > 0 else 0.0,
         iterations=iterations,
         recorded_messages=counts,

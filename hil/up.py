@@ -242,12 +242,14 @@ def _format(summary: RunSummary, record: Path) -> str:
     def mm(v: float | None) -> str:
         return "n/a" if v is None else f"{v * 1e3:.2f} mm"
 
-    conv = "never" if summary.convergence_time_s is None else f"{summary.convergence_time_s:.2f} s"
+    def s(v: float | None) -> str:
+        return "never" if v is None else f"{v:.2f} s"
+
     lines = [
         f"recording: {record}",
         f"tracking error (true pose, last 80% of {summary.duration_s:.1f} s): "
         f"RMS {mm(summary.rms_error_m)}, max {mm(summary.max_error_m)}",
-        f"convergence (error stays under 10 mm from): {conv}",
+        f"error first under 10 mm at {s(summary.reached_time_s)}, stays under from {s(summary.convergence_time_s)}",
         f"controller: {summary.iterations} steps, {summary.iteration_rate_hz:.1f} steps/s",
         "recorded messages:",
     ]

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -15,6 +18,7 @@ from hil.codec import MsgType, codec
 from hil.keys import Keys
 from hil.kinematics import Kinematics
 from hil.messages import FaultCode, joint_state, pose_position
+from hil.recording import message_counts
 from hil.robot import read_urdf
 from hil.runtime import SeqPublisher
 from tests.conftest import Processes, hil_command, wait_alive
@@ -117,3 +121,20 @@ def test_robot_description_answers_queries(router: str, session: zenoh.Session, 
     assert replies
     text = codec(MsgType.STRING).decode(replies[0].payload.to_bytes()).data
     assert text == read_urdf()
+
+
+def test_the_recorder_finalizes_its_file_on_sigterm(
+    router: str, session: zenoh.Session, processes: Processes, tmp_path: Path
+) -> None:
+    out = tmp_path / "sigterm.mcap"
+    processes.start("emulator", hil_command("emulator", "--connect", router))
+    recorder = processes.start("recorder", hil_command("recorder", "--connect", router, "--out", str(out)))
+    wait_alive(session, KEYS.alive("recorder"))
+    wait_alive(session, KEYS.alive("emulator"))
+    time.sleep(1.5)
+    started = time.monotonic()
+    os.killpg(recorder.pid, signal.SIGTERM)
+    assert recorder.wait(5) == 0
+    assert time.monotonic() - started < 2.0
+    counts = message_counts(out)  # needs the summary section that finish() writes
+    assert counts[KEYS.ee_pose] > 500 and counts[KEYS.joints] > 500
