@@ -21,13 +21,14 @@ services:
     volumes: ["./runs:/data"]
     command: ["recorder", "--ns", "hil/iiwa14", "--connect", "tcp/router:7447", "--listen", "tcp/0.0.0.0:0",
               "--out", "/data/hil-{time}.mcap",
-              "--meta", "controller=baornn", "--meta", "scenario=rectangle", "--meta", "seed=0"]
+              "--meta", "controller=baornn", "--meta", "profile=default", "--meta", "scenario=rectangle",
+              "--meta", "seed=0"]
 
   emulator:
     <<: *hil
     depends_on: [router]
     command: ["emulator", "--ns", "hil/iiwa14", "--connect", "tcp/router:7447", "--listen", "tcp/0.0.0.0:0",
-              "--seed", "0"]
+              "--profile", "default", "--seed", "0"]
 
   controller:
     <<: *hil

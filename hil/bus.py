@@ -12,7 +12,7 @@ from typing import Final
 import zenoh
 
 from hil.errors import BusError, ConfigError
-from hil.keys import DEFAULT_NS
+from hil.keys import DEFAULT_NS, KEY_MAPS, Keys
 
 __all__ = [
     "DEFAULT_ROUTER",
@@ -39,6 +39,8 @@ class BusConfig:
     listen: tuple[str, ...] = field(default=())
     ns: str = DEFAULT_NS
     connect_timeout_s: float = 5.0
+    key_map: str = "hil"
+    """Where each role's key lives: `hil`, `ros2`, or a TOML file (see `hil.keys`)."""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -49,6 +51,10 @@ class BusConfig:
             raise ConfigError("listen", "a router needs at least one listen endpoint")
         if not self.connect_timeout_s > 0:
             raise ConfigError("connect_timeout", "must be positive")
+        self.keys()  # refuse a bad key map before joining the bus
+
+    def keys(self) -> Keys:
+        return Keys.mapped(self.ns, self.key_map)
 
 
 def zenoh_config(bus: BusConfig) -> zenoh.Config:
@@ -90,6 +96,12 @@ def _clean(exc: Exception) -> str:
 def add_bus_arguments(parser: argparse.ArgumentParser, mode: str = "peer") -> None:
     group = parser.add_argument_group("bus")
     group.add_argument("--ns", default=DEFAULT_NS, help="namespace of the arm's keys (default %(default)s)")
+    group.add_argument(
+        "--keys",
+        default="hil",
+        metavar="MAP",
+        help=f"key map: {', '.join(KEY_MAPS)} or a TOML file with a [keys] table (default %(default)s)",
+    )
     group.add_argument("--mode", choices=MODES, default=mode, help="Zenoh mode (default %(default)s)")
     group.add_argument(
         "--connect",
@@ -115,6 +127,7 @@ def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
         listen=tuple(args.listen or ()),
         ns=args.ns,
         connect_timeout_s=args.connect_timeout,
+        key_map=args.keys,
     )
 
 

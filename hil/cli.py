@@ -19,6 +19,7 @@ SERVICES = {
     "emulator": "services.arm_emulator.service",
     "controller": "services.controller.service",
     "recorder": "services.recorder.service",
+    "relay": "services.relay.service",
 }
 """`hil` subcommand to the module of the service it runs; each has add_arguments, config_from_args, main."""
 
@@ -38,6 +39,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     up.add_arguments(sub.add_parser("up", help="run the whole system locally and summarise the run"))
     add_bus_arguments(sub.add_parser("router", help="run a Zenoh router"), mode="router")
+    conformance = sub.add_parser("conformance", help="check an arm endpoint against the contract")
+    conformance.add_argument(
+        "--match",
+        choices=("ack", "settle"),
+        default="ack",
+        help="require acknowledgements (ack) or not (settle, e.g. a ROS 2 arm) (default %(default)s)",
+    )
+    conformance.add_argument("--sensor-rate", type=float, help="expected state rate, Hz (default: any >= 100 Hz)")
+    conformance.add_argument("--tolerance", type=float, default=1e-3, help="joint position tolerance, rad")
+    conformance.add_argument("--skip", action="append", default=[], metavar="RULE", help="skip a rule, repeatable")
+    conformance.add_argument("--json", metavar="FILE", help="write the checks and their figures to FILE")
+    add_bus_arguments(conformance)
     for name, module in SERVICES.items():
         service_parser = sub.add_parser(name, help=f"run the {name} process")
         importlib.import_module(module).add_arguments(service_parser)
@@ -57,6 +70,13 @@ def run(args: argparse.Namespace) -> int:
         from hil import router
 
         return router.main(bus, stop_on_signals())
+    if args.command == "conformance":
+        from hil import conformance
+
+        options = conformance.ConformanceOptions(
+            match=args.match, sensor_rate_hz=args.sensor_rate, tolerance_rad=args.tolerance, skip=tuple(args.skip)
+        )
+        return conformance.main(bus, options, args.json)
     service = importlib.import_module(SERVICES[args.command])
     config = service.config_from_args(args)
     return int(service.main(config, bus, stop_on_signals()))

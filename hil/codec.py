@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import struct
 from typing import Any, Final
 
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
@@ -11,7 +12,11 @@ from rosbags.typesys.store import Typestore
 from hil.errors import DecodeError
 from schemas import msg_files
 
-__all__ = ["Codec", "MsgType", "codec", "msgdef", "typestore"]
+__all__ = ["Codec", "MsgType", "codec", "header_stamp_ns", "msgdef", "typestore"]
+
+
+_STAMP = struct.Struct("<iI")
+_CDR_LE: Final = b"\x00\x01"
 
 
 class MsgType:
@@ -22,6 +27,7 @@ class MsgType:
     STRING: Final = "std_msgs/msg/String"
     CONTROLLER_STATUS: Final = "hil_msgs/msg/ControllerStatus"
     FAULT: Final = "hil_msgs/msg/Fault"
+    TF: Final = "tf2_msgs/msg/TFMessage"
 
 
 @functools.cache
@@ -64,3 +70,11 @@ def msgdef(typename: str) -> str:
     """The concatenated ROS 2 definition of `typename`, as an MCAP `ros2msg` schema holds it."""
     text, _ = typestore().generate_msgdef(typename, ros_version=2)
     return text
+
+
+def header_stamp_ns(payload: bytes) -> int | None:
+    """Header stamp of a little-endian CDR message whose first field is a std_msgs/Header."""
+    if len(payload) < 4 + _STAMP.size or payload[:2] != _CDR_LE:
+        return None
+    sec, nanosec = _STAMP.unpack_from(payload, 4)
+    return sec * 1_000_000_000 + nanosec if nanosec < 1_000_000_000 else None

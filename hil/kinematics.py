@@ -35,3 +35,13 @@ class Kinematics:
 
     def ee_position(self, q: Vector) -> Vector:
         return np.array(self.ee_pose(q).translation)
+
+    @property
+    def link_names(self) -> list[str]:
+        """Every link of the URDF but the root, in model order."""
+        return [f.name for f in self.model.frames if f.type == pin.FrameType.BODY and f.parentFrame != 0][1:]
+
+    def link_poses(self, q: Vector) -> list[pin.SE3]:
+        """oMlink for every link of `link_names`."""
+        pin.framesForwardKinematics(self.model, self.data, q)
+        return [self.data.oMf[self.model.getFrameId(n)] for n in self.link_names]

@@ -7,6 +7,7 @@ from typing import Any, Final
 
 import numpy as np
 import numpy.typing as npt
+import pinocchio as pin
 
 from hil.codec import MsgType, codec, typestore
 from hil.errors import MessageError
@@ -20,8 +21,10 @@ __all__ = [
     "joint_state",
     "pose_position",
     "pose_stamped",
+    "quat_xyzw",
     "stamp_ns",
     "string",
+    "tf_message",
 ]
 
 Vector = npt.NDArray[np.float64]
@@ -34,7 +37,15 @@ _Header = _store_types["std_msgs/msg/Header"]
 _Point = _store_types["geometry_msgs/msg/Point"]
 _Quaternion = _store_types["geometry_msgs/msg/Quaternion"]
 _Pose = _store_types["geometry_msgs/msg/Pose"]
+_Vector3 = _store_types["geometry_msgs/msg/Vector3"]
+_Transform = _store_types["geometry_msgs/msg/Transform"]
+_TransformStamped = _store_types["geometry_msgs/msg/TransformStamped"]
 _EMPTY = np.zeros(0, dtype=np.float64)
+
+
+def quat_xyzw(R: npt.NDArray[np.float64]) -> Vector:
+    """Unit quaternion (x, y, z, w) of a rotation matrix."""
+    return np.asarray(pin.Quaternion(R).coeffs(), dtype=np.float64)  # Eigen's order is x, y, z, w
 
 
 class FaultCode:
@@ -44,6 +55,8 @@ class FaultCode:
     WRONG_JOINT_COUNT: Final = "wrong_joint_count"
     WRONG_JOINT_NAMES: Final = "wrong_joint_names"
     NOT_FINITE: Final = "not_finite"
+    OUT_OF_LIMITS: Final = "out_of_limits"
+    STALE_COMMAND: Final = "stale_command"
     MEASUREMENT_TIMEOUT: Final = "measurement_timeout"
 
 
@@ -78,12 +91,12 @@ def pose_position(msg: Any) -> Vector:
     return x
 
 
-def joint_state(t_ns: int, names: Sequence[str], position: Vector) -> Any:
+def joint_state(t_ns: int, names: Sequence[str], position: Vector, velocity: Vector | None = None) -> Any:
     return codec(MsgType.JOINT_STATE).cls(
         header=_header(t_ns),
         name=list(names),
         position=np.asarray(position, dtype=np.float64),
-        velocity=_EMPTY,
+        velocity=_EMPTY if velocity is None else np.asarray(velocity, dtype=np.float64),
         effort=_EMPTY,
     )
 
@@ -108,6 +121,26 @@ def joint_positions(msg: Any, joint_names: Sequence[str]) -> Vector:
     if not np.all(np.isfinite(position)):
         raise MessageError(FaultCode.NOT_FINITE, "joint positions must be finite (got NaN or infinity)")
     return position
+
+
+def tf_message(t_ns: int, child_frames: Sequence[str], placements: Sequence[Any], frame_id: str = WORLD_FRAME) -> Any:
+    """TFMessage of `frame_id` -> child transforms; `placements` are Pinocchio SE3 (oMchild)."""
+    header = _header(t_ns, frame_id)
+    transforms = []
+    for child, M in zip(child_frames, placements, strict=True):
+        p = M.translation
+        q = quat_xyzw(M.rotation)
+        transforms.append(
+            _TransformStamped(
+                header=header,
+                child_frame_id=child,
+                transform=_Transform(
+                    translation=_Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2])),
+                    rotation=_Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])),
+                ),
+            )
+        )
+    return codec(MsgType.TF).cls(transforms=transforms)
 
 
 def string(text: str) -> Any:

@@ -10,9 +10,11 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from hil.errors import MessageError
 from hil.keys import Keys
-from hil.messages import pose_position, stamp_ns
+from hil.messages import joint_positions, pose_position, stamp_ns
 from hil.recording import message_counts, read_messages
+from hil.robot import ArmSpec, read_urdf
 
 __all__ = ["CONVERGENCE_THRESHOLD_M", "STEADY_STATE_FROM", "RunSummary", "summarize", "tracking_error"]
 
@@ -37,6 +39,10 @@ class RunSummary:
     """Controller steps per second over the run."""
     iterations: int
     recorded_messages: dict[str, int]
+    error_key: str
+    """Key whose poses the error was measured on."""
+    max_joint_speed_ratio: float | None = None
+    """Fastest joint speed between consecutive joint states, over that joint's URDF velocity limit."""
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -67,13 +73,15 @@ def _stamped_positions(path: str | Path, key: str) -> tuple[Vector, Vector]:
     return np.array([rows[i][0] for i in order], dtype=np.float64), np.array([rows[i][1] for i in order])
 
 
-def summarize(path: str | Path, ns: str) -> RunSummary:
-    keys = Keys(ns)
+def summarize(path: str | Path, keys: Keys) -> RunSummary:
+    """Figures of the run recorded at `path`; the error is taken on the emulator's true pose when the
+    recording has it, else (an external arm) on the measured pose."""
     counts = message_counts(path)
     t_ref, x_ref = _stamped_positions(path, keys.reference_pose)
-    t_true, x_true = _stamped_positions(path, keys.truth_ee_pose)
+    truth = keys.truth_ee_pose if counts.get(keys.truth_ee_pose) else keys.ee_pose
+    t_true, x_true = _stamped_positions(path, truth)
     if t_ref.size < 2 or t_true.size == 0:
-        return RunSummary(0.0, None, None, None, None, 0.0, 0, counts)
+        return RunSummary(0.0, None, None, None, None, 0.0, 0, counts, truth)
     t0 = t_ref[0]
     duration = (t_ref[-1] - t0) * 1e-9
     t, err = tracking_error((t_ref - t0) * 1e-9, x_ref, (t_true - t0) * 1e-9, x_true)
@@ -89,4 +97,30 @@ def summarize(path: str | Path, ns: str) -> RunSummary:
         iteration_rate_hz=iterations / duration if duration > 0 else 0.0,
         iterations=iterations,
         recorded_messages=counts,
+        error_key=truth,
+        max_joint_speed_ratio=joint_speed_ratio(path, keys),
     )
+
+
+def joint_speed_ratio(path: str | Path, keys: Keys) -> float | None:
+    """max over joints and consecutive samples of |dq/dt| / velocity limit, from the recorded joint states.
+
+    Limits come from the URDF recorded on robot_description (the project's iiwa 14 if none was).
+    """
+    descriptions = [m.msg.data for m in read_messages(path, [keys.robot_description])]
+    arm = ArmSpec.from_urdf(descriptions[0] if descriptions else read_urdf())
+    samples = []
+    for m in read_messages(path, [keys.joints]):
+        try:
+            samples.append((stamp_ns(m.msg), joint_positions(m.msg, arm.joint_names)))
+        except MessageError:
+            continue
+    if len(samples) < 2:
+        return None
+    samples.sort(key=lambda s: s[0])
+    t = np.array([s[0] for s in samples], dtype=np.float64) * 1e-9
+    q = np.array([s[1] for s in samples])
+    dt = np.diff(t)
+    keep = dt > 0
+    speeds = np.abs(np.diff(q, axis=0)[keep]) / dt[keep, None]
+    return float(np.max(speeds / arm.velocity)) if speeds.size else None

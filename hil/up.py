@@ -28,6 +28,8 @@ from hil.errors import ConfigError, HilError
 from hil.keys import DEFAULT_NS, Keys
 from hil.runtime import stop_on_signals
 from hil.summary import RunSummary, summarize
+from services.arm_emulator.profile import PROFILES, load_profile
+from services.controller.matching import MATCHING
 from services.recorder.service import RecorderConfig, resolve_output
 
 __all__ = ["COMPOSE_PLAN", "SERVICE_ORDER", "Plan", "add_arguments", "run", "service_argv"]
@@ -50,9 +52,18 @@ class Plan:
     connect: str = DEFAULT_ROUTER
     peer_listen: str | None = None
     """Endpoint the services' peer sessions listen on; None for an ephemeral loopback port."""
+    router_connect: tuple[str, ...] = ()
+    """Endpoints the local router also connects to, e.g. a bridge that serves an external arm."""
     record: str = "runs/rectangle.mcap"
     force: bool = False
     metadata: dict[str, str] = field(default_factory=dict)
+    profile: str = "default"
+    profile_config: str | None = None
+    """TOML or YAML file overriding fields of the emulator's profile."""
+    arm: str = "emulator"
+    """`emulator`, or `external` when something else serves the arm-endpoint contract."""
+    key_map: str = "hil"
+    match: str = "ack"
 
 
 COMPOSE_PLAN: Final = Plan(
@@ -60,7 +71,7 @@ COMPOSE_PLAN: Final = Plan(
     connect="tcp/router:7447",
     peer_listen="tcp/0.0.0.0:0",
     record="/data/hil-{time}.mcap",
-    metadata={"scenario": "rectangle", "seed": "0", "controller": "baornn"},
+    metadata={"scenario": "rectangle", "seed": "0", "controller": "baornn", "profile": "default"},
 )
 """The plan docker-compose.yml runs: services reach the router by its service name, recordings go to ./runs."""
 
@@ -68,15 +79,20 @@ COMPOSE_PLAN: Final = Plan(
 def service_argv(name: str, plan: Plan) -> list[str]:
     """Arguments of `hil` that run service `name` under `plan`."""
     if name == "router":
-        return ["router", "--listen", plan.router_listen]
+        return ["router", "--listen", plan.router_listen, *(a for e in plan.router_connect for a in ("--connect", e))]
     bus = ["--ns", plan.ns, "--connect", plan.connect]
     if plan.peer_listen:
         bus += ["--listen", plan.peer_listen]
+    if plan.key_map != "hil":
+        bus += ["--keys", plan.key_map]
     if name == "recorder":
         meta = [arg for k, v in sorted(plan.metadata.items()) for arg in ("--meta", f"{k}={v}")]
         return ["recorder", *bus, "--out", plan.record, *(["--force"] if plan.force else []), *meta]
-    if name in ("emulator", "controller"):
-        return [name, *bus, "--seed", str(plan.seed)]
+    if name == "emulator":
+        config = ["--config", plan.profile_config] if plan.profile_config else []
+        return ["emulator", *bus, "--profile", plan.profile, *config, "--seed", str(plan.seed)]
+    if name == "controller":
+        return ["controller", *bus, "--seed", str(plan.seed), *(["--match", plan.match] if plan.match != "ack" else [])]
     if name == "trajectory":
         return ["trajectory", *bus, "--scenario", plan.scenario]
     raise ValueError(f"unknown service {name!r}")
@@ -97,6 +113,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=DEFAULT_ROUTER,
         metavar="ENDPOINT",
         help="endpoint of the local router the services join (default %(default)s)",
+    )
+    parser.add_argument(
+        "--router-connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="let the local router also connect to this endpoint (a bridge or a remote router), repeatable",
+    )
+    parser.add_argument(
+        "--profile", default="default", help=f"emulator profile: {', '.join(PROFILES)} (default %(default)s)"
+    )
+    parser.add_argument("--config", metavar="FILE", help="TOML or YAML file overriding fields of the emulator profile")
+    parser.add_argument(
+        "--arm",
+        choices=("emulator", "external"),
+        default="emulator",
+        help="serve the arm with the emulator, or leave it to an external endpoint (default %(default)s)",
+    )
+    parser.add_argument("--keys", default="hil", metavar="MAP", help="key map: hil, ros2 or a TOML file (default hil)")
+    parser.add_argument(
+        "--match",
+        choices=MATCHING,
+        default="ack",
+        help="pair poses with commands by acknowledgement or by the joint state settling (default ack)",
     )
 
 
@@ -200,12 +240,23 @@ def _wait_alive(session: zenoh.Session, keys: Keys, names: list[str], run: Run, 
     wanted = {keys.alive(n) for n in names}
     while not stop.is_set():
         run.check()
-        alive = {str(r.ok.key_expr) for r in session.liveliness().get(keys.key("alive/*"), timeout=0.5) if r.ok}
+        alive = {str(r.ok.key_expr) for r in session.liveliness().get(keys.alive("*"), timeout=0.5) if r.ok}
         if wanted <= alive:
             return
         if time.monotonic() > deadline:
             missing = sorted(n for n in names if keys.alive(n) not in alive)
             raise HilError(f"{', '.join(missing)} did not come up within {START_TIMEOUT_S:.0f} s")
+        stop.wait(0.05)
+
+
+def _wait_for_samples(session: zenoh.Session, key: str, run: Run, stop: threading.Event) -> None:
+    """Block until something publishes on `key`: how an external arm shows it is there."""
+    subscriber = session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while not stop.is_set() and subscriber.try_recv() is None:
+        run.check()
+        if time.monotonic() > deadline:
+            raise HilError(f"no external arm: nothing published on {key} within {START_TIMEOUT_S:.0f} s")
         stop.wait(0.05)
 
 
@@ -251,6 +302,12 @@ def _format(summary: RunSummary, record: Path) -> str:
         f"RMS {mm(summary.rms_error_m)}, max {mm(summary.max_error_m)}",
         f"error first under 10 mm at {s(summary.reached_time_s)}, stays under from {s(summary.convergence_time_s)}",
         f"controller: {summary.iterations} steps, {summary.iteration_rate_hz:.1f} steps/s",
+        "fastest joint: "
+        + (
+            "n/a"
+            if summary.max_joint_speed_ratio is None
+            else f"{summary.max_joint_speed_ratio:.2f} x its velocity limit"
+        ),
         "recorded messages:",
     ]
     width = max((len(k) for k in summary.recorded_messages), default=0)
@@ -269,40 +326,55 @@ def run(args: argparse.Namespace) -> int:
     summary_json = Path(args.summary_json) if args.summary_json else record.with_suffix(".json")
     if summary_json.is_dir():
         raise ConfigError("summary-json", f"{summary_json} is a directory")
+    if args.arm == "emulator":
+        load_profile(args.profile, args.config)  # refuse a bad profile before starting anything
     metadata = {
         "scenario": args.scenario,
         "seed": str(args.seed),
         "controller": "baornn",
         "duration_s": str(args.duration),
+        "arm": args.arm,
         "hil_version": __version__,
     }
+    if args.arm == "emulator":
+        metadata["profile"] = args.profile + (f"+{Path(args.config).name}" if args.config else "")
     plan = Plan(
         scenario=args.scenario,
         seed=args.seed,
         ns=args.ns,
         router_listen=args.router,
         connect=args.router,
+        router_connect=tuple(args.router_connect),
         record=str(record),
         force=args.force,
         metadata=metadata,
+        profile=args.profile,
+        profile_config=str(Path(args.config).resolve()) if args.config else None,
+        arm=args.arm,
+        key_map=args.keys,
+        match=args.match,
     )
-    BusConfig(ns=plan.ns, connect=(plan.connect,))  # validates the namespace
+    bus = BusConfig(ns=plan.ns, connect=(plan.connect,), key_map=plan.key_map)  # validates namespace and key map
     log_dir = record.with_name(record.stem + "-logs")
     log_dir.mkdir(parents=True, exist_ok=True)
     stop = stop_on_signals()
-    keys = Keys(plan.ns)
+    keys = bus.keys()
     processes = Run(plan, log_dir)
     print(f"hil up: {args.scenario} for {args.duration:g} s, seed {args.seed}, logs in {log_dir}", flush=True)
     interrupted = False
     try:
         processes.start("router")
         _wait_for_port(plan.router_listen, processes, stop)
-        with open_session(BusConfig(connect=(plan.connect,), ns=plan.ns)) as session:
+        with open_session(bus) as session:
             processes.start("recorder")
             _wait_alive(session, keys, ["recorder"], processes, stop)
-            for name in ("emulator", "controller"):
-                processes.start(name)
-            _wait_alive(session, keys, ["emulator", "controller"], processes, stop)
+            if plan.arm == "emulator":
+                processes.start("emulator")
+                _wait_alive(session, keys, ["emulator"], processes, stop)
+            else:
+                _wait_for_samples(session, keys.joints, processes, stop)
+            processes.start("controller")
+            _wait_alive(session, keys, ["controller"], processes, stop)
             progress = Progress()
             _status = session.declare_subscriber(keys.status, progress)
             processes.start("trajectory")
@@ -319,7 +391,7 @@ def run(args: argparse.Namespace) -> int:
     failed = {name: code for name, code in codes.items() if code not in (0, -signal.SIGINT)}
     if failed and not interrupted:
         raise HilError(f"processes did not stop cleanly: {failed} (logs in {log_dir})")
-    summary = summarize(record, plan.ns)
+    summary = summarize(record, keys)
     print(_format(summary, record))
     report = {**summary.to_json(), "recording": str(record), "scenario": args.scenario, "seed": args.seed}
     summary_json.write_text(json.dumps(report, indent=2) + "\n")

@@ -31,8 +31,11 @@ def assert_one_error_line(result: subprocess.CompletedProcess[str], *fragments: 
         (["up", "--duration", "soon"], ["--duration"]),
         (["up", "--duration", "-1"], ["duration"]),
         (["up", "--scenario", "triangle"], ["scenario"]),
-        (["emulator", "--latency", "-0.001"], ["latency"]),
-        (["emulator", "--sensor-rate", "0"], ["sensor_rate"]),
+        (["emulator", "--profile", "gentle"], ["profile"]),
+        (["up", "--profile", "gentle"], ["profile"]),
+        (["controller", "--match", "guess"], ["--match"]),
+        (["emulator", "--keys", "missing.toml"], ["keys"]),
+        (["conformance", "--skip", "everything"], ["skip"]),
         (["controller", "--c1", "0"], ["c1"]),
         (["trajectory", "--rate", "nan"], ["rate"]),
         (["trajectory", "--connect", "bogus"], ["endpoint"]),
@@ -45,6 +48,14 @@ def test_bad_arguments_give_one_error_line(args: list[str], fragments: list[str]
     result = run_hil(*args)
     assert result.returncode == 2
     assert_one_error_line(result, *fragments)
+
+
+def test_a_bad_profile_file_names_the_field(tmp_path: Path) -> None:
+    path = tmp_path / "lab.toml"
+    path.write_text("[sensor]\nrate_hz = -5\n")
+    result = run_hil("emulator", "--config", str(path))
+    assert result.returncode == 2
+    assert_one_error_line(result, "sensor.rate_hz")
 
 
 def test_a_bad_waypoint_file_names_its_line(tmp_path: Path) -> None:

@@ -10,7 +10,9 @@ from pathlib import Path
 import pytest
 import yaml
 
+from hil.keys import Keys
 from hil.recording import message_counts
+from hil.summary import joint_speed_ratio
 from hil.up import COMPOSE_PLAN, SERVICE_ORDER, service_argv
 from tests.conftest import Processes, free_port, hil_command, wait_for_port
 
@@ -58,6 +60,8 @@ def test_compose_commands_talk_to_each_other_as_local_processes(processes: Proce
         assert processes.stop(name) == 0, processes.log(name)
     [recording] = tmp_path.glob("hil-*.mcap")
     counts = message_counts(recording)
+    speed_ratio = joint_speed_ratio(recording, Keys())  # the default profile: KUKA velocity limits
+    assert speed_ratio is not None and speed_ratio <= 1.05
     for suffix in (
         "reference/pose",
         "command/joint_position",

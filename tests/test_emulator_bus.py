@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 import zenoh
 
 from hil.bus import Attachment
@@ -53,11 +54,13 @@ class Collector:
 
 
 def test_emulator_follows_valid_commands_and_refuses_bad_ones(
-    router: str, session: zenoh.Session, processes: Processes
+    router: str, session: zenoh.Session, processes: Processes, tmp_path: Path
 ) -> None:
     faults, joints = Collector(MsgType.FAULT), Collector(MsgType.JOINT_STATE)
     subs = [session.declare_subscriber(KEYS.faults, faults), session.declare_subscriber(KEYS.joints, joints)]
-    processes.start("emulator", hil_command("emulator", "--connect", router, "--latency", "0.002"))
+    config = tmp_path / "slow.toml"
+    config.write_text("[actuation]\nlatency_s = 0.002\nvelocity_limits = false\n")
+    processes.start("emulator", hil_command("emulator", "--connect", router, "--config", str(config)))
     wait_alive(session, KEYS.alive("emulator"))
     pub = SeqPublisher(session, KEYS.command, MsgType.JOINT_STATE)
     time.sleep(0.3)  # let the emulator's subscription reach this session
@@ -78,6 +81,7 @@ def test_emulator_follows_valid_commands_and_refuses_bad_ones(
         (joint_state(0, [], np.r_[target[:6], np.inf]), FaultCode.NOT_FINITE),
         (joint_state(0, ["elbow"] * 7, target), FaultCode.WRONG_JOINT_NAMES),
         (b"\x00\x01\x00\x00garbage", FaultCode.UNDECODABLE),
+        (joint_state(time.time_ns() - 10**9, NAMES, target), FaultCode.STALE_COMMAND),
     ]
     for seq, (msg, code) in enumerate(bad, start=1):
         if isinstance(msg, bytes):
@@ -87,15 +91,28 @@ def test_emulator_follows_valid_commands_and_refuses_bad_ones(
         fault = faults.wait_for(lambda m, a, s=seq: m.command_seq == s)
         assert fault.code == code and fault.source == "emulator" and fault.key == KEYS.command
         assert fault.reason
+    time.sleep(0.1)
+    with faults.lock:
+        assert sorted(f.command_seq for f, _ in faults.items) == list(range(1, len(bad) + 1))  # one each
 
     # still running, still publishing, still holding the last valid configuration
     with joints.lock:
         n_before = len(joints.items)
-    time.sleep(0.2)
+    time.sleep(0.5)
     latest = joints.items[-1]
-    assert len(joints.items) > n_before + 100
+    assert len(joints.items) - n_before > 0.9 * 500  # still at its 1 kHz sensor rate
     np.testing.assert_array_equal(latest[0].position, target)
     assert latest[1] is not None and latest[1].command_seq == 0
+
+    # out of limits: saturated, acted on, and reported
+    beyond = target.copy()
+    beyond[1] = 5.0
+    seq = len(bad) + 1
+    pub.put(joint_state(time.time_ns(), NAMES, beyond), command_seq=seq)
+    saturated = joints.wait_for(lambda m, a, s=seq: a is not None and a.command_seq == s)
+    assert saturated.position[1] == pytest.approx(np.radians(120), abs=1e-5)
+    fault = faults.wait_for(lambda m, a, s=seq: m.command_seq == s)
+    assert fault.code == FaultCode.OUT_OF_LIMITS and "iiwa_joint_2" in fault.reason
     assert processes.children["emulator"].poll() is None
     del subs
 
@@ -103,7 +120,7 @@ def test_emulator_follows_valid_commands_and_refuses_bad_ones(
 def test_pose_samples_say_which_command_they_reflect(router: str, session: zenoh.Session, processes: Processes) -> None:
     poses = Collector(MsgType.POSE_STAMPED)
     _sub = session.declare_subscriber(KEYS.ee_pose, poses)
-    processes.start("emulator", hil_command("emulator", "--connect", router, "--noise-position", "0"))
+    processes.start("emulator", hil_command("emulator", "--connect", router, "--profile", "ideal"))
     wait_alive(session, KEYS.alive("emulator"))
     pub = SeqPublisher(session, KEYS.command, MsgType.JOINT_STATE)
     time.sleep(0.3)

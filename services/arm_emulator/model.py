@@ -1,4 +1,4 @@
-"""The emulated arm, free of I/O: command validation, actuation latency, saturation, pose-sensor noise."""
+"""The emulated arm, free of I/O: latency, velocity-limited motion, calibration error, pose-sensor noise."""
 
 from __future__ import annotations
 
@@ -10,84 +10,130 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
-from hil.errors import ConfigError
+from hil.kinematics import Kinematics
+from hil.messages import quat_xyzw
 from hil.robot import ArmSpec
+from services.arm_emulator.profile import Actuation, Calibration, Sensor
 
-__all__ = ["Actuator", "EmulatorParams", "PoseSensor", "quat_xyzw"]
+__all__ = ["Motion", "PoseSensor", "true_kinematics"]
 
 Vector = npt.NDArray[np.float64]
 
 
 @dataclass(frozen=True)
-class EmulatorParams:
-    latency_s: float = 1e-3
-    """Actuation latency: a command takes effect this long after it arrives, s."""
-    sensor_rate_hz: float = 1000.0
-    """Rate of joint-state and pose samples, Hz."""
-    noise_position_m: float = 1e-4
-    """Standard deviation of the measured position, per axis, m."""
-    noise_orientation_rad: float = math.radians(0.05)
-    """Standard deviation of the measured orientation, per rotation axis, rad."""
-    seed: int = 0
+class _Segment:
+    """A straight joint-space move from q0 (at t0) to q1, all joints arriving together after `duration_ns`."""
 
-    def __post_init__(self) -> None:
-        checks = {
-            "latency": (self.latency_s, 0.0 <= self.latency_s <= 1.0, "within [0, 1] s"),
-            "sensor_rate": (self.sensor_rate_hz, 0.0 < self.sensor_rate_hz <= 10_000.0, "within (0, 10000] Hz"),
-            "noise_position": (self.noise_position_m, 0.0 <= self.noise_position_m <= 0.1, "within [0, 0.1] m"),
-            "noise_orientation": (
-                self.noise_orientation_rad,
-                0.0 <= self.noise_orientation_rad <= 0.5,
-                "within [0, 0.5] rad",
-            ),
-        }
-        for name, (value, ok, bounds) in checks.items():
-            if not (math.isfinite(value) and ok):
-                raise ConfigError(name, f"must be {bounds}, got {value}")
+    t0: int
+    q0: Vector
+    q1: Vector
+    duration_ns: int
+    seq: int
 
-    @property
-    def sensor_period_ns(self) -> int:
-        return round(1e9 / self.sensor_rate_hz)
+    def at(self, t: int) -> Vector:
+        if t >= self.t0 + self.duration_ns:
+            return self.q1
+        s = max(0.0, (t - self.t0) / self.duration_ns)
+        return self.q0 + s * (self.q1 - self.q0)
+
+    def velocity(self, t: int) -> Vector:
+        if not (self.t0 <= t < self.t0 + self.duration_ns):
+            return np.zeros_like(self.q0)
+        return (self.q1 - self.q0) / (self.duration_ns * 1e-9)
 
 
-class Actuator:
-    """Joint positions that follow commands after a fixed latency, saturated into the limits (eq. 11).
+class Motion:
+    """Joint positions that follow commands after an actuation latency, within the joint limits.
 
-    Holds the initial configuration until the first command takes effect.
+    A command takes effect `latency` after it arrives (never before an earlier one), is saturated into
+    the position limits (eq. 11), and is reached by a straight joint-space move at the velocity limits
+    (the slowest joint sets the pace), or at once when velocity limits are off. Holds the initial
+    configuration until the first command takes effect.
     """
 
-    def __init__(self, arm: ArmSpec, q0: Vector, latency_s: float) -> None:
+    def __init__(self, arm: ArmSpec, q0: Vector, actuation: Actuation, rng: np.random.Generator) -> None:
         self.arm = arm
-        self.q = arm.saturate(np.asarray(q0, dtype=np.float64))
-        self.applied_seq = -1
-        self.applied = 0
-        self._latency_ns = round(latency_s * 1e9)
+        self.actuation = actuation
+        self.rng = rng
+        self._segment = _Segment(0, arm.saturate(np.asarray(q0, dtype=np.float64)), arm.saturate(q0), 0, -1)
         self._pending: deque[tuple[int, int, Vector]] = deque()
+        self._last_due = 0
+        self._reached_before = -1
+        self.applied = 0
+        self._velocity = arm.velocity * actuation.velocity_scale
+
+    def latency_ns(self) -> int:
+        a = self.actuation
+        if a.latency_jitter_s == 0.0:
+            latency = a.latency_s
+        elif a.latency_distribution == "uniform":
+            latency = a.latency_s + self.rng.uniform(-a.latency_jitter_s, a.latency_jitter_s)
+        else:
+            latency = max(0.0, self.rng.normal(a.latency_s, a.latency_jitter_s))
+        return round(latency * 1e9)
 
     def submit(self, t_arrival_ns: int, seq: int, q_cmd: Vector) -> None:
-        self._pending.append((t_arrival_ns + self._latency_ns, seq, self.arm.saturate(q_cmd)))
+        due = max(t_arrival_ns + self.latency_ns(), self._last_due)  # commands act in the order they came
+        self._last_due = due
+        self._pending.append((due, seq, self.arm.saturate(q_cmd)))
 
     def advance(self, t_ns: int) -> None:
-        """Apply every command due by `t_ns`, in arrival order."""
+        """Start every motion due by `t_ns`, each from where the arm was at its start time."""
         while self._pending and self._pending[0][0] <= t_ns:
-            _, self.applied_seq, self.q = self._pending.popleft()
+            due, seq, target = self._pending.popleft()
+            previous = self._segment
+            if due >= previous.t0 + previous.duration_ns:
+                self._reached_before = previous.seq
+            start = previous.at(due)
+            if self.actuation.velocity_limits:
+                duration = math.ceil(float(np.max(np.abs(target - start) / self._velocity)) * 1e9)
+            else:
+                duration = 0
+            self._segment = _Segment(due, start, target, duration, seq)
             self.applied += 1
+
+    def position(self, t_ns: int) -> Vector:
+        return self._segment.at(t_ns)
+
+    def velocity(self, t_ns: int) -> Vector:
+        return self._segment.velocity(t_ns)
+
+    def reached_seq(self, t_ns: int) -> int:
+        """Sequence of the last command whose target the arm had reached at `t_ns` (-1 if none)."""
+        segment = self._segment
+        return segment.seq if t_ns >= segment.t0 + segment.duration_ns else self._reached_before
+
+
+def true_kinematics(urdf: str, calibration: Calibration) -> tuple[Kinematics, Vector]:
+    """The arm as it really is: the URDF with each joint origin lengthened by its link offset.
+
+    Also returns the joint zero offsets (rad) to add to encoder readings to get the true angles.
+    """
+    kin = Kinematics(urdf)
+    for joint_id, offset in enumerate(calibration.link_offsets_m, start=1):
+        placement = kin.model.jointPlacements[joint_id]
+        length = float(np.linalg.norm(placement.translation))
+        if length > 0:
+            placement.translation = placement.translation * (1.0 + offset / length)
+        kin.model.jointPlacements[joint_id] = placement
+    kin.data = kin.model.createData()
+    offsets = np.radians(np.array(calibration.joint_offsets_deg or np.zeros(kin.dof), dtype=np.float64))
+    return kin, offsets
 
 
 class PoseSensor:
-    """A pose sensor with independent Gaussian noise on position and on orientation."""
+    """A pose sensor with independent Gaussian noise on position and orientation, and lost samples."""
 
-    def __init__(self, params: EmulatorParams, rng: np.random.Generator) -> None:
-        self.sigma_p = params.noise_position_m
-        self.sigma_r = params.noise_orientation_rad
+    def __init__(self, sensor: Sensor, rng: np.random.Generator) -> None:
+        self.sigma_p = sensor.noise_position_m
+        self.sigma_r = math.radians(sensor.noise_orientation_deg)
+        self.drop_probability = sensor.drop_probability
         self.rng = rng
 
-    def measure(self, oMee: pin.SE3) -> tuple[Vector, Vector]:
-        """Noisy (position, quaternion x y z w) of the true flange pose oMee."""
+    def measure(self, oMee: pin.SE3) -> tuple[Vector, Vector] | None:
+        """Noisy (position, quaternion x y z w) of the true flange pose oMee, or None if the sample is lost."""
+        if self.drop_probability and self.rng.random() < self.drop_probability:
+            return None
         p = oMee.translation + self.rng.normal(0.0, self.sigma_p, 3)
         R = oMee.rotation @ pin.exp3(self.rng.normal(0.0, self.sigma_r, 3))
         return p, quat_xyzw(R)
-
-
-def quat_xyzw(R: npt.NDArray[np.float64]) -> Vector:
-    return np.asarray(pin.Quaternion(R).coeffs(), dtype=np.float64)  # Eigen's order is x, y, z, w

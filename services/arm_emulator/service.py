@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import math
+import dataclasses
 import threading
 from collections import deque
 from dataclasses import dataclass, field
@@ -14,73 +14,65 @@ import zenoh
 from hil.bus import Attachment, BusConfig, open_session
 from hil.clock import Clock, RealClock
 from hil.codec import MsgType, codec
-from hil.errors import DecodeError, MessageError
-from hil.keys import Keys
+from hil.errors import ConfigError, DecodeError, MessageError
 from hil.kinematics import Kinematics
-from hil.messages import FaultCode, joint_positions, joint_state, pose_stamped, string
+from hil.messages import FaultCode, joint_positions, joint_state, pose_stamped, quat_xyzw, stamp_ns, string, tf_message
 from hil.robot import ArmSpec, read_urdf
 from hil.runtime import FaultReporter, SeqPublisher, payload_of, setup_logging
-from services.arm_emulator.model import Actuator, EmulatorParams, PoseSensor, quat_xyzw
+from services.arm_emulator.model import Motion, PoseSensor, true_kinematics
+from services.arm_emulator.profile import PROFILES, EmulatorProfile, load_profile
 
 __all__ = ["EmulatorConfig", "add_arguments", "config_from_args", "main"]
 
 NAME = "emulator"
-DESCRIPTION_PERIOD_NS = 1_000_000_000
+LIMIT_TOLERANCE_RAD = 1e-9
 
 
 @dataclass(frozen=True)
 class EmulatorConfig:
-    params: EmulatorParams = field(default_factory=EmulatorParams)
+    profile: EmulatorProfile = field(default_factory=lambda: PROFILES["default"])
     urdf: str | None = None
-    """Path of the arm's URDF; None for the project's iiwa 14."""
+    """Path of the arm's nominal URDF; None for the project's iiwa 14."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    d = EmulatorParams()
-    parser.add_argument("--urdf", help="URDF of the arm (default: the project's iiwa 14)")
-    parser.add_argument("--latency", type=float, default=d.latency_s, help="actuation latency, s (default %(default)s)")
-    parser.add_argument(
-        "--sensor-rate", type=float, default=d.sensor_rate_hz, help="sensor rate, Hz (default %(default)s)"
-    )
-    parser.add_argument(
-        "--noise-position", type=float, default=d.noise_position_m, help="position noise std, m (default %(default)s)"
-    )
-    parser.add_argument(
-        "--noise-orientation",
-        type=float,
-        default=math.degrees(d.noise_orientation_rad),
-        help="orientation noise std, deg (default %(default)s)",
-    )
-    parser.add_argument("--seed", type=int, default=d.seed, help="noise seed (default %(default)s)")
+    parser.add_argument("--profile", default="default", help=f"{', '.join(PROFILES)} (default %(default)s)")
+    parser.add_argument("--config", metavar="FILE", help="TOML or YAML file overriding fields of the profile")
+    parser.add_argument("--seed", type=int, help="seed of latency jitter, noise and drops (default: the profile's)")
+    parser.add_argument("--urdf", help="nominal URDF of the arm (default: the project's iiwa 14)")
 
 
 def config_from_args(args: argparse.Namespace) -> EmulatorConfig:
-    params = EmulatorParams(
-        latency_s=args.latency,
-        sensor_rate_hz=args.sensor_rate,
-        noise_position_m=args.noise_position,
-        noise_orientation_rad=math.radians(args.noise_orientation),
-        seed=args.seed,
-    )
-    return EmulatorConfig(params=params, urdf=args.urdf)
+    profile = load_profile(args.profile, args.config)
+    if args.seed is not None:
+        profile = dataclasses.replace(profile, seed=args.seed)
+    return EmulatorConfig(profile=profile, urdf=args.urdf)
 
 
 def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
     log = setup_logging(NAME)
     clock = clock or RealClock()
-    params = config.params
+    profile = config.profile
     urdf = read_urdf(config.urdf)
     arm = ArmSpec.from_urdf(urdf)
-    kin = Kinematics(urdf)
-    if kin.dof != arm.dof:
-        log.error("URDF has %d actuated joints but %d configuration variables", arm.dof, kin.dof)
-        return 1
-    rng = np.random.default_rng(params.seed)
-    actuator = Actuator(arm, np.zeros(arm.dof), params.latency_s)
-    sensor = PoseSensor(params, rng)
-    keys = Keys(bus.ns)
+    nominal = Kinematics(urdf)
+    if nominal.dof != arm.dof:
+        raise ConfigError("urdf", f"{arm.dof} actuated joints but {nominal.dof} configuration variables")
+    profile.calibration.check_dof(arm.dof)
+    truth, joint_offsets = true_kinematics(urdf, profile.calibration)
+    rng = np.random.default_rng(profile.seed)
+    motion = Motion(arm, np.zeros(arm.dof), profile.actuation, rng)
+    sensor = PoseSensor(profile.sensor, rng)
+    keys = bus.keys()
     command_codec = codec(MsgType.JOINT_STATE)
-    description = codec(MsgType.STRING).encode(string(urdf))
+    description = codec(MsgType.STRING).encode(string(urdf))  # the nominal model: the true one stays here
+    pose_codec = codec(MsgType.POSE_STAMPED)
+    links = nominal.link_names
+    expiry_ns = round(profile.actuation.command_expiry_s * 1e9)
+    sensor_latency_ns = round(profile.sensor.latency_s * 1e9)
+    period = profile.sensor.period_ns
+    tf_period = round(1e9 / profile.publishing.tf_rate_hz) if profile.publishing.tf_rate_hz else 0
+    description_period = round(profile.publishing.description_period_s * 1e9)
 
     inbox: deque[tuple[int, bytes, bytes | None]] = deque()
 
@@ -95,53 +87,106 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
         pub_joints = SeqPublisher(session, keys.joints, MsgType.JOINT_STATE)
         pub_pose = SeqPublisher(session, keys.ee_pose, MsgType.POSE_STAMPED)
         pub_truth = SeqPublisher(session, keys.truth_ee_pose, MsgType.POSE_STAMPED)
+        pub_tf = SeqPublisher(session, keys.tf, MsgType.TF)
         pub_description = SeqPublisher(session, keys.robot_description, MsgType.STRING)
         _subscriber = session.declare_subscriber(keys.command, on_command)
         _queryable = session.declare_queryable(keys.robot_description, on_description_query)
         _token = session.liveliness().declare_token(keys.alive(NAME))
+        a, s, c = profile.actuation, profile.sensor, profile.calibration
         log.info(
-            "emulating %d-joint arm on %s: latency %.2f ms, sensor %.0f Hz, noise %.3g mm / %.3g deg, seed %d",
-            arm.dof,
-            bus.ns,
-            params.latency_s * 1e3,
-            params.sensor_rate_hz,
-            params.noise_position_m * 1e3,
-            math.degrees(params.noise_orientation_rad),
-            params.seed,
+            "profile %s: latency %.2f ms (+- %.2f %s), velocity limits %s, sensor %.0f Hz (+%.1f ms), "
+            "noise %.3g mm / %.3g deg, drops %.1f%%, calibration %s, seed %d",
+            profile.name,
+            a.latency_s * 1e3,
+            a.latency_jitter_s * 1e3,
+            a.latency_distribution,
+            "on" if a.velocity_limits else "off",
+            s.rate_hz,
+            s.latency_s * 1e3,
+            s.noise_position_m * 1e3,
+            s.noise_orientation_deg,
+            s.drop_probability * 100,
+            "off-nominal" if any(c.link_offsets_m + c.joint_offsets_deg) else "nominal",
+            profile.seed,
         )
-        period = params.sensor_period_ns
-        t_tick = clock.now_ns()
-        t_description = t_tick
+        started = clock.now_ns()
+        oldest_allowed = started - round(a.start_guard_s * 1e9)
+        poses: deque[tuple[int, bytes, int]] = deque()  # (publish at, payload, reached command) of delayed samples
+
+        def accept(t_arrival: int, payload: bytes, attachment: bytes | None) -> None:
+            att = Attachment.from_bytes(attachment)
+            seq = att.command_seq if att is not None else -1
+            try:
+                msg = command_codec.decode(payload, keys.command)
+                q_cmd = joint_positions(msg, arm.joint_names)
+            except DecodeError as exc:
+                faults.report(t_arrival, keys.command, FaultCode.UNDECODABLE, str(exc), seq)
+                return
+            except MessageError as exc:
+                faults.report(t_arrival, keys.command, exc.code, exc.reason, seq)
+                return
+            stamp = stamp_ns(msg)
+            if stamp < oldest_allowed:
+                faults.report(
+                    t_arrival,
+                    keys.command,
+                    FaultCode.STALE_COMMAND,
+                    "stamped before the arm started: a stale controller",
+                    seq,
+                )
+                return
+            if expiry_ns and abs(t_arrival - stamp) > expiry_ns:
+                faults.report(
+                    t_arrival,
+                    keys.command,
+                    FaultCode.STALE_COMMAND,
+                    f"stamp is {(t_arrival - stamp) * 1e-6:.1f} ms off the arm's clock "
+                    f"(expiry {expiry_ns * 1e-6:.0f} ms)",
+                    seq,
+                )
+                return
+            outside = (q_cmd > arm.upper + LIMIT_TOLERANCE_RAD) | (q_cmd < arm.lower - LIMIT_TOLERANCE_RAD)
+            if outside.any():
+                joints = ", ".join(arm.joint_names[i] for i in np.flatnonzero(outside))
+                faults.report(
+                    t_arrival,
+                    keys.command,
+                    FaultCode.OUT_OF_LIMITS,
+                    f"saturated into the position limits: {joints}",
+                    seq,
+                )
+            motion.submit(t_arrival, seq, q_cmd)
+
+        t_tick = t_tf = t_description = started
         while not stop.is_set():
             now = clock.now_ns()
             while inbox:
-                t_arrival, payload, attachment = inbox.popleft()
-                att = Attachment.from_bytes(attachment)
-                seq = att.command_seq if att is not None else -1
-                try:
-                    q_cmd = joint_positions(command_codec.decode(payload, keys.command), arm.joint_names)
-                except DecodeError as exc:
-                    faults.report(now, keys.command, FaultCode.UNDECODABLE, str(exc), seq)
-                    continue
-                except MessageError as exc:
-                    faults.report(now, keys.command, exc.code, exc.reason, seq)
-                    continue
-                actuator.submit(t_arrival, seq, q_cmd)
-            actuator.advance(now)
-            oMee = kin.ee_pose(actuator.q)
-            p_meas, q_meas = sensor.measure(oMee)
-            reflected = actuator.applied_seq
-            pub_pose.put(pose_stamped(now, p_meas, q_meas), reflected)
-            pub_joints.put(joint_state(now, arm.joint_names, actuator.q), reflected)
-            pub_truth.put(pose_stamped(now, oMee.translation, quat_xyzw(oMee.rotation)), reflected)
-            if now >= t_description:
-                pub_description.put_raw(description)
-                t_description = now + DESCRIPTION_PERIOD_NS
-            t_tick += period
-            if t_tick < now:  # fell behind by more than a period: skip the missed samples
-                t_tick = now + period
-            clock.sleep_until(t_tick, stop)
+                accept(*inbox.popleft())
+            if now >= t_tick:
+                motion.advance(now)
+                q = motion.position(now)
+                reached = motion.reached_seq(now)
+                oMee = truth.ee_pose(q + joint_offsets)
+                measured = sensor.measure(oMee)
+                if measured is not None:
+                    poses.append((now + sensor_latency_ns, pose_codec.encode(pose_stamped(now, *measured)), reached))
+                while poses and poses[0][0] <= now:
+                    pub_pose.put_raw(poses[0][1], poses.popleft()[2])
+                pub_joints.put(joint_state(now, arm.joint_names, q, motion.velocity(now)), reached)
+                pub_truth.put(pose_stamped(now, oMee.translation, quat_xyzw(oMee.rotation)), reached)
+                if tf_period and now >= t_tf:
+                    pub_tf.put(tf_message(now, links, nominal.link_poses(q)))
+                    t_tf = max(t_tf + tf_period, now)
+                if now >= t_description:
+                    pub_description.put_raw(description)
+                    t_description = now + description_period
+                t_tick += period
+                if t_tick < now:  # fell behind by more than a period: skip the missed samples
+                    t_tick = now + period
+            while poses and poses[0][0] <= now:
+                pub_pose.put_raw(poses[0][1], poses.popleft()[2])
+            clock.sleep_until(min(t_tick, poses[0][0]) if poses else t_tick, stop)
         log.info(
-            "stopping after %d samples, %d commands applied, %d faults", pub_pose.seq, actuator.applied, faults.count
+            "stopping after %d samples, %d commands applied, %d faults", pub_joints.seq, motion.applied, faults.count
         )
     return 0

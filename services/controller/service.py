@@ -1,12 +1,14 @@
 """The controller process: runs a controller against the arm over the bus, one probe at a time.
 
-Each configuration a step asks for is commanded with a fresh sequence number, and only a pose sample
-whose attachment says it reflects that command is paired with it.
+Each configuration a step asks for is commanded with a fresh sequence number and paired with the pose
+measured after it: by the arm's acknowledgement (`--match ack`, the contract's attachment) or, for an
+arm that gives none, by waiting for its joint state to settle at the target (`--match settle`).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -14,16 +16,16 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
-from hil.bus import Attachment, BusConfig, open_session
+from hil.bus import BusConfig, open_session
 from hil.clock import Clock, RealClock
 from hil.codec import MsgType, codec
-from hil.errors import DecodeError, MessageError
-from hil.keys import Keys
+from hil.errors import ConfigError, DecodeError, MessageError
 from hil.messages import FaultCode, controller_status, joint_positions, joint_state, pose_position
 from hil.robot import ArmSpec, read_urdf
-from hil.runtime import FaultReporter, SeqPublisher, setup_logging
+from hil.runtime import FaultReporter, SeqPublisher, payload_of, setup_logging
 from services.controller.baornn import Baornn, BaornnParams
 from services.controller.interface import Controller, Vector
+from services.controller.matching import MATCHING, AckMatcher, Matcher, SettleMatcher
 
 __all__ = ["ControllerConfig", "add_arguments", "config_from_args", "main"]
 
@@ -38,10 +40,22 @@ class ControllerConfig:
     seed: int = 0
     urdf: str | None = None
     """URDF to read joint names and limits from (never the kinematics); None for the project's iiwa 14."""
+    match: str = "ack"
+    """How a pose is paired with the command before it: `ack` or `settle`."""
+    settle_tolerance_rad: float = 1e-3
+    """With `settle`: the joint state is at the target when every joint is this close, rad."""
     measurement_timeout_s: float = 0.1
-    """How long to wait for the pose that reflects a command before sending it again."""
+    """Wait for the pose after a command, beyond the motion time the velocity limits imply, s."""
     retries: int = 3
     """Re-sends of one command before the step is abandoned and the controller resynchronises."""
+
+    def __post_init__(self) -> None:
+        if self.match not in MATCHING:
+            raise ConfigError("match", f"must be one of {', '.join(MATCHING)}, got {self.match!r}")
+        for name in ("settle_tolerance_rad", "measurement_timeout_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(name, f"must be positive, got {value}")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -54,10 +68,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=d.seed, help="seed of the search directions (default %(default)s)")
     parser.add_argument("--urdf", help="URDF for joint names and limits (default: the project's iiwa 14)")
     parser.add_argument(
+        "--match",
+        choices=MATCHING,
+        default=d.match,
+        help="pair a pose with its command by acknowledgement or by the joint state settling (default %(default)s)",
+    )
+    parser.add_argument(
+        "--settle-tolerance",
+        type=float,
+        default=d.settle_tolerance_rad,
+        help="with --match settle: joint distance to the target that counts as arrived, rad (default %(default)s)",
+    )
+    parser.add_argument(
         "--measurement-timeout",
         type=float,
         default=d.measurement_timeout_s,
-        help="wait for a command's pose sample before re-sending, s (default %(default)s)",
+        help="wait for a pose beyond the motion time, s, before re-sending (default %(default)s)",
     )
 
 
@@ -67,6 +93,8 @@ def config_from_args(args: argparse.Namespace) -> ControllerConfig:
         baornn=BaornnParams(c1=args.c1, c2=args.c2),
         seed=args.seed,
         urdf=args.urdf,
+        match=args.match,
+        settle_tolerance_rad=args.settle_tolerance,
         measurement_timeout_s=args.measurement_timeout,
     )
 
@@ -93,33 +121,15 @@ class Newest:
         return payload
 
 
-class CommandMatcher:
-    """Pairs each command with the first pose sample that reflects it, via the samples' attachments."""
-
-    def __init__(self) -> None:
-        self.expected = -2  # never a command_seq: nothing matches before the first command
-        self.payload: bytes | None = None
-        self._event = threading.Event()
-
-    def expect(self, seq: int) -> None:
-        self._event.clear()
-        self.payload = None
-        self.expected = seq
-
-    def __call__(self, sample: zenoh.Sample) -> None:
-        raw = sample.attachment
-        att = Attachment.from_bytes(raw.to_bytes() if raw is not None else None)
-        if att is not None and att.command_seq == self.expected and not self._event.is_set():
-            self.payload = sample.payload.to_bytes()
-            self._event.set()
-
-    def wait(self, timeout_s: float) -> bytes | None:
-        return self.payload if self._event.wait(timeout_s) else None
-
-
 def make_controller(config: ControllerConfig, arm: ArmSpec) -> Controller:
     rng = np.random.default_rng(config.seed)
     return Baornn(arm, config.baornn, rng)
+
+
+def make_matcher(config: ControllerConfig, arm: ArmSpec) -> Matcher:
+    if config.match == "settle":
+        return SettleMatcher(arm.joint_names, config.settle_tolerance_rad)
+    return AckMatcher()
 
 
 def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
@@ -127,18 +137,27 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
     clock = clock or RealClock()
     arm = ArmSpec.from_urdf(read_urdf(config.urdf))
     controller = make_controller(config, arm)
-    keys = Keys(bus.ns)
+    matcher = make_matcher(config, arm)
+    keys = bus.keys()
     pose_codec = codec(MsgType.POSE_STAMPED)
     joints_codec = codec(MsgType.JOINT_STATE)
-    matcher = CommandMatcher()
+
+    def on_pose(sample: zenoh.Sample) -> None:
+        matcher.on_pose(*payload_of(sample))
+
+    def on_joints(sample: zenoh.Sample) -> None:
+        matcher.on_joints(*payload_of(sample))
 
     with open_session(bus) as session:
         faults = FaultReporter(session, keys, NAME, log)
         pub_command = SeqPublisher(session, keys.command, MsgType.JOINT_STATE)
         pub_status = SeqPublisher(session, keys.status, MsgType.CONTROLLER_STATUS)
         reference, joints, pose = (Newest(session, k) for k in (keys.reference_pose, keys.joints, keys.ee_pose))
-        _matching = session.declare_subscriber(keys.ee_pose, matcher)
+        _matching = [session.declare_subscriber(keys.ee_pose, on_pose)]
+        if config.match == "settle":
+            _matching.append(session.declare_subscriber(keys.joints, on_joints))
         _token = session.liveliness().declare_token(keys.alive(NAME))
+        log.info("%s on %s, matching poses by %s", config.controller, bus.ns, config.match)
 
         def decode_position(payload: bytes, key: str) -> Vector | None:
             try:
@@ -149,9 +168,12 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
                 faults.report(clock.now_ns(), key, exc.code, exc.reason)
             return None
 
+        commanded = np.zeros(arm.dof)
+
         def resync() -> bool:
             """Take theta and x from the newest measurements; False if stopped first."""
-            log.info("waiting for joint state and pose on %s", bus.ns)
+            nonlocal commanded
+            log.info("waiting for joint state on %s and pose on %s", keys.joints, keys.ee_pose)
             while True:
                 raw_joints, raw_pose = joints.wait(stop), pose.wait(stop)
                 if raw_joints is None or raw_pose is None:
@@ -166,16 +188,22 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
                     x = decode_position(raw_pose, keys.ee_pose)
                     if x is not None:
                         controller.reset(theta, x)
+                        commanded = controller.theta.copy()
                         return True
                 stop.wait(0.01)
 
         def move_and_measure(theta: Vector) -> Vector | None:
             """Command theta and return the position measured there; None after every retry timed out."""
+            nonlocal commanded
+            motion_time = float(np.max(np.abs(theta - commanded) / arm.velocity))
+            timeout = config.measurement_timeout_s + motion_time
+            commanded = theta
             for _ in range(config.retries + 1):
                 seq = pub_command.seq
-                matcher.expect(seq)
-                pub_command.put(joint_state(clock.now_ns(), arm.joint_names, theta), command_seq=seq)
-                payload = matcher.wait(config.measurement_timeout_s)
+                now = clock.now_ns()
+                matcher.expect(seq, theta, now)
+                pub_command.put(joint_state(now, arm.joint_names, theta), command_seq=seq)
+                payload = matcher.wait(timeout)
                 if stop.is_set():
                     return None
                 if payload is not None:
@@ -184,7 +212,7 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
                     clock.now_ns(),
                     keys.ee_pose,
                     FaultCode.MEASUREMENT_TIMEOUT,
-                    f"no pose reflecting command {seq} within {config.measurement_timeout_s} s",
+                    f"no pose after command {seq} within {timeout:.3f} s",
                     seq,
                 )
             return None

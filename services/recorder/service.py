@@ -14,7 +14,6 @@ import zenoh
 from hil.bus import Attachment, BusConfig, open_session
 from hil.clock import Clock, RealClock
 from hil.errors import ConfigError
-from hil.keys import Keys
 from hil.runtime import setup_logging
 from services.recorder.sink import McapSink
 
@@ -78,19 +77,22 @@ def main(config: RecorderConfig, bus: BusConfig, stop: threading.Event, clock: C
     log = setup_logging(NAME)
     clock = clock or RealClock()
     path = resolve_output(config)
-    keys = Keys(bus.ns)
+    keys = bus.keys()
     with open_session(bus) as session, _create(path, config.force) as stream:
-        sink = McapSink(stream, bus.ns, config.metadata)
-        subscriber = session.declare_subscriber(keys.all, zenoh.handlers.FifoChannel(INBOX_CAPACITY))
+        sink = McapSink(stream, keys, config.metadata)
+        subscribers = [
+            session.declare_subscriber(k, zenoh.handlers.FifoChannel(INBOX_CAPACITY)) for k in keys.subscriptions
+        ]
         _token = session.liveliness().declare_token(keys.alive(NAME))
-        log.info("recording %s into %s", keys.all, path)
+        log.info("recording %s into %s", ", ".join(keys.subscriptions), path)
 
         def drain() -> None:
             log_time = clock.now_ns()
-            while (sample := subscriber.try_recv()) is not None:
-                raw = sample.attachment
-                att = Attachment.from_bytes(raw.to_bytes() if raw is not None else None)
-                sink.write(str(sample.key_expr), log_time, sample.payload.to_bytes(), att.seq if att else None)
+            for subscriber in subscribers:
+                while (sample := subscriber.try_recv()) is not None:
+                    raw = sample.attachment
+                    att = Attachment.from_bytes(raw.to_bytes() if raw is not None else None)
+                    sink.write(str(sample.key_expr), log_time, sample.payload.to_bytes(), att.seq if att else None)
 
         try:
             while not stop.wait(DRAIN_PERIOD_S):

@@ -2,37 +2,26 @@
 
 from __future__ import annotations
 
-import struct
 from dataclasses import dataclass, field
 from typing import IO, Final
 
 from mcap.writer import CompressionType, Writer
 
 import hil
-from hil.codec import msgdef, typestore
-from hil.keys import TOPICS, Keys, type_of
+from hil.codec import header_stamp_ns, msgdef, typestore
+from hil.keys import TOPICS, Keys
 
-__all__ = ["KeyStats", "McapSink", "header_stamp_ns"]
+__all__ = ["KeyStats", "McapSink"]
 
 PROFILE: Final = "ros2"
 MESSAGE_ENCODING: Final = "cdr"
 SCHEMA_ENCODING: Final = "ros2msg"
-_STAMP = struct.Struct("<iI")
-_CDR_LE: Final = b"\x00\x01"
 
 
 def _has_header(typename: str) -> bool:
     """Whether the type's first field is a std_msgs/Header, so its stamp opens the CDR payload."""
     _, fields = typestore().fielddefs[typename]
     return bool(fields) and fields[0][1][1] == "std_msgs/msg/Header"
-
-
-def header_stamp_ns(payload: bytes) -> int | None:
-    """Header stamp of a little-endian CDR message whose first field is a std_msgs/Header."""
-    if len(payload) < 4 + _STAMP.size or payload[:2] != _CDR_LE:
-        return None
-    sec, nanosec = _STAMP.unpack_from(payload, 4)
-    return sec * 1_000_000_000 + nanosec if nanosec < 1_000_000_000 else None
 
 
 @dataclass
@@ -57,10 +46,10 @@ class KeyStats:
 
 @dataclass
 class McapSink:
-    """An MCAP writer for the samples of namespace `ns`; `close` writes the summary and indexes."""
+    """An MCAP writer for the samples of one arm's keys; `close` writes the summary and indexes."""
 
     stream: IO[bytes]
-    ns: str
+    keys: Keys
     metadata: dict[str, str] = field(default_factory=dict)
     stats: dict[str, KeyStats] = field(default_factory=dict)
 
@@ -70,12 +59,11 @@ class McapSink:
         self._writer.add_metadata("hil_run", {"project_version": hil.__version__, **self.metadata})
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, tuple[int, bool]] = {}
-        keys = Keys(self.ns)
         for topic in TOPICS:  # every key of the contract has its channel, even one that stays silent
-            self._channel(keys.key(topic.suffix))
+            self._channel(self.keys.of(topic.role))
 
     def _channel(self, key: str) -> tuple[int, bool]:
-        typename = type_of(self.ns, key)
+        typename = self.keys.type_of(key)
         if typename is None:
             schema_id, stamped = 0, False  # outside the contract: kept, but without a schema
         else:

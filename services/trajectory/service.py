@@ -13,7 +13,6 @@ from hil.bus import BusConfig, open_session
 from hil.clock import Clock, RealClock
 from hil.codec import MsgType
 from hil.errors import ConfigError
-from hil.keys import Keys
 from hil.messages import pose_stamped
 from hil.runtime import SeqPublisher, setup_logging
 from services.trajectory.paths import load_scenario
@@ -55,7 +54,7 @@ def main(config: TrajectoryConfig, bus: BusConfig, stop: threading.Event, clock:
     log = setup_logging(NAME)
     clock = clock or RealClock()
     path = load_scenario(config.scenario, config.period_s, config.radius_m)
-    keys = Keys(bus.ns)
+    keys = bus.keys()
     period = round(1e9 / config.rate_hz)
     with open_session(bus) as session:
         pub = SeqPublisher(session, keys.reference_pose, MsgType.POSE_STAMPED)

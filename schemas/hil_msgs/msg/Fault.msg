@@ -13,6 +13,8 @@ string UNDECODABLE=undecodable
 string WRONG_JOINT_COUNT=wrong_joint_count
 string WRONG_JOINT_NAMES=wrong_joint_names
 string NOT_FINITE=not_finite
+string OUT_OF_LIMITS=out_of_limits
+string STALE_COMMAND=stale_command
 string MEASUREMENT_TIMEOUT=measurement_timeout
 
 # Human-readable explanation, one line.

@@ -1,0 +1,502 @@
+"""`hil conformance`: checks whatever serves an arm's keys against the arm-endpoint contract, over Zenoh.
+
+Each rule of `schemas/README.md` is exercised by commanding the arm and watching what it publishes;
+the result is a table of rules with what was measured. It needs the arm to itself: no controller may
+command it during the check.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+import numpy.typing as npt
+import pinocchio as pin
+import zenoh
+
+from hil.bus import Attachment, BusConfig, open_session
+from hil.codec import MsgType, codec, header_stamp_ns
+from hil.errors import ConfigError, DecodeError, HilError, MessageError
+from hil.keys import Keys
+from hil.kinematics import Kinematics
+from hil.messages import FaultCode, joint_positions, joint_state, pose_position
+from hil.robot import ArmSpec
+from hil.runtime import SeqPublisher
+
+__all__ = ["RULES", "Check", "ConformanceOptions", "main", "run_checks"]
+
+RULES: Final = (
+    "description",
+    "state_rates",
+    "holds_still",
+    "acknowledges",
+    "follows_commands",
+    "velocity_limits",
+    "position_limits",
+    "bad_commands",
+    "stale_command",
+    "noise",
+    "calibration",
+    "tf",
+)
+MIN_SENSOR_RATE_HZ: Final = 100.0
+"""The slowest state rate the contract allows (ros2_control's default update rate)."""
+SPEED_MARGIN: Final = 1.05
+MOVES: Final = 20
+"""Small moves that measure command-to-state latency and acknowledgements."""
+RATE_TOLERANCE: Final = 0.10
+
+Vector = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class ConformanceOptions:
+    match: str = "ack"
+    """`ack`: the endpoint must acknowledge commands in its samples' attachments; `settle`: it need not."""
+    sensor_rate_hz: float | None = None
+    """Expected state rate; None accepts any rate of at least 100 Hz."""
+    tolerance_rad: float = 1e-3
+    """A joint is at its target when this close, rad."""
+    skip: tuple[str, ...] = ()
+    window_s: float = 1.5
+    """How long the state streams are observed for rates, noise and calibration, s."""
+
+    def __post_init__(self) -> None:
+        for rule in self.skip:
+            if rule not in RULES:
+                raise ConfigError("skip", f"unknown rule {rule!r}; rules are {', '.join(RULES)}")
+        if self.sensor_rate_hz is not None and not self.sensor_rate_hz > 0:
+            raise ConfigError("sensor-rate", f"must be positive, got {self.sensor_rate_hz}")
+
+
+@dataclass
+class Check:
+    rule: str
+    status: str
+    """PASS, FAIL, INFO or SKIP."""
+    measured: str
+    requirement: str
+    figures: dict[str, float] = field(default_factory=dict)
+
+
+class Stream:
+    """Every sample of one key, as (receive time, payload, attachment), kept by a Zenoh callback."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self.samples: list[tuple[int, bytes, Attachment | None]] = []
+        self._subscriber = session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        raw = sample.attachment
+        self.samples.append(
+            (time.time_ns(), sample.payload.to_bytes(), Attachment.from_bytes(raw.to_bytes() if raw else None))
+        )
+
+    def since(self, t_ns: int) -> list[tuple[int, bytes, Attachment | None]]:
+        return [s for s in list(self.samples) if s[0] >= t_ns]
+
+
+class Endpoint:
+    """The arm under test, seen through its keys."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, arm: ArmSpec) -> None:
+        self.keys, self.arm = keys, arm
+        self.joints = Stream(session, keys.joints)
+        self.poses = Stream(session, keys.ee_pose)
+        self.faults = Stream(session, keys.faults)
+        self.tf = Stream(session, keys.tf)
+        self.command = SeqPublisher(session, keys.command, MsgType.JOINT_STATE)
+        self._joint_codec = codec(MsgType.JOINT_STATE)
+        self._fault_codec = codec(MsgType.FAULT)
+
+    def joint_samples(self, since_ns: int) -> list[tuple[int, Vector, Attachment | None]]:
+        """(stamp, positions, attachment) of the joint states received since `since_ns`."""
+        out = []
+        for _, payload, att in self.joints.since(since_ns):
+            try:
+                q = joint_positions(self._joint_codec.decode(payload), self.arm.joint_names)
+            except (DecodeError, MessageError):
+                continue
+            stamp = header_stamp_ns(payload)
+            if stamp is not None:
+                out.append((stamp, q, att))
+        return out
+
+    def current(self) -> Vector:
+        samples = self.joint_samples(0)
+        if not samples:
+            raise HilError(f"nothing on {self.keys.joints}")
+        return samples[-1][1]
+
+    def send(self, theta: Vector, stamp_ns: int | None = None, names: list[str] | None = None) -> tuple[int, int]:
+        """Command theta; returns (sequence number, send time)."""
+        seq, now = self.command.seq, time.time_ns()
+        msg = joint_state(
+            now if stamp_ns is None else stamp_ns, self.arm.joint_names if names is None else names, theta
+        )
+        self.command.put(msg, command_seq=seq)
+        return seq, now
+
+    def wait_reached(self, theta: Vector, since_ns: int, timeout_s: float, tol: float) -> int | None:
+        """Stamp of the first joint state since `since_ns` within `tol` of theta, or None."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for stamp, q, _ in self.joint_samples(since_ns):
+                if stamp >= since_ns and float(np.max(np.abs(q - theta))) <= tol:
+                    return stamp
+            time.sleep(0.002)
+        return None
+
+    def wait_ack(self, seq: int, since_ns: int, timeout_s: float) -> bytes | None:
+        """The first pose since `since_ns` acknowledging command `seq`, or None."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for _, payload, att in self.poses.since(since_ns):
+                if att is not None and att.command_seq == seq:
+                    return payload
+            time.sleep(0.002)
+        return None
+
+    def faults_since(self, t_ns: int) -> list[Any]:
+        return [self._fault_codec.decode(p) for _, p, _ in self.faults.since(t_ns)]
+
+
+def _rate(stamps: list[int]) -> tuple[float, float]:
+    """(rate Hz, p99 interval over median interval) of a stream of stamps."""
+    if len(stamps) < 3:
+        return 0.0, math.inf
+    dt = np.diff(np.array(stamps, dtype=np.float64))
+    return (len(stamps) - 1) / ((stamps[-1] - stamps[0]) * 1e-9), float(np.percentile(dt, 99) / np.median(dt))
+
+
+class _Checker:
+    """One conformance run: the rules in order, each a method that adds its Check."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, options: ConformanceOptions) -> None:
+        self.session, self.keys, self.options = session, keys, options
+        self.checks: list[Check] = []
+        self.tol = options.tolerance_rad
+
+    def add(self, rule: str, ok: bool | None, measured: str, requirement: str, **figures: float) -> None:
+        status = "INFO" if ok is None else ("PASS" if ok else "FAIL")
+        self.checks.append(Check(rule, status, measured, requirement, {k: float(v) for k, v in figures.items()}))
+
+    def wanted(self, rule: str) -> bool:
+        if rule in self.options.skip:
+            self.checks.append(Check(rule, "SKIP", "skipped on request", ""))
+            return False
+        return True
+
+    def run(self) -> list[Check]:
+        urdf = self.description()
+        if urdf is None:
+            return self.checks
+        self.urdf, self.arm = urdf, ArmSpec.from_urdf(urdf)
+        self.endpoint = Endpoint(self.session, self.keys, self.arm)
+        if not self.observe():
+            return self.checks
+        self.margin_low, self.margin_high = self.arm.lower + 0.3, self.arm.upper - 0.3
+        for rule in ("state_rates", "holds_still", "noise", "calibration", "tf"):
+            if self.wanted(rule):
+                getattr(self, rule)()
+        self.position = self.start
+        self.follows_commands()
+        for rule in ("velocity_limits", "position_limits", "bad_commands", "stale_command"):
+            if self.wanted(rule):
+                getattr(self, rule)()
+        return self.checks
+
+    def motion_time(self, a: Vector, b: Vector) -> float:
+        return float(np.max(np.abs(b - a) / self.arm.velocity))
+
+    def description(self) -> str | None:
+        """The URDF, which gives the joint names and limits every later rule uses."""
+        requirement = f"a URDF on {self.keys.robot_description}, answering queries"
+        deadline = time.monotonic() + 5.0  # a fresh session learns of the queryable after a moment
+        while time.monotonic() < deadline:
+            for reply in self.session.get(self.keys.robot_description, timeout=1.0):
+                if reply.ok is None:
+                    continue
+                try:
+                    urdf = str(codec(MsgType.STRING).decode(reply.ok.payload.to_bytes()).data)
+                    arm = ArmSpec.from_urdf(urdf)
+                except (DecodeError, ConfigError):
+                    continue
+                self.add("description", True, f"URDF with {arm.dof} joints", requirement)
+                return urdf
+            time.sleep(0.1)
+        self.add("description", False, "no URDF answered a query", requirement)
+        return None
+
+    def observe(self) -> bool:
+        """Watch the state streams for a window without commanding anything."""
+        self.t0 = time.time_ns()
+        time.sleep(self.options.window_s)
+        self.joints = self.endpoint.joint_samples(self.t0)
+        self.poses = [p for _, p, _ in self.endpoint.poses.since(self.t0)]
+        if not self.joints or not self.poses:
+            self.add(
+                "state_rates",
+                False,
+                f"joints {len(self.joints)}, poses {len(self.poses)} samples",
+                "both streams publishing",
+            )
+            return False
+        self.start = self.joints[-1][1]
+        self.rate_j = _rate([s for s, _, _ in self.joints])[0]
+        self.period_s = 1.0 / max(self.rate_j, 1.0)
+        return True
+
+    def state_rates(self) -> None:
+        rate_j, jitter_j = _rate([s for s, _, _ in self.joints])
+        rate_p, jitter_p = _rate([s for s in (header_stamp_ns(p) for p in self.poses) if s is not None])
+        expected = self.options.sensor_rate_hz
+        ok = min(rate_j, rate_p) >= MIN_SENSOR_RATE_HZ and max(jitter_j, jitter_p) < 5.0
+        if expected is not None:
+            ok = ok and all(abs(r - expected) <= RATE_TOLERANCE * expected for r in (rate_j, rate_p))
+        need = f">= {MIN_SENSOR_RATE_HZ:.0f} Hz" + (f", {expected:g} Hz +- 10%" if expected else "")
+        self.add(
+            "state_rates",
+            ok,
+            f"joints {rate_j:.0f} Hz, pose {rate_p:.0f} Hz (p99/median interval {max(jitter_j, jitter_p):.2f})",
+            need + ", steady",
+            joints_hz=rate_j,
+            pose_hz=rate_p,
+        )
+
+    def holds_still(self) -> None:
+        spread = float(np.max(np.ptp(np.array([q for _, q, _ in self.joints]), axis=0)))
+        self.add(
+            "holds_still",
+            spread <= self.tol,
+            f"joint spread {spread:.2e} rad over {self.options.window_s:g} s",
+            f"no motion without a command (<= {self.tol:g} rad)",
+            spread_rad=spread,
+        )
+
+    def _pose_messages(self) -> list[Any]:
+        return [codec(MsgType.POSE_STAMPED).decode(p) for p in self.poses]
+
+    def noise(self) -> None:
+        msgs = self._pose_messages()
+        xs = np.array([pose_position(m) for m in msgs])
+        R = [pin.Quaternion(o.w, o.x, o.y, o.z).toRotationMatrix() for o in (m.pose.orientation for m in msgs)]
+        angles = np.degrees(np.array([pin.log3(R[0].T @ Ri) for Ri in R]))
+        sigma_p, sigma_r = float(np.mean(np.std(xs, axis=0))), float(np.mean(np.std(angles, axis=0)))
+        self.add(
+            "noise",
+            None,
+            f"position {sigma_p * 1e3:.3g} mm, orientation {sigma_r:.3g} deg (std per axis)",
+            "reported",
+            position_m=sigma_p,
+            orientation_deg=sigma_r,
+        )
+
+    def calibration(self) -> None:
+        x_mean = np.mean([pose_position(m) for m in self._pose_messages()], axis=0)
+        offset = float(np.linalg.norm(Kinematics(self.urdf).ee_position(self.start) - x_mean))
+        self.add(
+            "calibration",
+            None,
+            f"nominal FK differs from the measured pose by {offset * 1e3:.3g} mm",
+            "reported",
+            offset_m=offset,
+        )
+
+    def tf(self) -> None:
+        rate = len(self.endpoint.tf.since(self.t0)) / self.options.window_s
+        self.add("tf", None, f"{rate:.0f} Hz on {self.keys.tf}", "reported", rate_hz=rate)
+
+    def follows_commands(self) -> None:
+        """Small moves back and forth, sent at random phases of the sensor period so that the time to the
+        first moving sample averages half a period over the latency; also checks acknowledgements."""
+        endpoint, position = self.endpoint, self.start
+        rng = np.random.default_rng(0)
+        delays: list[float] = []
+        latencies: list[float] = []
+        reach_times: list[float] = []
+        acked = ack_after_reach = 0
+        for i in range(MOVES):
+            target = np.clip(self.start + (0.05 if i % 2 == 0 else -0.05), self.margin_low, self.margin_high)
+            time.sleep(rng.uniform(0.0, self.period_s))
+            seq, sent = endpoint.send(target)
+            reached = endpoint.wait_reached(target, sent, 1.0 + 2 * self.motion_time(position, target), self.tol)
+            if reached is None:
+                break
+            reach_times.append((reached - sent) * 1e-9)
+            first = next(
+                (
+                    (t, q)
+                    for t, q, _ in endpoint.joint_samples(sent)
+                    if t >= sent and np.max(np.abs(q - position)) > 1e-9
+                ),
+                None,
+            )
+            if first is not None:
+                delays.append((first[0] - sent) * 1e-9)
+                # a velocity-limited move says when it started: the fraction covered over its duration
+                fraction = float(np.max(np.abs(first[1] - position)) / np.max(np.abs(target - position)))
+                if fraction < 1.0:
+                    latencies.append(delays[-1] - fraction * self.motion_time(position, target))
+                else:
+                    latencies.append(delays[-1] - self.period_s / 2)
+            ack = endpoint.wait_ack(seq, sent, 0.2)
+            if ack is not None:
+                acked += 1
+                stamp = header_stamp_ns(ack)
+                ack_after_reach += int(stamp is not None and stamp >= reached - round(self.period_s * 1e9) - 1)
+            position = target
+        self.position = position
+        n = len(reach_times)
+        if self.wanted("follows_commands"):
+            d = np.array(delays) * 1e3 if delays else np.array([math.nan])
+            # the arm's own latency: motion start after the command, less the bus's one-way delay, measured
+            # on the state samples as receive time minus stamp (clocks of one machine, or synchronised)
+            one_way_ms = float(
+                np.median([r - (header_stamp_ns(p) or r) for r, p, _ in endpoint.joints.since(self.t0)]) * 1e-6
+            )
+            latency_ms = max(0.0, float(np.median(latencies) * 1e3) - one_way_ms) if latencies else math.nan
+            self.add(
+                "follows_commands",
+                n == MOVES,
+                f"{n}/{MOVES} reached; command to first moving state p50 {np.median(d):.2f} ms, "
+                f"p99 {np.percentile(d, 99):.2f} ms; actuation latency ~{latency_ms:.2f} ms (bus {one_way_ms:.2f} ms)",
+                "every command reached within its motion time + 1 s",
+                command_to_state_p50_ms=float(np.median(d)),
+                command_to_state_p99_ms=float(np.percentile(d, 99)),
+                actuation_latency_ms=latency_ms,
+                bus_one_way_ms=one_way_ms,
+                reach_p50_ms=float(np.median(reach_times) * 1e3) if reach_times else math.nan,
+            )
+        if self.options.match != "ack":
+            self.checks.append(Check("acknowledges", "SKIP", "not required with --match settle", ""))
+        elif self.wanted("acknowledges"):
+            self.add(
+                "acknowledges",
+                acked == n and ack_after_reach == n and n > 0,
+                f"{acked}/{n} commands acknowledged, {ack_after_reach} only once reached",
+                "state samples carry the reached command's sequence number",
+            )
+
+    def velocity_limits(self) -> None:
+        """One long move; speeds from consecutive joint states, from the last one before the command."""
+        position, endpoint = self.position, self.endpoint
+        far = np.clip(np.where(position > 0, position - 0.8, position + 0.8), self.margin_low, self.margin_high)
+        _, sent = endpoint.send(far)
+        reached = endpoint.wait_reached(far, sent, 2.0 + 2 * self.motion_time(position, far), self.tol)
+        everything = [(s, q) for s, q, _ in endpoint.joint_samples(0)]
+        start_index = next((i for i, (s, _) in enumerate(everything) if s >= sent), len(everything))
+        ratio = 0.0
+        for (s0, q0), (s1, q1) in itertools.pairwise(everything[max(0, start_index - 1) :]):
+            if s1 > s0:
+                ratio = max(ratio, float(np.max(np.abs(q1 - q0) / ((s1 - s0) * 1e-9) / self.arm.velocity)))
+        self.add(
+            "velocity_limits",
+            reached is not None and ratio <= SPEED_MARGIN,
+            f"fastest joint at {ratio:.2f} x its limit" + ("" if reached is not None else ", target not reached"),
+            f"<= {SPEED_MARGIN:.2f} x the URDF velocity limits",
+            max_speed_ratio=ratio,
+        )
+        self.position = far if reached is not None else endpoint.current()
+
+    def position_limits(self) -> None:
+        """One joint commanded past its upper limit."""
+        arm, endpoint = self.arm, self.endpoint
+        beyond = self.position.copy()
+        beyond[0] = arm.upper[0] + 0.2
+        saturated = arm.saturate(beyond)
+        _, sent = endpoint.send(beyond)
+        reached = endpoint.wait_reached(saturated, sent, 2.0 + 2 * self.motion_time(self.position, saturated), self.tol)
+        time.sleep(0.1)
+        peak = max((q[0] for _, q, _ in endpoint.joint_samples(sent)), default=math.nan)
+        faults = [f for f in endpoint.faults_since(sent) if f.code == FaultCode.OUT_OF_LIMITS]
+        self.add(
+            "position_limits",
+            reached is not None and peak <= arm.upper[0] + self.tol and len(faults) >= 1,
+            f"joint 1 settled at {peak:.4f} rad (limit {arm.upper[0]:.4f}); {len(faults)} out_of_limits fault(s)",
+            "saturated at the limit and reported on faults",
+            peak_rad=peak,
+        )
+        self.position = saturated if reached is not None else endpoint.current()
+
+    def bad_commands(self) -> None:
+        """Each refused with one fault; the arm keeps publishing and holding."""
+        arm, endpoint, position, m = self.arm, self.endpoint, self.position, self.arm.dof
+        cases: list[tuple[str, Callable[[], object]]] = [
+            (
+                FaultCode.WRONG_JOINT_COUNT,
+                lambda: endpoint.send(position[: m - 1], names=list(arm.joint_names[: m - 1])),
+            ),
+            (FaultCode.NOT_FINITE, lambda: endpoint.send(np.r_[position[:-1], np.nan])),
+            (FaultCode.NOT_FINITE, lambda: endpoint.send(np.r_[position[:-1], np.inf])),
+            (FaultCode.WRONG_JOINT_NAMES, lambda: endpoint.send(position, names=["elbow"] * m)),
+            (FaultCode.UNDECODABLE, lambda: endpoint.command.put_raw(b"\x00\x01\x00\x00not a JointState")),
+        ]
+        t_bad = time.time_ns()
+        missing = []
+        for code, send in cases:
+            t = time.time_ns()
+            send()
+            time.sleep(0.15)
+            if len([f for f in endpoint.faults_since(t) if f.code == code]) != 1:
+                missing.append(code)
+        time.sleep(0.2)
+        after = endpoint.joint_samples(t_bad)
+        rate_after = _rate([s for s, _, _ in after])[0]
+        drift = float(np.max(np.abs(after[-1][1] - position))) if after else math.inf
+        self.add(
+            "bad_commands",
+            not missing and rate_after >= 0.9 * self.rate_j and drift <= self.tol,
+            f"faults for {len(cases) - len(missing)}/{len(cases)}"
+            + (f" (not one each: {', '.join(missing)})" if missing else "")
+            + f"; still {rate_after:.0f} Hz, moved {drift:.1e} rad",
+            "one fault each, publishing on, holding the last valid configuration",
+        )
+
+    def stale_command(self) -> None:
+        target = np.clip(self.position + 0.05, self.margin_low, self.margin_high)
+        t = time.time_ns()
+        self.endpoint.send(target, stamp_ns=t - 1_000_000_000)
+        time.sleep(0.3)
+        after = self.endpoint.joint_samples(t)
+        drift = float(np.max(np.abs(after[-1][1] - self.position))) if after else math.inf
+        stale = [f for f in self.endpoint.faults_since(t) if f.code == FaultCode.STALE_COMMAND]
+        self.add(
+            "stale_command",
+            drift <= self.tol and len(stale) == 1,
+            f"moved {drift:.1e} rad; {len(stale)} stale_command fault(s)",
+            "a command stamped 1 s ago is not acted on, and reported",
+        )
+
+
+def run_checks(session: zenoh.Session, keys: Keys, options: ConformanceOptions) -> list[Check]:
+    """Every rule of the contract against the endpoint serving `keys`, in order."""
+    return _Checker(session, keys, options).run()
+
+
+def format_table(checks: list[Check]) -> str:
+    width = max(len(c.rule) for c in checks)
+    lines = [f"{'rule':<{width}}  result  measured  [requirement]"]
+    for c in checks:
+        req = f"  [{c.requirement}]" if c.requirement else ""
+        lines.append(f"{c.rule:<{width}}  {c.status:<6}  {c.measured}{req}")
+    return "\n".join(lines)
+
+
+def main(bus: BusConfig, options: ConformanceOptions, json_path: str | None = None) -> int:
+    keys = bus.keys()
+    with open_session(bus) as session:
+        checks = run_checks(session, keys, options)
+    print(format_table(checks))
+    failed = [c.rule for c in checks if c.status == "FAIL"]
+    if json_path:
+        Path(json_path).write_text(json.dumps([asdict(c) for c in checks], indent=2) + "\n")
+    print(f"conformance: {'FAIL (' + ', '.join(failed) + ')' if failed else 'PASS'}")
+    return 1 if failed else 0

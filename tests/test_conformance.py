@@ -1,0 +1,138 @@
+"""`hil conformance` against the emulator in every profile, against the ROS 2 relay, and against endpoints
+that break the contract; and the emulator swapped out for the relay under `hil up --arm external`."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+
+from hil.keys import Keys
+from services.arm_emulator.profile import PROFILES
+from tests.conftest import Processes, free_port, hil_command, wait_alive
+
+NO_VELOCITY_LIMITS = Path(__file__).parent / "data" / "no_velocity_limits.toml"
+
+
+def conformance(router: str, tmp_path: Path, *args: str) -> tuple[int, dict[str, dict[str, Any]], str]:
+    report = tmp_path / "conformance.json"
+    result = subprocess.run(
+        hil_command("conformance", "--connect", router, "--sensor-rate", "1000", "--json", str(report), *args),
+        capture_output=True,
+        text=True,
+        timeout=60,
+        stdin=subprocess.DEVNULL,
+    )
+    checks = {c["rule"]: c for c in json.loads(report.read_text())} if report.exists() else {}
+    return result.returncode, checks, result.stdout + result.stderr
+
+
+def failed(checks: dict[str, dict[str, Any]]) -> set[str]:
+    return {rule for rule, c in checks.items() if c["status"] == "FAIL"}
+
+
+@pytest.mark.parametrize("name", ["ideal", "default", "harsh"])
+def test_the_emulator_conforms_and_measures_as_its_profile_says(
+    name: str, router: str, session: zenoh.Session, processes: Processes, tmp_path: Path
+) -> None:
+    processes.start("emulator", hil_command("emulator", "--connect", router, "--profile", name))
+    wait_alive(session, Keys().alive("emulator"))
+    # the ideal profile is the paper's kinematic simulation: motion is instant by definition
+    skip = ["--skip", "velocity_limits"] if name == "ideal" else []
+    code, checks, output = conformance(router, tmp_path, *skip)
+    assert code == 0, output
+    profile = PROFILES[name]
+    noise = checks["noise"]["figures"]
+    latency_ms = checks["follows_commands"]["figures"]["actuation_latency_ms"]
+    offset = checks["calibration"]["figures"]["offset_m"]
+    if profile.sensor.noise_position_m == 0:
+        assert noise["position_m"] < 1e-9 and noise["orientation_deg"] < 1e-9
+        assert latency_ms < 0.5
+    else:
+        assert noise["position_m"] == pytest.approx(profile.sensor.noise_position_m, rel=0.2)
+        assert noise["orientation_deg"] == pytest.approx(profile.sensor.noise_orientation_deg, rel=0.2)
+        assert latency_ms == pytest.approx(profile.actuation.latency_s * 1e3, rel=0.2)
+        assert checks["velocity_limits"]["figures"]["max_speed_ratio"] <= 1.05
+    if any(profile.calibration.link_offsets_m):
+        assert offset > 0.002  # calibration error: nominal and true kinematics disagree by millimetres
+    else:
+        assert offset < 1e-4
+
+
+def start_relay_in_front_of_an_emulator(processes: Processes, router: str, *emulator_args: str) -> None:
+    processes.start("emulator", hil_command("emulator", "--connect", router, *emulator_args))
+    processes.start("relay", hil_command("relay", "--connect", router, "--keys", "ros2"))
+
+
+def test_the_ros2_relay_conforms_without_acknowledgements(
+    router: str, session: zenoh.Session, processes: Processes, tmp_path: Path
+) -> None:
+    start_relay_in_front_of_an_emulator(processes, router, "--profile", "default")
+    wait_alive(session, Keys().alive("relay"))
+    code, checks, output = conformance(router, tmp_path, "--keys", "ros2", "--match", "settle")
+    assert code == 0, output
+    assert checks["acknowledges"]["status"] == "SKIP"
+    code, checks, output = conformance(router, tmp_path, "--keys", "ros2")
+    assert failed(checks) == {"acknowledges"}, output  # a ROS 2 arm cannot acknowledge: ack mode says so
+
+
+@pytest.mark.parametrize(
+    "breaker_args, broken",
+    [(["--ignore-limits"], "position_limits"), (["--rate", "50"], "state_rates")],
+)
+def test_an_endpoint_that_breaks_the_contract_fails_naming_the_rule(
+    breaker_args: list[str], broken: str, router: str, processes: Processes, tmp_path: Path
+) -> None:
+    processes.start("breaker", [sys.executable, "-m", "tests.contract_breaker", "--connect", router, *breaker_args])
+    code, checks, output = conformance(router, tmp_path, "--skip", "velocity_limits")  # it teleports
+    assert code == 1
+    assert failed(checks) == {broken}, output
+    assert f"FAIL ({broken})" in output
+
+
+def test_hil_up_tracks_the_rectangle_through_the_relay_as_an_external_arm(
+    router: str, session: zenoh.Session, processes: Processes, tmp_path: Path
+) -> None:
+    """The arm behind its own router, as a ROS 2 bridge would be; hil up's router connects to it."""
+    start_relay_in_front_of_an_emulator(processes, router, "--config", str(NO_VELOCITY_LIMITS))
+    wait_alive(session, Keys().alive("relay"))
+    port = free_port()
+    summary_path = tmp_path / "external.json"
+    result = subprocess.run(
+        hil_command(
+            "up",
+            "--arm",
+            "external",
+            "--keys",
+            "ros2",
+            "--match",
+            "settle",
+            "--scenario",
+            "rectangle",
+            "--duration",
+            "15",
+            "--router",
+            f"tcp/127.0.0.1:{port}",
+            "--router-connect",
+            router,
+            "--record",
+            str(tmp_path / "external.mcap"),
+            "--summary-json",
+            str(summary_path),
+        ),
+        capture_output=True,
+        text=True,
+        timeout=90,
+        stdin=subprocess.DEVNULL,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    summary = json.loads(summary_path.read_text())
+    assert summary["rms_error_m"] < 0.045, summary  # the paper's bound after convergence, g < 2e-3
+    assert summary["error_key"] == "hil/iiwa14/truth/ee_pose"
+    counts = summary["recorded_messages"]
+    assert counts["joint_command"] > 1000 and counts["vrpn_mocap/iiwa_ee/pose"] > 10_000
