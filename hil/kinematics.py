@@ -38,8 +38,8 @@ class Kinematics:
 
     @property
     def link_names(self) -> list[str]:
-        """Every link of the URDF but the root, in model order."""
-        return [f.name for f in self.model.frames if f.type == pin.FrameType.BODY and f.parentFrame != 0][1:]
+        """Every link of the URDF but the root (the world frame), in model order."""
+        return [f.name for f in self.model.frames if f.type == pin.FrameType.BODY and f.parentFrame != 0]
 
     def link_poses(self, q: Vector) -> list[pin.SE3]:
         """oMlink for every link of `link_names`."""

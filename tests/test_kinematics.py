@@ -69,3 +69,10 @@ def test_a_broken_urdf_is_refused_naming_the_field(urdf: str, field: str) -> Non
     with pytest.raises(ConfigError) as info:
         ArmSpec.from_urdf(urdf)
     assert info.value.field == field
+
+
+def test_link_poses_cover_every_link_below_the_world() -> None:
+    kin = Kinematics(URDF)
+    assert kin.link_names == [f"iiwa_link_{i}" for i in range(8)] + ["iiwa_link_ee"]
+    heights = [M.translation[2] for M in kin.link_poses(np.zeros(7))]
+    np.testing.assert_allclose(heights, [0.0, 0.1575, 0.36, 0.5645, 0.78, 0.9645, 1.18, 1.261, 1.306], atol=1e-12)
