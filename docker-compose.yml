@@ -21,7 +21,7 @@ services:
     volumes: ["./runs:/data"]
     command: ["recorder", "--ns", "hil/iiwa14", "--connect", "tcp/router:7447", "--listen", "tcp/0.0.0.0:0",
               "--out", "/data/hil-{time}.mcap",
-              "--meta", "controller=baornn", "--meta", "profile=default", "--meta", "scenario=rectangle",
+              "--meta", "controller=baornn-secant", "--meta", "profile=default", "--meta", "scenario=rectangle",
               "--meta", "seed=0"]
 
   emulator:
@@ -34,7 +34,7 @@ services:
     <<: *hil
     depends_on: [router, emulator]
     command: ["controller", "--ns", "hil/iiwa14", "--connect", "tcp/router:7447", "--listen", "tcp/0.0.0.0:0",
-              "--seed", "0"]
+              "--controller", "baornn-secant", "--seed", "0"]
 
   trajectory:
     <<: *hil

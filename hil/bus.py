@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import logging
 import re
 import struct
+import threading
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Final
 
@@ -20,7 +24,9 @@ __all__ = [
     "BusConfig",
     "add_bus_arguments",
     "bus_config_from_args",
+    "close_session",
     "open_session",
+    "sessions_left_open",
     "zenoh_config",
 ]
 
@@ -78,11 +84,52 @@ def zenoh_config(bus: BusConfig) -> zenoh.Config:
     return conf
 
 
-def open_session(bus: BusConfig) -> zenoh.Session:
+@contextlib.contextmanager
+def open_session(bus: BusConfig) -> Iterator[zenoh.Session]:
+    """A Zenoh session for `with`: BusError if no endpoint answers; closed on exit, within a time limit."""
     try:
-        return zenoh.open(zenoh_config(bus))
+        session = zenoh.open(zenoh_config(bus))
     except zenoh.ZError as exc:
         raise BusError(f"cannot join the bus: {_clean(exc)}") from None
+    try:
+        yield session
+    finally:
+        close_session(session)
+
+
+CLOSE_TIMEOUT_S: Final = 2.0
+_left_open = 0
+
+
+def close_session(session: zenoh.Session, timeout_s: float = CLOSE_TIMEOUT_S) -> bool:
+    """Close `session` from a helper thread and give up after `timeout_s`.
+
+    Closing can block for seconds (seen here about once in 40 runs, on the recorder and the router at
+    the end of a run; see also eclipse-zenoh/zenoh#2675); a service that has finished its work must
+    still exit promptly. False, and counted in `sessions_left_open`, if it did not close in time.
+    """
+    global _left_open
+    closed = threading.Event()
+
+    def close() -> None:
+        try:
+            session.close()  # type: ignore[no-untyped-call]
+        except zenoh.ZError:
+            pass
+        finally:
+            closed.set()
+
+    threading.Thread(target=close, name="zenoh-close", daemon=True).start()
+    if closed.wait(timeout_s):
+        return True
+    _left_open += 1
+    logging.getLogger("hil.bus").warning("Zenoh session did not close within %.0f s; exiting without it", timeout_s)
+    return False
+
+
+def sessions_left_open() -> int:
+    """Sessions whose close timed out in this process: it must then exit with os._exit."""
+    return _left_open
 
 
 def _clean(exc: Exception) -> str:

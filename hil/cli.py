@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 from typing import NoReturn
 
 from hil import __version__
-from hil.bus import add_bus_arguments, bus_config_from_args
+from hil.bus import add_bus_arguments, bus_config_from_args, sessions_left_open
 from hil.errors import ConfigError, HilError
 
 __all__ = ["SERVICES", "main"]
@@ -38,6 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
     from hil import up
 
     up.add_arguments(sub.add_parser("up", help="run the whole system locally and summarise the run"))
+    from hil import experiment
+
+    experiment.add_arguments(sub.add_parser("experiment", help="run a matrix of real runs and tabulate them"))
     add_bus_arguments(sub.add_parser("router", help="run a Zenoh router"), mode="router")
     conformance = sub.add_parser("conformance", help="check an arm endpoint against the contract")
     conformance.add_argument(
@@ -65,6 +69,10 @@ def run(args: argparse.Namespace) -> int:
         from hil import up
 
         return up.run(args)
+    if args.command == "experiment":
+        from hil import experiment
+
+        return experiment.run(args)
     bus = bus_config_from_args(args)
     if args.command == "router":
         from hil import router
@@ -85,9 +93,14 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return run(args)
+        code = run(args)
     except HilError as exc:
         print(f"ERROR: {exc}", file=sys.stderr)
-        return 2 if isinstance(exc, ConfigError) else 1
+        code = 2 if isinstance(exc, ConfigError) else 1
     except KeyboardInterrupt:
-        return 130
+        code = 130
+    if sessions_left_open():  # its threads would keep the interpreter from exiting
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code

@@ -36,6 +36,10 @@ class Kinematics:
     def ee_position(self, q: Vector) -> Vector:
         return np.array(self.ee_pose(q).translation)
 
+    def jacobian(self, q: Vector) -> npt.NDArray[np.float64]:
+        """6 x m flange Jacobian: linear rows then angular rows, in world-aligned axes at the flange."""
+        return np.asarray(pin.computeFrameJacobian(self.model, self.data, q, self.ee_id, pin.LOCAL_WORLD_ALIGNED))
+
     @property
     def link_names(self) -> list[str]:
         """Every link of the URDF but the root (the world frame), in model order."""

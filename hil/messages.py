@@ -19,6 +19,7 @@ __all__ = [
     "fault",
     "joint_positions",
     "joint_state",
+    "pose_orientation",
     "pose_position",
     "pose_stamped",
     "quat_xyzw",
@@ -80,6 +81,14 @@ def pose_stamped(t_ns: int, position: Vector, quat_xyzw: Vector, frame_id: str =
             orientation=_Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])),
         ),
     )
+
+
+def pose_orientation(msg: Any) -> Vector:
+    """Orientation of a PoseStamped as a unit quaternion (x, y, z, w); identity if it is not a finite rotation."""
+    o = msg.pose.orientation
+    q = np.array((o.x, o.y, o.z, o.w), dtype=np.float64)
+    n = float(np.linalg.norm(q))
+    return q / n if np.isfinite(n) and n > 0 else np.array([0.0, 0.0, 0.0, 1.0])
 
 
 def pose_position(msg: Any) -> Vector:
@@ -153,7 +162,9 @@ def fault(t_ns: int, source: str, key: str, code: str, reason: str, command_seq:
     )
 
 
-def controller_status(t_ns: int, controller: str, iteration: int, result: Any, duration: float) -> Any:
+def controller_status(
+    t_ns: int, controller: str, iteration: int, result: Any, duration: float, compute_time: float = 0.0
+) -> Any:
     """Status of one step; `result` is a controller's StepResult."""
     return codec(MsgType.CONTROLLER_STATUS).cls(
         header=_header(t_ns),
@@ -165,6 +176,7 @@ def controller_status(t_ns: int, controller: str, iteration: int, result: Any, d
         accepted=result.accepted,
         motions=result.motions,
         duration=duration,
+        compute_time=compute_time,
         g_left=result.g_left,
         g_right=result.g_right,
         g_new=result.g_new,

@@ -43,6 +43,10 @@ class RunSummary:
     """Key whose poses the error was measured on."""
     max_joint_speed_ratio: float | None = None
     """Fastest joint speed between consecutive joint states, over that joint's URDF velocity limit."""
+    motions_per_step: float | None = None
+    """Arm motions per control step, mean over the run."""
+    compute_us_per_step: float | None = None
+    """Time the controller computed per step, in-process, mean over the run, us."""
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -86,8 +90,12 @@ def summarize(path: str | Path, keys: Keys) -> RunSummary:
     duration = (t_ref[-1] - t0) * 1e-9
     t, err = tracking_error((t_ref - t0) * 1e-9, x_ref, (t_true - t0) * 1e-9, x_true)
     steady = err[t >= STEADY_STATE_FROM * duration]
-    status_t = np.array([stamp_ns(m.msg) for m in read_messages(path, [keys.status])], dtype=np.float64)
-    iterations = int(np.count_nonzero((status_t >= t0) & (status_t <= t_ref[-1])))
+    status = [m.msg for m in read_messages(path, [keys.status])]
+    status_t = np.array([stamp_ns(s) for s in status], dtype=np.float64)
+    during = (status_t >= t0) & (status_t <= t_ref[-1])
+    iterations = int(np.count_nonzero(during))
+    motions = np.array([s.motions for s in status], dtype=np.float64)[during]
+    compute = np.array([s.compute_time for s in status], dtype=np.float64)[during]
     return RunSummary(
         duration_s=duration,
         rms_error_m=float(math.sqrt(np.mean(steady**2))) if steady.size else None,
@@ -99,6 +107,8 @@ def summarize(path: str | Path, keys: Keys) -> RunSummary:
         recorded_messages=counts,
         error_key=truth,
         max_joint_speed_ratio=joint_speed_ratio(path, keys),
+        motions_per_step=float(motions.mean()) if motions.size else None,
+        compute_us_per_step=float(compute.mean() * 1e6) if compute.size else None,
     )
 
 

@@ -27,9 +27,11 @@ from hil.codec import MsgType, codec
 from hil.errors import ConfigError, HilError
 from hil.keys import DEFAULT_NS, Keys
 from hil.runtime import stop_on_signals
+from hil.settings import override, read_settings
 from hil.summary import RunSummary, summarize
 from services.arm_emulator.profile import PROFILES, load_profile
 from services.controller.matching import MATCHING
+from services.controller.registry import CONTROLLERS, DEFAULT_CONTROLLER, ControllerSettings
 from services.recorder.service import RecorderConfig, resolve_output
 
 __all__ = ["COMPOSE_PLAN", "SERVICE_ORDER", "Plan", "add_arguments", "run", "service_argv"]
@@ -64,6 +66,9 @@ class Plan:
     """`emulator`, or `external` when something else serves the arm-endpoint contract."""
     key_map: str = "hil"
     match: str = "ack"
+    controller: str = DEFAULT_CONTROLLER
+    controller_config: str | None = None
+    lead_s: float = 0.0
 
 
 COMPOSE_PLAN: Final = Plan(
@@ -71,7 +76,7 @@ COMPOSE_PLAN: Final = Plan(
     connect="tcp/router:7447",
     peer_listen="tcp/0.0.0.0:0",
     record="/data/hil-{time}.mcap",
-    metadata={"scenario": "rectangle", "seed": "0", "controller": "baornn", "profile": "default"},
+    metadata={"scenario": "rectangle", "seed": "0", "controller": DEFAULT_CONTROLLER, "profile": "default"},
 )
 """The plan docker-compose.yml runs: services reach the router by its service name, recordings go to ./runs."""
 
@@ -92,7 +97,10 @@ def service_argv(name: str, plan: Plan) -> list[str]:
         config = ["--config", plan.profile_config] if plan.profile_config else []
         return ["emulator", *bus, "--profile", plan.profile, *config, "--seed", str(plan.seed)]
     if name == "controller":
-        return ["controller", *bus, "--seed", str(plan.seed), *(["--match", plan.match] if plan.match != "ack" else [])]
+        extra = ["--match", plan.match] if plan.match != "ack" else []
+        extra += ["--controller-config", plan.controller_config] if plan.controller_config else []
+        extra += ["--lead", str(plan.lead_s)] if plan.lead_s else []
+        return ["controller", *bus, "--controller", plan.controller, "--seed", str(plan.seed), *extra]
     if name == "trajectory":
         return ["trajectory", *bus, "--scenario", plan.scenario]
     raise ValueError(f"unknown service {name!r}")
@@ -132,6 +140,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="serve the arm with the emulator, or leave it to an external endpoint (default %(default)s)",
     )
     parser.add_argument("--keys", default="hil", metavar="MAP", help="key map: hil, ros2 or a TOML file (default hil)")
+    parser.add_argument(
+        "--controller",
+        choices=CONTROLLERS,
+        default=DEFAULT_CONTROLLER,
+        help="controller to run (default %(default)s)",
+    )
+    parser.add_argument("--controller-config", metavar="FILE", help="TOML or YAML file of controller hyper-parameters")
+    parser.add_argument("--lead", type=float, default=0.0, help="aim at the reference this far ahead, s (default 0)")
     parser.add_argument(
         "--match",
         choices=MATCHING,
@@ -301,7 +317,9 @@ def _format(summary: RunSummary, record: Path) -> str:
         f"tracking error (true pose, last 80% of {summary.duration_s:.1f} s): "
         f"RMS {mm(summary.rms_error_m)}, max {mm(summary.max_error_m)}",
         f"error first under 10 mm at {s(summary.reached_time_s)}, stays under from {s(summary.convergence_time_s)}",
-        f"controller: {summary.iterations} steps, {summary.iteration_rate_hz:.1f} steps/s",
+        f"controller: {summary.iterations} steps, {summary.iteration_rate_hz:.1f} steps/s"
+        + (f", {summary.motions_per_step:.2f} motions/step" if summary.motions_per_step is not None else "")
+        + (f", {summary.compute_us_per_step:.0f} us compute/step" if summary.compute_us_per_step is not None else ""),
         "fastest joint: "
         + (
             "n/a"
@@ -328,10 +346,12 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("summary-json", f"{summary_json} is a directory")
     if args.arm == "emulator":
         load_profile(args.profile, args.config)  # refuse a bad profile before starting anything
+    if args.controller_config:
+        override(ControllerSettings(), read_settings(args.controller_config))  # and bad hyper-parameters
     metadata = {
         "scenario": args.scenario,
         "seed": str(args.seed),
-        "controller": "baornn",
+        "controller": args.controller,
         "duration_s": str(args.duration),
         "arm": args.arm,
         "hil_version": __version__,
@@ -353,6 +373,9 @@ def run(args: argparse.Namespace) -> int:
         arm=args.arm,
         key_map=args.keys,
         match=args.match,
+        controller=args.controller,
+        controller_config=str(Path(args.controller_config).resolve()) if args.controller_config else None,
+        lead_s=args.lead,
     )
     bus = BusConfig(ns=plan.ns, connect=(plan.connect,), key_map=plan.key_map)  # validates namespace and key map
     log_dir = record.with_name(record.stem + "-logs")

@@ -50,7 +50,8 @@ NO_VELOCITY_LIMITS = Path(__file__).parent / "data" / "no_velocity_limits.toml"
 
 
 def test_rectangle_is_tracked_under_10_mm_and_everything_is_recorded(tmp_path: Path) -> None:
-    """The walking skeleton's acceptance run: the paper's rectangle, 30 s, 1 ms latency, 0.1 mm noise.
+    """The walking skeleton's acceptance run: faithful BAORNN on the paper's rectangle, 30 s, 1 ms latency,
+    0.1 mm noise.
 
     The faithful algorithm is run without joint velocity limits, the conditions it was specified for:
     under them each probe costs real motion time and it falls behind (see the README).
@@ -59,6 +60,8 @@ def test_rectangle_is_tracked_under_10_mm_and_everything_is_recorded(tmp_path: P
     result = subprocess.run(
         hil_command(
             "up",
+            "--controller",
+            "baornn",
             "--config",
             str(NO_VELOCITY_LIMITS),
             "--scenario",
@@ -111,7 +114,7 @@ def test_rectangle_is_tracked_under_10_mm_and_everything_is_recorded(tmp_path: P
     _, description = messages[f"/{NS}/robot_description"][0]
     assert description.data.startswith("<?xml")  # type: ignore[attr-defined]
     run_info = metadata(record)["hil_run"]
-    assert run_info["scenario"] == "rectangle" and run_info["seed"] == "0"
+    assert run_info["scenario"] == "rectangle" and run_info["seed"] == "0" and run_info["controller"] == "baornn"
 
 
 def test_ctrl_c_stops_every_process_and_keeps_the_recording(tmp_path: Path) -> None:

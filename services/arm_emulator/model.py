@@ -98,6 +98,14 @@ class Motion:
     def velocity(self, t_ns: int) -> Vector:
         return self._segment.velocity(t_ns)
 
+    def next_event_ns(self, t_ns: int) -> int | None:
+        """When, after t_ns, a command next takes effect or the current motion ends (None if neither)."""
+        events = [self._pending[0][0]] if self._pending else []
+        end = self._segment.t0 + self._segment.duration_ns
+        if end > t_ns:
+            events.append(end)
+        return min(events) if events else None
+
     def reached_seq(self, t_ns: int) -> int:
         """Sequence of the last command whose target the arm had reached at `t_ns` (-1 if none)."""
         segment = self._segment

@@ -56,6 +56,9 @@ class Sensor:
     """Standard deviation of the measured orientation, per rotation axis, deg."""
     drop_probability: float = 0.0
     """Chance that a pose sample is lost."""
+    on_reach: bool = False
+    """Also sample the moment the arm reaches a commanded target: the instantaneous measurement of a
+    kinematic simulation, on top of the periodic samples."""
 
     def __post_init__(self) -> None:
         check_range("rate_hz", self.rate_hz, 1.0, 10_000.0, "Hz")
@@ -114,11 +117,11 @@ class EmulatorProfile:
 
 
 PROFILES: Final = {
-    # The paper's conditions: kinematics and position limits only.
+    # The paper's conditions: kinematics and position limits only, measured the moment they change.
     "ideal": EmulatorProfile(
         name="ideal",
         actuation=Actuation(latency_s=0.0, velocity_limits=False),
-        sensor=Sensor(noise_position_m=0.0, noise_orientation_deg=0.0),
+        sensor=Sensor(noise_position_m=0.0, noise_orientation_deg=0.0, on_reach=True),
     ),
     # A KUKA LBR iiwa 14 on FRI at 1 kHz with an optical pose sensor of about 0.1 mm.
     "default": EmulatorProfile(name="default", actuation=Actuation(latency_s=1e-3, latency_jitter_s=2e-4)),

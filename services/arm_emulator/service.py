@@ -76,8 +76,11 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
 
     inbox: deque[tuple[int, bytes, bytes | None]] = deque()
 
+    arrived = threading.Event()  # wakes a sampling-on-reach loop as soon as a command comes
+
     def on_command(sample: zenoh.Sample) -> None:
         inbox.append((clock.now_ns(), *payload_of(sample)))
+        arrived.set()
 
     def on_description_query(query: zenoh.Query) -> None:
         query.reply(keys.robot_description, description)
@@ -157,23 +160,31 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
                 )
             motion.submit(t_arrival, seq, q_cmd)
 
+        on_reach = profile.sensor.on_reach
+        last_sampled_seq = -1
+
+        def sample(now: int) -> None:
+            nonlocal last_sampled_seq
+            q = motion.position(now)
+            reached = last_sampled_seq = motion.reached_seq(now)
+            oMee = truth.ee_pose(q + joint_offsets)
+            measured = sensor.measure(oMee)
+            if measured is not None:
+                poses.append((now + sensor_latency_ns, pose_codec.encode(pose_stamped(now, *measured)), reached))
+            while poses and poses[0][0] <= now:
+                pub_pose.put_raw(poses[0][1], poses.popleft()[2])
+            pub_joints.put(joint_state(now, arm.joint_names, q, motion.velocity(now)), reached)
+            pub_truth.put(pose_stamped(now, oMee.translation, quat_xyzw(oMee.rotation)), reached)
+
         t_tick = t_tf = t_description = started
         while not stop.is_set():
             now = clock.now_ns()
             while inbox:
                 accept(*inbox.popleft())
+            motion.advance(now)
             if now >= t_tick:
-                motion.advance(now)
+                sample(now)
                 q = motion.position(now)
-                reached = motion.reached_seq(now)
-                oMee = truth.ee_pose(q + joint_offsets)
-                measured = sensor.measure(oMee)
-                if measured is not None:
-                    poses.append((now + sensor_latency_ns, pose_codec.encode(pose_stamped(now, *measured)), reached))
-                while poses and poses[0][0] <= now:
-                    pub_pose.put_raw(poses[0][1], poses.popleft()[2])
-                pub_joints.put(joint_state(now, arm.joint_names, q, motion.velocity(now)), reached)
-                pub_truth.put(pose_stamped(now, oMee.translation, quat_xyzw(oMee.rotation)), reached)
                 if tf_period and now >= t_tf:
                     pub_tf.put(tf_message(now, links, nominal.link_poses(q)))
                     t_tf = max(t_tf + tf_period, now)
@@ -183,9 +194,16 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
                 t_tick += period
                 if t_tick < now:  # fell behind by more than a period: skip the missed samples
                     t_tick = now + period
+            elif on_reach and motion.reached_seq(now) != last_sampled_seq:
+                sample(now)
             while poses and poses[0][0] <= now:
                 pub_pose.put_raw(poses[0][1], poses.popleft()[2])
-            clock.sleep_until(min(t_tick, poses[0][0]) if poses else t_tick, stop)
+            wake = min(t_tick, poses[0][0]) if poses else t_tick
+            if on_reach:
+                event = motion.next_event_ns(now)
+                wake = min(wake, event) if event is not None else wake
+            clock.sleep_until(wake, arrived if on_reach else stop)
+            arrived.clear()
         log.info(
             "stopping after %d samples, %d commands applied, %d faults", pub_joints.seq, motion.applied, faults.count
         )

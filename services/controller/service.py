@@ -18,25 +18,32 @@ import zenoh
 
 from hil.bus import BusConfig, open_session
 from hil.clock import Clock, RealClock
-from hil.codec import MsgType, codec
+from hil.codec import MsgType, codec, header_stamp_ns
 from hil.errors import ConfigError, DecodeError, MessageError
-from hil.messages import FaultCode, controller_status, joint_positions, joint_state, pose_position
+from hil.messages import (
+    FaultCode,
+    controller_status,
+    joint_positions,
+    joint_state,
+    pose_orientation,
+    pose_position,
+)
 from hil.robot import ArmSpec, read_urdf
 from hil.runtime import FaultReporter, SeqPublisher, payload_of, setup_logging
-from services.controller.baornn import Baornn, BaornnParams
-from services.controller.interface import Controller, Vector
+from hil.settings import override, read_settings
+from services.controller.interface import Measurement, Vector
 from services.controller.matching import MATCHING, AckMatcher, Matcher, SettleMatcher
+from services.controller.registry import CONTROLLERS, DEFAULT_CONTROLLER, ControllerSettings, make_controller
 
 __all__ = ["ControllerConfig", "add_arguments", "config_from_args", "main"]
 
 NAME = "controller"
-CONTROLLERS = ("baornn",)
 
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    controller: str = "baornn"
-    baornn: BaornnParams = field(default_factory=BaornnParams)
+    controller: str = DEFAULT_CONTROLLER
+    settings: ControllerSettings = field(default_factory=ControllerSettings)
     seed: int = 0
     urdf: str | None = None
     """URDF to read joint names and limits from (never the kinematics); None for the project's iiwa 14."""
@@ -48,8 +55,14 @@ class ControllerConfig:
     """Wait for the pose after a command, beyond the motion time the velocity limits imply, s."""
     retries: int = 3
     """Re-sends of one command before the step is abandoned and the controller resynchronises."""
+    lead_s: float = 0.0
+    """Aim at the reference this far ahead, extrapolated from its measured velocity, s (latency compensation)."""
 
     def __post_init__(self) -> None:
+        if self.controller not in CONTROLLERS:
+            raise ConfigError("controller", f"must be one of {', '.join(CONTROLLERS)}, got {self.controller!r}")
+        if not (math.isfinite(self.lead_s) and 0.0 <= self.lead_s <= 1.0):
+            raise ConfigError("lead", f"must be within [0, 1] s, got {self.lead_s}")
         if self.match not in MATCHING:
             raise ConfigError("match", f"must be one of {', '.join(MATCHING)}, got {self.match!r}")
         for name in ("settle_tolerance_rad", "measurement_timeout_s"):
@@ -62,9 +75,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     d = ControllerConfig()
     parser.add_argument("--controller", choices=CONTROLLERS, default=d.controller, help="(default %(default)s)")
     parser.add_argument(
-        "--c1", type=float, default=d.baornn.c1, help="antenna length per metre of error, rad/m (eq. 16)"
+        "--controller-config",
+        metavar="FILE",
+        help="TOML or YAML file overriding hyper-parameters, by controller section (baornn, secant, twin, ...)",
     )
-    parser.add_argument("--c2", type=float, default=d.baornn.c2, help="step size over antenna length (eq. 17)")
+    parser.add_argument("--c1", type=float, help="baornn: antenna length per metre of error, rad/m (eq. 16)")
+    parser.add_argument("--c2", type=float, help="baornn: step size over antenna length (eq. 17)")
+    parser.add_argument(
+        "--lead", type=float, default=d.lead_s, help="aim at the reference this far ahead, s (default %(default)s)"
+    )
     parser.add_argument("--seed", type=int, default=d.seed, help="seed of the search directions (default %(default)s)")
     parser.add_argument("--urdf", help="URDF for joint names and limits (default: the project's iiwa 14)")
     parser.add_argument(
@@ -88,9 +107,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> ControllerConfig:
+    settings = ControllerSettings()
+    if args.controller_config:
+        settings = override(settings, read_settings(args.controller_config))
+    paper = {k: v for k, v in (("c1", args.c1), ("c2", args.c2)) if v is not None}
+    if paper:
+        settings = override(settings, {"baornn": paper})
     return ControllerConfig(
         controller=args.controller,
-        baornn=BaornnParams(c1=args.c1, c2=args.c2),
+        settings=settings,
+        lead_s=args.lead,
         seed=args.seed,
         urdf=args.urdf,
         match=args.match,
@@ -121,9 +147,20 @@ class Newest:
         return payload
 
 
-def make_controller(config: ControllerConfig, arm: ArmSpec) -> Controller:
-    rng = np.random.default_rng(config.seed)
-    return Baornn(arm, config.baornn, rng)
+class ReferenceVelocity:
+    """The reference's velocity over its last `window_s`, from the stamped samples the loop has seen."""
+
+    def __init__(self, window_s: float = 0.02) -> None:
+        self.window_ns = round(window_s * 1e9)
+        self.samples: list[tuple[int, Vector]] = []
+
+    def update(self, t_ns: int, x: Vector) -> Vector:
+        if not self.samples or t_ns > self.samples[-1][0]:
+            self.samples.append((t_ns, x))
+        while len(self.samples) > 2 and self.samples[0][0] < t_ns - self.window_ns:
+            self.samples.pop(0)
+        (t0, x0), (t1, x1) = self.samples[0], self.samples[-1]
+        return (x1 - x0) / ((t1 - t0) * 1e-9) if t1 > t0 else np.zeros(3)
 
 
 def make_matcher(config: ControllerConfig, arm: ArmSpec) -> Matcher:
@@ -135,9 +172,11 @@ def make_matcher(config: ControllerConfig, arm: ArmSpec) -> Matcher:
 def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
     log = setup_logging(NAME)
     clock = clock or RealClock()
-    arm = ArmSpec.from_urdf(read_urdf(config.urdf))
-    controller = make_controller(config, arm)
+    urdf = read_urdf(config.urdf)
+    arm = ArmSpec.from_urdf(urdf)
+    controller = make_controller(config.controller, config.settings, arm, config.seed, urdf)
     matcher = make_matcher(config, arm)
+    velocity = ReferenceVelocity()
     keys = bus.keys()
     pose_codec = codec(MsgType.POSE_STAMPED)
     joints_codec = codec(MsgType.JOINT_STATE)
@@ -157,11 +196,14 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
         if config.match == "settle":
             _matching.append(session.declare_subscriber(keys.joints, on_joints))
         _token = session.liveliness().declare_token(keys.alive(NAME))
-        log.info("%s on %s, matching poses by %s", config.controller, bus.ns, config.match)
+        log.info(
+            "%s on %s, matching poses by %s, lead %.1f ms", config.controller, bus.ns, config.match, config.lead_s * 1e3
+        )
 
-        def decode_position(payload: bytes, key: str) -> Vector | None:
+        def decode_pose(payload: bytes, key: str) -> Measurement | None:
             try:
-                return pose_position(pose_codec.decode(payload, key))
+                msg = pose_codec.decode(payload, key)
+                return Measurement(pose_position(msg), pose_orientation(msg))
             except DecodeError as exc:
                 faults.report(clock.now_ns(), key, FaultCode.UNDECODABLE, str(exc))
             except MessageError as exc:
@@ -185,15 +227,15 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
                 except MessageError as exc:
                     faults.report(clock.now_ns(), keys.joints, exc.code, exc.reason)
                 else:
-                    x = decode_position(raw_pose, keys.ee_pose)
-                    if x is not None:
-                        controller.reset(theta, x)
+                    m = decode_pose(raw_pose, keys.ee_pose)
+                    if m is not None:
+                        controller.reset(theta, m)
                         commanded = controller.theta.copy()
                         return True
                 stop.wait(0.01)
 
-        def move_and_measure(theta: Vector) -> Vector | None:
-            """Command theta and return the position measured there; None after every retry timed out."""
+        def move_and_measure(theta: Vector) -> Measurement | None:
+            """Command theta and return the pose measured there; None after every retry timed out."""
             nonlocal commanded
             motion_time = float(np.max(np.abs(theta - commanded) / arm.velocity))
             timeout = config.measurement_timeout_s + motion_time
@@ -207,7 +249,7 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
                 if stop.is_set():
                     return None
                 if payload is not None:
-                    return decode_position(payload, keys.ee_pose)
+                    return decode_pose(payload, keys.ee_pose)
                 faults.report(
                     clock.now_ns(),
                     keys.ee_pose,
@@ -225,25 +267,35 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
             raw_reference = reference.wait(stop)
             if raw_reference is None:
                 break
-            x_r = decode_position(raw_reference, keys.reference_pose)
-            if x_r is None:
+            reference_pose = decode_pose(raw_reference, keys.reference_pose)
+            if reference_pose is None:
                 stop.wait(0.01)
                 continue
+            x_r = reference_pose.position
+            if config.lead_s:
+                stamp = header_stamp_ns(raw_reference) or clock.now_ns()
+                x_r = x_r + config.lead_s * velocity.update(stamp, x_r)
             started = time.perf_counter()
+            compute = 0.0
             step = controller.step(x_r)
             try:
+                t = time.perf_counter()
                 theta = next(step)
+                compute += time.perf_counter() - t
                 while True:
-                    x = move_and_measure(theta)
-                    if x is None:
+                    m = move_and_measure(theta)
+                    if m is None:
                         step.close()
                         break
-                    theta = step.send(x)
+                    t = time.perf_counter()
+                    theta = step.send(m)
+                    compute += time.perf_counter() - t
             except StopIteration as done:
+                compute += time.perf_counter() - t
                 iteration += 1
                 pub_status.put(
                     controller_status(
-                        clock.now_ns(), config.controller, iteration, done.value, time.perf_counter() - started
+                        clock.now_ns(), config.controller, iteration, done.value, time.perf_counter() - started, compute
                     )
                 )
                 continue

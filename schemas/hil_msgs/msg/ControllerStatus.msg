@@ -17,9 +17,11 @@ float64 step_size
 # Whether the step's new configuration was kept (eq. 15).
 bool accepted
 
-# Arm motions this step commanded (3 or 4 for BAORNN) and the wall time it took (s).
+# Arm motions this step commanded (3 or 4 for BAORNN), the wall time the step took (s), and the part
+# of it the controller spent computing, in-process, between measurements (s).
 uint32 motions
 float64 duration
+float64 compute_time
 
 # Objective at the left and right antennae and at the new configuration (m^2; NaN if not measured).
 float64 g_left

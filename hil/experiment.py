@@ -1,0 +1,310 @@
+"""`hil experiment`: a matrix of real runs (controller x scenario x profile x seed), each a full `hil up`
+with its own router and processes over Zenoh, summarised into a CSV, a markdown table and figures.
+
+A cell whose summary already exists in the output folder is not run again, so an interrupted matrix
+resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import socket
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+
+from hil.errors import ConfigError, HilError
+from hil.keys import Keys
+
+__all__ = ["METRICS", "Cell", "add_arguments", "run"]
+
+METRICS: Final = (
+    ("rms_error_m", "steady-state RMS error (mm)", 1e3),
+    ("max_error_m", "max error (mm)", 1e3),
+    ("reached_time_s", "first within 10 mm (s)", 1.0),
+    ("convergence_time_s", "stays within 10 mm from (s)", 1.0),
+    ("motions_per_step", "motions/step", 1.0),
+    ("iteration_rate_hz", "steps/s", 1.0),
+    ("compute_us_per_step", "compute/step (us)", 1.0),
+    ("max_joint_speed_ratio", "fastest joint / limit", 1.0),
+)
+
+
+PAPER_FIGURES: Final = (
+    ("baornn", "ideal"),
+    ("baornn", "default"),
+    ("baornn-secant", "default"),
+    ("baornn-twin", "harsh"),
+)
+"""(controller, profile) runs drawn as the paper's Figs. 4 and 5, for seed 0 of each scenario."""
+
+
+@dataclass(frozen=True)
+class Cell:
+    controller: str
+    scenario: str
+    profile: str
+    seed: int
+
+    @property
+    def stem(self) -> str:
+        return f"{self.controller}-{Path(self.scenario).stem}-{self.profile}-s{self.seed}"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from services.arm_emulator.profile import PROFILES
+    from services.controller.registry import CONTROLLERS
+
+    parser.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated (default: all)")
+    parser.add_argument("--scenarios", default="rectangle,circle", help="comma-separated rectangle, circle, FILE.csv")
+    parser.add_argument("--profiles", default=",".join(PROFILES), help="comma-separated (default: all)")
+    parser.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 per cell (default %(default)s)")
+    parser.add_argument("--duration", type=float, default=30.0, help="seconds per run (default %(default)s)")
+    parser.add_argument("--out", required=True, help="folder for recordings, summaries, results and figures")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _run_cell(cell: Cell, duration: float, runs: Path) -> dict[str, Any]:
+    summary = runs / f"{cell.stem}.json"
+    if summary.exists():
+        return dict(json.loads(summary.read_text()))
+    record = runs / f"{cell.stem}.mcap"
+    argv = [
+        sys.executable,
+        "-m",
+        "hil",
+        "up",
+        "--controller",
+        cell.controller,
+        "--scenario",
+        cell.scenario,
+        "--profile",
+        cell.profile,
+        "--seed",
+        str(cell.seed),
+        "--duration",
+        str(duration),
+        "--record",
+        str(record),
+        "--force",
+        "--summary-json",
+        str(summary),
+        "--router",
+        f"tcp/127.0.0.1:{_free_port()}",
+    ]
+    for _attempt in range(2):  # a run that fails is tried once more, then reported
+        result = subprocess.run(argv, capture_output=True, text=True, stdin=subprocess.DEVNULL)
+        if result.returncode == 0 and summary.exists():
+            return dict(json.loads(summary.read_text()))
+        last = (result.stderr.strip().splitlines() or ["no output"])[-1]
+        print(f"  failed: {last}", flush=True)
+    raise HilError(f"run {cell.stem} failed twice: {last}")
+
+
+def _stats(values: list[float | None]) -> tuple[float, float, float, int]:
+    """(mean, std, max, count) of the values that exist."""
+    present = [v for v in values if v is not None and math.isfinite(v)]
+    if not present:
+        return math.nan, math.nan, math.nan, 0
+    a = np.array(present)
+    return float(a.mean()), float(a.std()), float(a.max()), len(present)
+
+
+def _cell_text(values: list[float | None], scale: float, digits: int = 3) -> str:
+    mean, std, _, n = _stats(values)
+    if n == 0:
+        return "never" if values else "n/a"
+    text = f"{mean * scale:.{digits}g}"
+    if n > 1:
+        text += f" +- {std * scale:.2g}"
+    if n < len(values):
+        text += f" ({len(values) - n} never)"
+    return text
+
+
+def run(args: argparse.Namespace) -> int:
+    controllers = [c for c in args.controllers.split(",") if c]
+    scenarios = [s for s in args.scenarios.split(",") if s]
+    profiles = [p for p in args.profiles.split(",") if p]
+    if args.seeds < 1:
+        raise ConfigError("seeds", f"must be at least 1, got {args.seeds}")
+    from services.arm_emulator.profile import load_profile
+    from services.controller.registry import CONTROLLERS
+    from services.trajectory.paths import load_scenario
+
+    for c in controllers:
+        if c not in CONTROLLERS:
+            raise ConfigError("controllers", f"unknown controller {c!r}; known: {', '.join(CONTROLLERS)}")
+    for p in profiles:
+        load_profile(p)
+    for s in scenarios:
+        load_scenario(s)
+    out = Path(args.out)
+    runs = out / "runs"
+    runs.mkdir(parents=True, exist_ok=True)
+    cells = [
+        Cell(c, s, p, seed) for s in scenarios for p in profiles for c in controllers for seed in range(args.seeds)
+    ]
+    rows, failures = [], []
+    for i, cell in enumerate(cells, start=1):
+        print(f"[{i}/{len(cells)}] {cell.stem}", flush=True)
+        try:
+            summary = _run_cell(cell, args.duration, runs)
+        except HilError as exc:
+            failures.append(str(exc))
+            continue
+        rows.append(
+            {
+                "controller": cell.controller,
+                "scenario": cell.scenario,
+                "profile": cell.profile,
+                "seed": cell.seed,
+                **{m: summary.get(m) for m, _, _ in METRICS},
+            }
+        )
+    if not rows:
+        raise HilError("every run failed: " + "; ".join(failures))
+    with open(out / "runs.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    write_tables(rows, out, controllers, scenarios, profiles)
+    write_figures(rows, out, runs, controllers, scenarios, profiles)
+    with open(out / "results.md", "a") as f:
+        f.write("\n".join(compute_table(controllers)) + "\n")
+    if failures:
+        (out / "failures.txt").write_text("\n".join(failures) + "\n")
+        print(f"{len(failures)} run(s) failed: {out / 'failures.txt'}")
+    print(f"results: {out / 'results.md'}, {out / 'runs.csv'}, {out / 'summary.csv'}")
+    return 1 if failures else 0
+
+
+def write_tables(
+    rows: list[dict[str, Any]], out: Path, controllers: list[str], scenarios: list[str], profiles: list[str]
+) -> None:
+    """summary.csv (mean, std, max per cell and metric) and results.md (one table per scenario)."""
+    summary_rows = []
+    lines = [
+        f"Mean +- standard deviation over {len({r['seed'] for r in rows})} seed(s); each run a real "
+        "multi-process `hil up` over Zenoh.",
+        "",
+    ]
+    for scenario in scenarios:
+        lines += [
+            f"## {scenario}",
+            "",
+            "| profile | controller | " + " | ".join(label for _, label, _ in METRICS) + " |",
+            "|---|---|" + "---|" * len(METRICS),
+        ]
+        for profile in profiles:
+            for controller in controllers:
+                cell = [
+                    r for r in rows if (r["controller"], r["scenario"], r["profile"]) == (controller, scenario, profile)
+                ]
+                if not cell:
+                    continue
+                texts = []
+                entry: dict[str, Any] = {"controller": controller, "scenario": scenario, "profile": profile}
+                for metric, _, scale in METRICS:
+                    values = [r[metric] for r in cell]
+                    mean, std, worst, _ = _stats(values)
+                    entry.update({f"{metric}_mean": mean, f"{metric}_std": std, f"{metric}_max": worst})
+                    texts.append(_cell_text(values, scale))
+                summary_rows.append(entry)
+                lines.append(f"| {profile} | {controller} | " + " | ".join(texts) + " |")
+        lines.append("")
+    (out / "results.md").write_text("\n".join(lines))
+    with open(out / "summary.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(summary_rows[0]))
+        writer.writeheader()
+        writer.writerows(summary_rows)
+
+
+def compute_table(controllers: list[str], duration_s: float = 10.0) -> list[str]:
+    """Compute time per step of each controller alone in this process: the emulator's models in virtual
+    time (`services.arm_emulator.simulation`), the ideal profile, the rectangle, steps after the first 20%."""
+    from hil.robot import ArmSpec, read_urdf
+    from services.arm_emulator.profile import PROFILES
+    from services.arm_emulator.simulation import simulate
+    from services.controller.registry import ControllerSettings, make_controller
+    from services.trajectory.paths import rectangle
+
+    arm = ArmSpec.from_urdf(read_urdf())
+    lines = [
+        "## Compute time per step, in-process",
+        "",
+        f"Each controller alone, against the emulator's models in virtual time (ideal profile, rectangle, "
+        f"{duration_s:g} s, steps after the first 20%); no bus, so no waiting and no contention.",
+        "",
+        "| controller | p50 (us) | mean (us) | p99 (us) |",
+        "|---|---|---|---|",
+    ]
+    for name in controllers:
+        result = simulate(
+            make_controller(name, ControllerSettings(), arm, 0), rectangle(), PROFILES["ideal"], duration_s
+        )
+        us = result.compute_s[len(result.compute_s) // 5 :] * 1e6
+        lines.append(f"| {name} | {np.median(us):.1f} | {us.mean():.1f} | {np.percentile(us, 99):.1f} |")
+    return lines
+
+
+def write_figures(
+    rows: list[dict[str, Any]], out: Path, runs: Path, controllers: list[str], scenarios: list[str], profiles: list[str]
+) -> None:
+    """rms-SCENARIO.png (RMS per controller and profile) and error-SCENARIO-PROFILE.png (seed 0 over time)."""
+    import matplotlib.pyplot as plt
+
+    from hil.figures import error_figure, paper_figure
+
+    for scenario in scenarios:
+        name = Path(scenario).stem
+        fig, ax = plt.subplots(figsize=(10, 4.5))
+        width = 0.8 / max(len(profiles), 1)
+        for j, profile in enumerate(profiles):
+            means, errs = [], []
+            for controller in controllers:
+                values = [
+                    r["rms_error_m"]
+                    for r in rows
+                    if (r["controller"], r["scenario"], r["profile"]) == (controller, scenario, profile)
+                ]
+                mean, std, _, _ = _stats(values)
+                means.append(mean * 1e3)
+                errs.append(std * 1e3)
+            ax.bar(np.arange(len(controllers)) + j * width, means, width, yerr=errs, label=profile)
+        ax.set_yscale("log")
+        ax.set_xticks(np.arange(len(controllers)) + width * (len(profiles) - 1) / 2, controllers)
+        ax.set(ylabel="steady-state RMS error (mm)", title=f"{name}: steady-state RMS error, mean over seeds")
+        ax.axhline(45, color="r", ls=":", lw=1, label="paper's bound (45 mm)")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / f"rms-{name}.png", dpi=90)
+        plt.close(fig)
+        for controller, profile in PAPER_FIGURES:
+            recording = runs / f"{Cell(controller, scenario, profile, 0).stem}.mcap"
+            if recording.exists():
+                paper_figure(
+                    recording,
+                    Keys(),
+                    out / f"paper-{name}-{controller}-{profile}.png",
+                    f"{name}: {controller}, {profile} profile, seed 0",
+                )
+        for profile in profiles:
+            recordings = [(c, runs / f"{Cell(c, scenario, profile, 0).stem}.mcap") for c in controllers]
+            recordings = [(c, p) for c, p in recordings if p.exists()]
+            if recordings:
+                error_figure(
+                    recordings, Keys(), out / f"error-{name}-{profile}.png", f"{name}, {profile} profile, seed 0"
+                )

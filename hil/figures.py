@@ -1,0 +1,109 @@
+"""Figures from recordings, drawn with matplotlib (no display needed)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import numpy.typing as npt
+
+from hil.keys import Keys
+from hil.messages import joint_positions, pose_position, stamp_ns
+from hil.recording import read_messages
+from hil.robot import ArmSpec, read_urdf
+
+__all__ = ["error_figure", "paper_figure"]
+
+Vector = npt.NDArray[np.float64]
+
+
+def _poses(path: Path, key: str) -> tuple[Vector, Vector]:
+    rows = sorted((stamp_ns(m.msg), pose_position(m.msg)) for m in read_messages(path, [key]))
+    if not rows:
+        return np.zeros(0), np.zeros((0, 3))
+    return np.array([r[0] for r in rows], dtype=np.float64), np.array([r[1] for r in rows])
+
+
+def paper_figure(recording: Path, keys: Keys, out: Path, title: str) -> None:
+    """The panels of the paper's Figs. 4 and 5 from one run: (a) the path in space, (b) x, y and z
+    against their references, (c) the position error, (d) the joint angles, (e) the objective g."""
+    t_ref, x_ref = _poses(recording, keys.reference_pose)
+    t_true, x_true = _poses(recording, keys.truth_ee_pose)
+    if t_ref.size < 2 or t_true.size == 0:
+        raise ValueError(f"{recording} has no reference or true pose to plot")
+    t0 = t_ref[0]
+    inside = (t_true >= t_ref[0]) & (t_true <= t_ref[-1])
+    t_true, x_true = t_true[inside], x_true[inside]
+    x_des = x_ref[np.searchsorted(t_ref, t_true, side="right") - 1]
+    t = (t_true - t0) * 1e-9
+    arm = ArmSpec.from_urdf(read_urdf())
+    joints = sorted(
+        (stamp_ns(m.msg), joint_positions(m.msg, arm.joint_names)) for m in read_messages(recording, [keys.joints])
+    )
+    t_q = (np.array([j[0] for j in joints], dtype=np.float64) - t0) * 1e-9
+    q = np.array([j[1] for j in joints])
+    status = [(stamp_ns(m.msg), m.msg.objective) for m in read_messages(recording, [keys.status])]
+    t_g = (np.array([s[0] for s in status], dtype=np.float64) - t0) * 1e-9
+    g = np.array([s[1] for s in status])
+
+    fig = plt.figure(figsize=(15, 8.5))
+    fig.suptitle(title)
+    ax = fig.add_subplot(2, 3, 1, projection="3d")
+    ax.plot(*x_des.T, "k--", lw=1, label="reference")
+    ax.plot(*x_true.T, lw=0.8, label="end-effector")
+    ax.set(xlabel="x (m)", ylabel="y (m)", zlabel="z (m)", title="(a) path")
+    ax.legend(loc="upper left", fontsize=8)
+    ax = fig.add_subplot(2, 3, 2)
+    for k, name in enumerate("xyz"):
+        ax.plot(t, x_des[:, k], "k--", lw=1)
+        ax.plot(t, x_true[:, k], lw=0.8, label=name)
+    ax.set(xlabel="t (s)", ylabel="position (m)", title="(b) position and reference (dashed)")
+    ax.legend(fontsize=8)
+    ax = fig.add_subplot(2, 3, 3)
+    for k, name in enumerate("xyz"):
+        ax.plot(t, (x_des - x_true)[:, k] * 1e3, lw=0.8, label=f"e_{name}")
+    ax.set(xlabel="t (s)", ylabel="error (mm)", title="(c) position error", ylim=(-50, 50))
+    ax.legend(fontsize=8)
+    ax = fig.add_subplot(2, 3, 4)
+    for k in range(q.shape[1] if q.size else 0):
+        ax.plot(t_q, q[:, k], lw=0.8, label=f"A{k + 1}")
+    ax.set(xlabel="t (s)", ylabel="joint angle (rad)", title="(d) joint angles", xlim=(0, t[-1]))
+    ax.legend(fontsize=7, ncol=2)
+    ax = fig.add_subplot(2, 3, 5)
+    ax.semilogy(t_g, np.maximum(g, 1e-12), lw=0.8)
+    ax.axhline(2e-3, color="r", ls=":", lw=1, label="paper's bound, 2e-3")
+    ax.set(xlabel="t (s)", ylabel="g (m^2)", title="(e) objective g at the kept configuration", xlim=(0, t[-1]))
+    ax.legend(fontsize=8)
+    ax = fig.add_subplot(2, 3, 6)
+    err = np.linalg.norm(x_des - x_true, axis=1)
+    ax.semilogy(t, np.maximum(err * 1e3, 1e-3), lw=0.8)
+    ax.set(xlabel="t (s)", ylabel="|error| (mm)", title="position error norm (true pose)")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+
+
+def error_figure(recordings: Sequence[tuple[str, Path]], keys: Keys, out: Path, title: str) -> None:
+    """Position error norm over time, one line per labelled recording."""
+    fig, ax = plt.subplots(figsize=(10, 4.5))
+    for label, recording in recordings:
+        t_ref, x_ref = _poses(recording, keys.reference_pose)
+        t_true, x_true = _poses(recording, keys.truth_ee_pose)
+        if t_ref.size < 2 or t_true.size == 0:
+            continue
+        inside = (t_true >= t_ref[0]) & (t_true <= t_ref[-1])
+        x_des = x_ref[np.searchsorted(t_ref, t_true[inside], side="right") - 1]
+        err = np.linalg.norm(x_des - x_true[inside], axis=1)
+        ax.semilogy((t_true[inside] - t_ref[0]) * 1e-9, np.maximum(err * 1e3, 1e-3), lw=0.7, label=label)
+    ax.set(xlabel="t (s)", ylabel="|error| (mm), true pose", title=title)
+    ax.legend(fontsize=8, ncol=3)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=90)
+    plt.close(fig)

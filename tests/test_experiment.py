@@ -1,0 +1,95 @@
+"""`hil experiment`: real runs into a CSV, a markdown table and figures; and the paper's figure panels."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+from pathlib import Path
+
+from hil.experiment import write_tables
+from hil.figures import paper_figure
+from hil.keys import Keys
+from tests.conftest import hil_command
+
+
+def test_a_one_cell_experiment_runs_the_default_controller_within_its_target(tmp_path: Path) -> None:
+    out = tmp_path / "matrix"
+    result = subprocess.run(
+        hil_command(
+            "experiment",
+            "--controllers",
+            "baornn-secant",
+            "--scenarios",
+            "rectangle",
+            "--profiles",
+            "default",
+            "--seeds",
+            "1",
+            "--duration",
+            "15",
+            "--out",
+            str(out),
+        ),
+        capture_output=True,
+        text=True,
+        timeout=120,
+        stdin=subprocess.DEVNULL,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    rows = list(csv.DictReader(open(out / "runs.csv")))
+    assert len(rows) == 1 and rows[0]["controller"] == "baornn-secant"
+    assert float(rows[0]["rms_error_m"]) < 0.005  # the variant's target in the default profile
+    assert float(rows[0]["max_joint_speed_ratio"]) <= 1.05
+    table = (out / "results.md").read_text()
+    assert "| default | baornn-secant |" in table and "Compute time per step" in table
+    assert (out / "rms-rectangle.png").stat().st_size > 10_000
+    assert (out / "error-rectangle-default.png").stat().st_size > 10_000
+    recording = out / "runs" / "baornn-secant-rectangle-default-s0.mcap"
+    paper_figure(recording, Keys(), tmp_path / "fig.png", "rectangle")
+    assert (tmp_path / "fig.png").stat().st_size > 50_000
+    # a second call finds the cell's summary and does not run it again
+    again = subprocess.run(
+        hil_command(
+            "experiment",
+            "--controllers",
+            "baornn-secant",
+            "--scenarios",
+            "rectangle",
+            "--profiles",
+            "default",
+            "--seeds",
+            "1",
+            "--duration",
+            "15",
+            "--out",
+            str(out),
+        ),
+        capture_output=True,
+        text=True,
+        timeout=60,
+        stdin=subprocess.DEVNULL,
+    )
+    assert again.returncode == 0 and list(csv.DictReader(open(out / "runs.csv"))) == rows
+
+
+def test_tables_give_mean_spread_and_runs_that_never_converged(tmp_path: Path) -> None:
+    base = {
+        "controller": "c",
+        "scenario": "rectangle",
+        "profile": "ideal",
+        "max_error_m": 0.01,
+        "convergence_time_s": None,
+        "motions_per_step": 1.0,
+        "iteration_rate_hz": 100.0,
+        "compute_us_per_step": 50.0,
+        "max_joint_speed_ratio": 1.0,
+    }
+    rows = [
+        {**base, "seed": s, "rms_error_m": v, "reached_time_s": r} for s, v, r in ((0, 0.001, 1.0), (1, 0.003, None))
+    ]
+    write_tables(rows, tmp_path, ["c"], ["rectangle"], ["ideal"])
+    line = next(ln for ln in (tmp_path / "results.md").read_text().splitlines() if ln.startswith("| ideal | c |"))
+    assert "2 +- 1" in line  # RMS in mm: mean 2, std 1
+    assert "never" in line and "(1 never)" in line
+    summary = list(csv.DictReader(open(tmp_path / "summary.csv")))
+    assert float(summary[0]["rms_error_m_max"]) == 0.003
