@@ -68,6 +68,7 @@ def test_the_faithful_algorithm_tracks_in_the_papers_conditions_and_not_under_sp
         ("pinv", "default", 0.001),
         ("dls", "default", 0.001),
         ("broyden", "default", 0.005),
+        ("broyden", "ideal", 0.001),  # re-probes after stalling at the singular home pose
     ],
 )
 def test_each_controller_tracks_the_rectangle_within_its_target(name: str, profile: str, bound_m: float) -> None:

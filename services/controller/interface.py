@@ -21,6 +21,7 @@ from hil.robot import ArmSpec
 
 __all__ = [
     "Controller",
+    "LimitPull",
     "Measurement",
     "Objective",
     "StepGenerator",
@@ -136,6 +137,29 @@ class Controller(Protocol):
 
     def step(self, x_r: Vector) -> StepGenerator:
         """One control step towards the reference position x_r."""
+
+
+@dataclass(frozen=True)
+class LimitPull:
+    """Remark 2's joint-limit margin for controllers with a Jacobian (estimated or modelled): joints within
+    `margin_rad` of a limit are moved back, in the null space of the task, by `gain` per radian of intrusion."""
+
+    margin_rad: float = 0.35
+    gain: float = 0.05
+    """Per step; 0 disables."""
+
+    def __post_init__(self) -> None:
+        for name, high in (("margin_rad", 1.5), ("gain", 1.0)):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0.0 <= value <= high):
+                raise ConfigError(name, f"must be within [0, {high}], got {value}")
+
+    def step(self, arm: ArmSpec, theta: Vector, J: npt.NDArray[np.float64], J_plus: npt.NDArray[np.float64]) -> Vector:
+        """The null-space motion (I - J^+ J) gain pull."""
+        if self.gain == 0:
+            return np.zeros(arm.dof)
+        null = np.eye(arm.dof) - J_plus @ J
+        return np.asarray(self.gain * (null @ joint_limit_pull(arm, theta, self.margin_rad)), dtype=np.float64)
 
 
 def joint_limit_pull(arm: ArmSpec, theta: Vector, margin_rad: float) -> Vector:

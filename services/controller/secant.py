@@ -28,12 +28,12 @@ import numpy.typing as npt
 from hil.robot import ArmSpec
 from hil.settings import check_range
 from services.controller.interface import (
+    LimitPull,
     Measurement,
     Objective,
     StepGenerator,
     StepResult,
     Vector,
-    joint_limit_pull,
     trust_region,
 )
 
@@ -65,9 +65,8 @@ class SecantParams:
     """Probe when the remembered displacements span the task space worse than this (min/max singular value)."""
     poor_prediction: float = 0.5
     """Probe when a step's displacement missed its prediction by more than this fraction."""
-    limit_margin_rad: float = 0.35
-    limit_gain: float = 0.05
-    """Null-space pull, per radian of intrusion into the margin, per step (0 disables)."""
+    limits: LimitPull = field(default_factory=LimitPull)
+    """Null-space pull away from the joint limits, on the Jacobian the memory estimates."""
     stop_rad: float = 0.05
     """Steps keep joints this far inside their limits, redistributing the motion to the others, rad."""
     objective: Objective = field(default_factory=Objective)
@@ -83,8 +82,6 @@ class SecantParams:
         check_range("ridge", self.ridge, 0.0, 10.0)
         check_range("spread", self.spread, 0.0, 1.0)
         check_range("poor_prediction", self.poor_prediction, 0.0, 100.0)
-        check_range("limit_margin_rad", self.limit_margin_rad, 0.0, 1.5, "rad")
-        check_range("limit_gain", self.limit_gain, 0.0, 1.0)
         check_range("stop_rad", self.stop_rad, 0.0, 0.5, "rad")
 
 
@@ -180,10 +177,9 @@ class BaornnSecant:
             theta, r, self._theta, self.m = probe, r_probe, probe, m
         B, D = np.array(self.directions).T, np.array(self.images).T
         dtheta = self._solve(B, D, r, theta)
-        if p.limit_gain > 0:  # Remark 2's joint-limit margin, in the estimated null space
+        if p.limits.gain > 0:  # Remark 2's joint-limit margin, in the estimated null space
             J = D @ np.linalg.pinv(B)
-            null = np.eye(arm.dof) - np.linalg.pinv(J) @ J
-            dtheta = dtheta + p.limit_gain * null @ joint_limit_pull(arm, theta, p.limit_margin_rad)
+            dtheta = dtheta + p.limits.step(arm, theta, J, np.linalg.pinv(J))
         target = P(theta + trust_region(dtheta, p.max_step_rad))
         m = yield target
         motions += 1
