@@ -22,6 +22,7 @@ import numpy as np
 
 from hil.errors import ConfigError, HilError
 from hil.keys import Keys
+from hil.summary import summarize
 
 __all__ = ["METRICS", "Cell", "add_arguments", "run"]
 
@@ -34,6 +35,7 @@ METRICS: Final = (
     ("iteration_rate_hz", "steps/s", 1.0),
     ("compute_us_per_step", "compute/step (us)", 1.0),
     ("max_joint_speed_ratio", "fastest joint / limit", 1.0),
+    ("max_objective", "max g (m^2)", 1.0),
 )
 
 
@@ -78,9 +80,12 @@ def _free_port() -> int:
 
 def _run_cell(cell: Cell, duration: float, runs: Path) -> dict[str, Any]:
     summary = runs / f"{cell.stem}.json"
-    if summary.exists():
-        return dict(json.loads(summary.read_text()))
     record = runs / f"{cell.stem}.mcap"
+    if summary.exists():  # a finished cell: its figures again from the recording, with this version's summary
+        report = dict(json.loads(summary.read_text()))
+        if record.exists():
+            report.update(summarize(record, Keys()).to_json())
+        return report
     argv = [
         sys.executable,
         "-m",

@@ -13,6 +13,7 @@ import numpy as np
 import numpy.typing as npt
 
 from hil.keys import Keys
+from hil.kinematics import Kinematics
 from hil.messages import joint_positions, pose_position, stamp_ns
 from hil.recording import read_messages
 from hil.robot import ArmSpec, read_urdf
@@ -20,6 +21,9 @@ from hil.robot import ArmSpec, read_urdf
 __all__ = ["error_figure", "paper_figure"]
 
 Vector = npt.NDArray[np.float64]
+
+LINK_SNAPSHOTS = 12
+"""Arm configurations drawn in panel (a)."""
 
 
 def _poses(path: Path, key: str) -> tuple[Vector, Vector]:
@@ -30,8 +34,9 @@ def _poses(path: Path, key: str) -> tuple[Vector, Vector]:
 
 
 def paper_figure(recording: Path, keys: Keys, out: Path, title: str) -> None:
-    """The panels of the paper's Figs. 4 and 5 from one run: (a) the path in space, (b) x, y and z
-    against their references, (c) the position error, (d) the joint angles, (e) the objective g."""
+    """The panels of the paper's Figs. 4 and 5 from one run: (a) the links' motion and the path in space,
+    (b) x, y and z against their references, (c) the joint angles, (d) the position error, (e) the
+    objective g; and the error norm on a log scale."""
     t_ref, x_ref = _poses(recording, keys.reference_pose)
     t_true, x_true = _poses(recording, keys.truth_ee_pose)
     if t_ref.size < 2 or t_true.size == 0:
@@ -54,26 +59,31 @@ def paper_figure(recording: Path, keys: Keys, out: Path, title: str) -> None:
     fig = plt.figure(figsize=(15, 8.5))
     fig.suptitle(title)
     ax = fig.add_subplot(2, 3, 1, projection="3d")
+    kin = Kinematics(read_urdf())
+    for k in np.linspace(0, len(q) - 1, LINK_SNAPSHOTS).astype(int) if q.size else []:
+        oMlinks = np.array([oMlink.translation for oMlink in kin.link_poses(q[k])])
+        ax.plot(*oMlinks.T, color="0.6", lw=0.7, marker=".", ms=2)
     ax.plot(*x_des.T, "k--", lw=1, label="reference")
     ax.plot(*x_true.T, lw=0.8, label="end-effector")
-    ax.set(xlabel="x (m)", ylabel="y (m)", zlabel="z (m)", title="(a) path")
+    ax.set(xlabel="x (m)", ylabel="y (m)", zlabel="z (m)", title="(a) link motion and path")
+    ax.set_aspect("equal")
     ax.legend(loc="upper left", fontsize=8)
     ax = fig.add_subplot(2, 3, 2)
     for k, name in enumerate("xyz"):
         ax.plot(t, x_des[:, k], "k--", lw=1)
         ax.plot(t, x_true[:, k], lw=0.8, label=name)
-    ax.set(xlabel="t (s)", ylabel="position (m)", title="(b) position and reference (dashed)")
+    ax.set(xlabel="t (s)", ylabel="position (m)", title="(b) end-effector and reference (dashed)")
     ax.legend(fontsize=8)
     ax = fig.add_subplot(2, 3, 3)
-    for k, name in enumerate("xyz"):
-        ax.plot(t, (x_des - x_true)[:, k] * 1e3, lw=0.8, label=f"e_{name}")
-    ax.set(xlabel="t (s)", ylabel="error (mm)", title="(c) position error", ylim=(-50, 50))
-    ax.legend(fontsize=8)
-    ax = fig.add_subplot(2, 3, 4)
     for k in range(q.shape[1] if q.size else 0):
         ax.plot(t_q, q[:, k], lw=0.8, label=f"A{k + 1}")
-    ax.set(xlabel="t (s)", ylabel="joint angle (rad)", title="(d) joint angles", xlim=(0, t[-1]))
+    ax.set(xlabel="t (s)", ylabel="joint angle (rad)", title="(c) joint angles", xlim=(0, t[-1]))
     ax.legend(fontsize=7, ncol=2)
+    ax = fig.add_subplot(2, 3, 4)
+    for k, name in enumerate("xyz"):
+        ax.plot(t, (x_des - x_true)[:, k] * 1e3, lw=0.8, label=f"e_{name}")
+    ax.set(xlabel="t (s)", ylabel="error (mm)", title="(d) position error", ylim=(-50, 50))
+    ax.legend(fontsize=8)
     ax = fig.add_subplot(2, 3, 5)
     ax.semilogy(t_g, np.maximum(g, 1e-12), lw=0.8)
     ax.axhline(2e-3, color="r", ls=":", lw=1, label="paper's bound, 2e-3")

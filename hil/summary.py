@@ -47,6 +47,8 @@ class RunSummary:
     """Arm motions per control step, mean over the run."""
     compute_us_per_step: float | None = None
     """Time the controller computed per step, in-process, mean over the run, us."""
+    max_objective: float | None = None
+    """Largest objective g (m^2) the controller reported over the steady state; the paper bounds it by 2e-3."""
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -96,6 +98,9 @@ def summarize(path: str | Path, keys: Keys) -> RunSummary:
     iterations = int(np.count_nonzero(during))
     motions = np.array([s.motions for s in status], dtype=np.float64)[during]
     compute = np.array([s.compute_time for s in status], dtype=np.float64)[during]
+    objective = np.array([s.objective for s in status], dtype=np.float64)[
+        during & (status_t >= t0 + STEADY_STATE_FROM * (t_ref[-1] - t0))
+    ]
     return RunSummary(
         duration_s=duration,
         rms_error_m=float(math.sqrt(np.mean(steady**2))) if steady.size else None,
@@ -109,6 +114,7 @@ def summarize(path: str | Path, keys: Keys) -> RunSummary:
         max_joint_speed_ratio=joint_speed_ratio(path, keys),
         motions_per_step=float(motions.mean()) if motions.size else None,
         compute_us_per_step=float(compute.mean() * 1e6) if compute.size else None,
+        max_objective=float(objective.max()) if objective.size else None,
     )
 
 

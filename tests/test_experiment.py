@@ -83,6 +83,7 @@ def test_tables_give_mean_spread_and_runs_that_never_converged(tmp_path: Path) -
         "iteration_rate_hz": 100.0,
         "compute_us_per_step": 50.0,
         "max_joint_speed_ratio": 1.0,
+        "max_objective": 1e-4,
     }
     rows = [
         {**base, "seed": s, "rms_error_m": v, "reached_time_s": r} for s, v, r in ((0, 0.001, 1.0), (1, 0.003, None))
