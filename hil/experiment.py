@@ -81,10 +81,11 @@ def _free_port() -> int:
 def _run_cell(cell: Cell, duration: float, runs: Path) -> dict[str, Any]:
     summary = runs / f"{cell.stem}.json"
     record = runs / f"{cell.stem}.mcap"
-    if summary.exists():  # a finished cell: its figures again from the recording, with this version's summary
+    if summary.exists():  # a finished cell; one summarised by an older version is summarised again
         report = dict(json.loads(summary.read_text()))
-        if record.exists():
+        if record.exists() and any(metric not in report for metric, _, _ in METRICS):
             report.update(summarize(record, Keys()).to_json())
+            summary.write_text(json.dumps(report, indent=2) + "\n")
         return report
     argv = [
         sys.executable,
@@ -188,7 +189,7 @@ def run(args: argparse.Namespace) -> int:
     write_tables(rows, out, controllers, scenarios, profiles)
     write_figures(rows, out, runs, controllers, scenarios, profiles)
     with open(out / "results.md", "a") as f:
-        f.write("\n".join(compute_table(controllers)) + "\n")
+        f.write("\n" + "\n".join(compute_table(controllers)) + "\n")
     if failures:
         (out / "failures.txt").write_text("\n".join(failures) + "\n")
         print(f"{len(failures)} run(s) failed: {out / 'failures.txt'}")

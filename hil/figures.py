@@ -15,8 +15,9 @@ import numpy.typing as npt
 from hil.keys import Keys
 from hil.kinematics import Kinematics
 from hil.messages import joint_positions, pose_position, stamp_ns
-from hil.recording import read_messages
+from hil.recording import RecordedMessage, read_by_key
 from hil.robot import ArmSpec, read_urdf
+from hil.summary import STEADY_STATE_FROM
 
 __all__ = ["error_figure", "paper_figure"]
 
@@ -26,8 +27,8 @@ LINK_SNAPSHOTS = 12
 """Arm configurations drawn in panel (a)."""
 
 
-def _poses(path: Path, key: str) -> tuple[Vector, Vector]:
-    rows = sorted((stamp_ns(m.msg), pose_position(m.msg)) for m in read_messages(path, [key]))
+def _poses(messages: list[RecordedMessage]) -> tuple[Vector, Vector]:
+    rows = sorted(((stamp_ns(m.msg), pose_position(m.msg)) for m in messages), key=lambda r: r[0])
     if not rows:
         return np.zeros(0), np.zeros((0, 3))
     return np.array([r[0] for r in rows], dtype=np.float64), np.array([r[1] for r in rows])
@@ -37,8 +38,9 @@ def paper_figure(recording: Path, keys: Keys, out: Path, title: str) -> None:
     """The panels of the paper's Figs. 4 and 5 from one run: (a) the links' motion and the path in space,
     (b) x, y and z against their references, (c) the joint angles, (d) the position error, (e) the
     objective g; and the error norm on a log scale."""
-    t_ref, x_ref = _poses(recording, keys.reference_pose)
-    t_true, x_true = _poses(recording, keys.truth_ee_pose)
+    recorded = read_by_key(recording, [keys.reference_pose, keys.truth_ee_pose, keys.joints, keys.status])
+    t_ref, x_ref = _poses(recorded[keys.reference_pose])
+    t_true, x_true = _poses(recorded[keys.truth_ee_pose])
     if t_ref.size < 2 or t_true.size == 0:
         raise ValueError(f"{recording} has no reference or true pose to plot")
     t0 = t_ref[0]
@@ -48,11 +50,12 @@ def paper_figure(recording: Path, keys: Keys, out: Path, title: str) -> None:
     t = (t_true - t0) * 1e-9
     arm = ArmSpec.from_urdf(read_urdf())
     joints = sorted(
-        (stamp_ns(m.msg), joint_positions(m.msg, arm.joint_names)) for m in read_messages(recording, [keys.joints])
+        ((stamp_ns(m.msg), joint_positions(m.msg, arm.joint_names)) for m in recorded[keys.joints]),
+        key=lambda j: j[0],
     )
     t_q = (np.array([j[0] for j in joints], dtype=np.float64) - t0) * 1e-9
     q = np.array([j[1] for j in joints])
-    status = [(stamp_ns(m.msg), m.msg.objective) for m in read_messages(recording, [keys.status])]
+    status = sorted((stamp_ns(m.msg), m.msg.objective) for m in recorded[keys.status])
     t_g = (np.array([s[0] for s in status], dtype=np.float64) - t0) * 1e-9
     g = np.array([s[1] for s in status])
 
@@ -82,7 +85,9 @@ def paper_figure(recording: Path, keys: Keys, out: Path, title: str) -> None:
     ax = fig.add_subplot(2, 3, 4)
     for k, name in enumerate("xyz"):
         ax.plot(t, (x_des - x_true)[:, k] * 1e3, lw=0.8, label=f"e_{name}")
-    ax.set(xlabel="t (s)", ylabel="error (mm)", title="(d) position error", ylim=(-50, 50))
+    ax.set(xlabel="t (s)", ylabel="error (mm)", title="(d) position error")
+    if np.abs(x_des - x_true)[t >= STEADY_STATE_FROM * t[-1]].max(initial=0.0) < 0.05:
+        ax.set_ylim(-50, 50)  # the transient from home (about 1 m) would hide the steady state
     ax.legend(fontsize=8)
     ax = fig.add_subplot(2, 3, 5)
     ax.semilogy(t_g, np.maximum(g, 1e-12), lw=0.8)
@@ -103,8 +108,9 @@ def error_figure(recordings: Sequence[tuple[str, Path]], keys: Keys, out: Path, 
     """Position error norm over time, one line per labelled recording."""
     fig, ax = plt.subplots(figsize=(10, 4.5))
     for label, recording in recordings:
-        t_ref, x_ref = _poses(recording, keys.reference_pose)
-        t_true, x_true = _poses(recording, keys.truth_ee_pose)
+        recorded = read_by_key(recording, [keys.reference_pose, keys.truth_ee_pose])
+        t_ref, x_ref = _poses(recorded[keys.reference_pose])
+        t_true, x_true = _poses(recorded[keys.truth_ee_pose])
         if t_ref.size < 2 or t_true.size == 0:
             continue
         inside = (t_true >= t_ref[0]) & (t_true <= t_ref[-1])

@@ -13,7 +13,7 @@ from mcap.reader import make_reader
 from hil.codec import codec
 from hil.errors import RecordingError
 
-__all__ = ["RecordedMessage", "message_counts", "metadata", "read_messages"]
+__all__ = ["RecordedMessage", "message_counts", "metadata", "read_by_key", "read_messages"]
 
 
 @dataclass(frozen=True)
@@ -45,6 +45,29 @@ def read_messages(path: str | Path, keys: Iterable[str]) -> Iterator[RecordedMes
                 )
     except (OSError, McapError) as exc:
         raise RecordingError(f"cannot read {path}: {exc}") from None
+
+
+def read_by_key(path: str | Path, keys: Iterable[str]) -> dict[str, list[RecordedMessage]]:
+    """Decoded messages on `keys`, per key in file order, in one pass over the file."""
+    wanted = list(keys)
+    by_key: dict[str, list[RecordedMessage]] = {k: [] for k in wanted}
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            for schema, channel, message in reader.iter_messages(
+                topics=[_topic(k) for k in wanted], log_time_order=False
+            ):
+                if schema is None:
+                    continue
+                key = channel.topic[1:]
+                by_key[key].append(
+                    RecordedMessage(
+                        key, message.log_time, message.publish_time, codec(schema.name).decode(message.data, key)
+                    )
+                )
+    except (OSError, McapError) as exc:
+        raise RecordingError(f"cannot read {path}: {exc}") from None
+    return by_key
 
 
 def message_counts(path: str | Path) -> dict[str, int]:

@@ -13,7 +13,7 @@ import numpy.typing as npt
 from hil.errors import MessageError
 from hil.keys import Keys
 from hil.messages import joint_positions, pose_position, stamp_ns
-from hil.recording import message_counts, read_messages
+from hil.recording import RecordedMessage, message_counts, read_by_key
 from hil.robot import ArmSpec, read_urdf
 
 __all__ = ["CONVERGENCE_THRESHOLD_M", "STEADY_STATE_FROM", "RunSummary", "summarize", "tracking_error"]
@@ -71,28 +71,28 @@ def convergence_time(t: Vector, err: Vector, threshold: float = CONVERGENCE_THRE
     return float(t[last + 1]) if last + 1 < t.size else None
 
 
-def _stamped_positions(path: str | Path, key: str) -> tuple[Vector, Vector]:
-    rows = [(stamp_ns(m.msg), pose_position(m.msg)) for m in read_messages(path, [key])]
+def _stamped_positions(messages: list[RecordedMessage]) -> tuple[Vector, Vector]:
+    rows = sorted(((stamp_ns(m.msg), pose_position(m.msg)) for m in messages), key=lambda r: r[0])
     if not rows:
         return np.zeros(0), np.zeros((0, 3))
-    order = np.argsort([r[0] for r in rows], kind="stable")
-    return np.array([rows[i][0] for i in order], dtype=np.float64), np.array([rows[i][1] for i in order])
+    return np.array([r[0] for r in rows], dtype=np.float64), np.array([r[1] for r in rows])
 
 
 def summarize(path: str | Path, keys: Keys) -> RunSummary:
     """Figures of the run recorded at `path`; the error is taken on the emulator's true pose when the
     recording has it, else (an external arm) on the measured pose."""
     counts = message_counts(path)
-    t_ref, x_ref = _stamped_positions(path, keys.reference_pose)
     truth = keys.truth_ee_pose if counts.get(keys.truth_ee_pose) else keys.ee_pose
-    t_true, x_true = _stamped_positions(path, truth)
+    recorded = read_by_key(path, [keys.reference_pose, truth, keys.status, keys.robot_description, keys.joints])
+    t_ref, x_ref = _stamped_positions(recorded[keys.reference_pose])
+    t_true, x_true = _stamped_positions(recorded[truth])
     if t_ref.size < 2 or t_true.size == 0:
         return RunSummary(0.0, None, None, None, None, 0.0, 0, counts, truth)
     t0 = t_ref[0]
     duration = (t_ref[-1] - t0) * 1e-9
     t, err = tracking_error((t_ref - t0) * 1e-9, x_ref, (t_true - t0) * 1e-9, x_true)
     steady = err[t >= STEADY_STATE_FROM * duration]
-    status = [m.msg for m in read_messages(path, [keys.status])]
+    status = [m.msg for m in recorded[keys.status]]
     status_t = np.array([stamp_ns(s) for s in status], dtype=np.float64)
     during = (status_t >= t0) & (status_t <= t_ref[-1])
     iterations = int(np.count_nonzero(during))
@@ -111,7 +111,7 @@ def summarize(path: str | Path, keys: Keys) -> RunSummary:
         iterations=iterations,
         recorded_messages=counts,
         error_key=truth,
-        max_joint_speed_ratio=joint_speed_ratio(path, keys),
+        max_joint_speed_ratio=_joint_speed_ratio(recorded[keys.robot_description], recorded[keys.joints]),
         motions_per_step=float(motions.mean()) if motions.size else None,
         compute_us_per_step=float(compute.mean() * 1e6) if compute.size else None,
         max_objective=float(objective.max()) if objective.size else None,
@@ -123,10 +123,14 @@ def joint_speed_ratio(path: str | Path, keys: Keys) -> float | None:
 
     Limits come from the URDF recorded on robot_description (the project's iiwa 14 if none was).
     """
-    descriptions = [m.msg.data for m in read_messages(path, [keys.robot_description])]
-    arm = ArmSpec.from_urdf(descriptions[0] if descriptions else read_urdf())
+    recorded = read_by_key(path, [keys.robot_description, keys.joints])
+    return _joint_speed_ratio(recorded[keys.robot_description], recorded[keys.joints])
+
+
+def _joint_speed_ratio(descriptions: list[RecordedMessage], joints: list[RecordedMessage]) -> float | None:
+    arm = ArmSpec.from_urdf(descriptions[0].msg.data if descriptions else read_urdf())
     samples = []
-    for m in read_messages(path, [keys.joints]):
+    for m in joints:
         try:
             samples.append((stamp_ns(m.msg), joint_positions(m.msg, arm.joint_names)))
         except MessageError:

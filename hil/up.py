@@ -320,6 +320,8 @@ def _format(summary: RunSummary, record: Path) -> str:
         f"controller: {summary.iterations} steps, {summary.iteration_rate_hz:.1f} steps/s"
         + (f", {summary.motions_per_step:.2f} motions/step" if summary.motions_per_step is not None else "")
         + (f", {summary.compute_us_per_step:.0f} us compute/step" if summary.compute_us_per_step is not None else ""),
+        "largest objective g over the last 80%: "
+        + ("n/a" if summary.max_objective is None else f"{summary.max_objective:.3g} m^2 (the paper's bound: 2e-3)"),
         "fastest joint: "
         + (
             "n/a"
