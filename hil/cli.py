@@ -21,6 +21,7 @@ SERVICES = {
     "controller": "services.controller.service",
     "recorder": "services.recorder.service",
     "relay": "services.relay.service",
+    "replay": "services.replay.service",
 }
 """`hil` subcommand to the module of the service it runs; each has add_arguments, config_from_args, main."""
 

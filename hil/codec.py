@@ -12,7 +12,7 @@ from rosbags.typesys.store import Typestore
 from hil.errors import DecodeError
 from schemas import msg_files
 
-__all__ = ["Codec", "MsgType", "codec", "header_stamp_ns", "msgdef", "typestore"]
+__all__ = ["Codec", "MsgType", "codec", "header_stamp_ns", "msgdef", "typestore", "with_header_stamp"]
 
 
 _STAMP = struct.Struct("<iI")
@@ -78,3 +78,10 @@ def header_stamp_ns(payload: bytes) -> int | None:
         return None
     sec, nanosec = _STAMP.unpack_from(payload, 4)
     return sec * 1_000_000_000 + nanosec if nanosec < 1_000_000_000 else None
+
+
+def with_header_stamp(payload: bytes, stamp_ns: int) -> bytes:
+    """The message with its std_msgs/Header stamp replaced; unchanged if it has none."""
+    if header_stamp_ns(payload) is None:
+        return payload
+    return payload[:4] + _STAMP.pack(*divmod(stamp_ns, 1_000_000_000)) + payload[4 + _STAMP.size :]

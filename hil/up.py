@@ -69,6 +69,8 @@ class Plan:
     controller: str = DEFAULT_CONTROLLER
     controller_config: str | None = None
     lead_s: float = 0.0
+    replay: str | None = None
+    """A recording whose reference stands in for the trajectory service."""
 
 
 COMPOSE_PLAN: Final = Plan(
@@ -102,6 +104,8 @@ def service_argv(name: str, plan: Plan) -> list[str]:
         extra += ["--lead", str(plan.lead_s)] if plan.lead_s else []
         return ["controller", *bus, "--controller", plan.controller, "--seed", str(plan.seed), *extra]
     if name == "trajectory":
+        if plan.replay:
+            return ["replay", *bus, plan.replay, "--replace", "trajectory", "--no-progress"]
         return ["trajectory", *bus, "--scenario", plan.scenario]
     raise ValueError(f"unknown service {name!r}")
 
@@ -148,6 +152,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--controller-config", metavar="FILE", help="TOML or YAML file of controller hyper-parameters")
     parser.add_argument("--lead", type=float, default=0.0, help="aim at the reference this far ahead, s (default 0)")
+    parser.add_argument(
+        "--replay-reference",
+        metavar="REC.mcap",
+        help="drive the live controller and arm with the reference recorded in REC.mcap instead of --scenario",
+    )
     parser.add_argument(
         "--match",
         choices=MATCHING,
@@ -350,8 +359,10 @@ def run(args: argparse.Namespace) -> int:
         load_profile(args.profile, args.config)  # refuse a bad profile before starting anything
     if args.controller_config:
         override(ControllerSettings(), read_settings(args.controller_config))  # and bad hyper-parameters
+    if args.replay_reference and not Path(args.replay_reference).is_file():
+        raise ConfigError("replay-reference", f"{args.replay_reference}: no such file")
     metadata = {
-        "scenario": args.scenario,
+        "scenario": f"replay:{args.replay_reference}" if args.replay_reference else args.scenario,
         "seed": str(args.seed),
         "controller": args.controller,
         "duration_s": str(args.duration),
@@ -378,6 +389,7 @@ def run(args: argparse.Namespace) -> int:
         controller=args.controller,
         controller_config=str(Path(args.controller_config).resolve()) if args.controller_config else None,
         lead_s=args.lead,
+        replay=str(Path(args.replay_reference).resolve()) if args.replay_reference else None,
     )
     bus = BusConfig(ns=plan.ns, connect=(plan.connect,), key_map=plan.key_map)  # validates namespace and key map
     log_dir = record.with_name(record.stem + "-logs")

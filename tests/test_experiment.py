@@ -14,22 +14,12 @@ from tests.conftest import hil_command
 
 def test_a_one_cell_experiment_runs_the_default_controller_within_its_target(tmp_path: Path) -> None:
     out = tmp_path / "matrix"
+    one_cell = hil_command(
+        "experiment", "--controllers", "baornn-secant", "--scenarios", "rectangle", "--profiles", "default",
+        "--seeds", "1", "--duration", "15", "--out", str(out),
+    )  # fmt: skip
     result = subprocess.run(
-        hil_command(
-            "experiment",
-            "--controllers",
-            "baornn-secant",
-            "--scenarios",
-            "rectangle",
-            "--profiles",
-            "default",
-            "--seeds",
-            "1",
-            "--duration",
-            "15",
-            "--out",
-            str(out),
-        ),
+        one_cell,
         capture_output=True,
         text=True,
         timeout=120,
@@ -49,21 +39,7 @@ def test_a_one_cell_experiment_runs_the_default_controller_within_its_target(tmp
     assert (tmp_path / "fig.png").stat().st_size > 50_000
     # a second call finds the cell's summary and does not run it again
     again = subprocess.run(
-        hil_command(
-            "experiment",
-            "--controllers",
-            "baornn-secant",
-            "--scenarios",
-            "rectangle",
-            "--profiles",
-            "default",
-            "--seeds",
-            "1",
-            "--duration",
-            "15",
-            "--out",
-            str(out),
-        ),
+        one_cell,
         capture_output=True,
         text=True,
         timeout=60,

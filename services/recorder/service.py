@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
@@ -20,8 +21,8 @@ from services.recorder.sink import McapSink
 __all__ = ["RecorderConfig", "add_arguments", "config_from_args", "main", "resolve_output"]
 
 NAME = "recorder"
-DRAIN_PERIOD_S = 0.001
-INBOX_CAPACITY = 1 << 16
+DRAIN_PERIOD_S = 0.005
+"""How often received samples are written; each is stamped with its log time on receipt."""
 
 
 @dataclass(frozen=True)
@@ -80,19 +81,24 @@ def main(config: RecorderConfig, bus: BusConfig, stop: threading.Event, clock: C
     keys = bus.keys()
     with open_session(bus) as session, _create(path, config.force) as stream:
         sink = McapSink(stream, keys, config.metadata)
-        subscribers = [
-            session.declare_subscriber(k, zenoh.handlers.FifoChannel(INBOX_CAPACITY)) for k in keys.subscriptions
-        ]
+        inbox: deque[tuple[int, str, bytes, bytes | None]] = deque()
+
+        def receive(sample: zenoh.Sample) -> None:
+            # Zenoh's thread: stamp the receipt and hand the bytes over, nothing more
+            raw = sample.attachment
+            inbox.append(
+                (clock.now_ns(), str(sample.key_expr), sample.payload.to_bytes(), raw.to_bytes() if raw else None)
+            )
+
+        _subscribers = [session.declare_subscriber(k, receive) for k in keys.subscriptions]
         _token = session.liveliness().declare_token(keys.alive(NAME))
         log.info("recording %s into %s", ", ".join(keys.subscriptions), path)
 
         def drain() -> None:
-            log_time = clock.now_ns()
-            for subscriber in subscribers:
-                while (sample := subscriber.try_recv()) is not None:
-                    raw = sample.attachment
-                    att = Attachment.from_bytes(raw.to_bytes() if raw is not None else None)
-                    sink.write(str(sample.key_expr), log_time, sample.payload.to_bytes(), att.seq if att else None)
+            while inbox:
+                log_time, key, payload, raw = inbox.popleft()
+                att = Attachment.from_bytes(raw)
+                sink.write(key, log_time, payload, att.seq if att else None)
 
         try:
             while not stop.wait(DRAIN_PERIOD_S):

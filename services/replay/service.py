@@ -1,0 +1,227 @@
+"""The replay process: republishes a recording on Zenoh with its original timing, or faster, slower,
+in a loop, cut, filtered, under another namespace, or only one service's messages (`--replace`) so
+that the rest of the system runs live against them."""
+
+from __future__ import annotations
+
+import argparse
+import array
+import queue
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import zenoh
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+
+from hil.bus import Attachment, BusConfig, open_session
+from hil.clock import Clock, RealClock
+from hil.codec import header_stamp_ns, with_header_stamp
+from hil.errors import RecordingError
+from hil.keys import DEFAULT_NS, TOPICS, Keys
+from hil.runtime import setup_logging
+from services.replay.plan import RawMessage, ReplayPlan
+
+__all__ = ["ReplayConfig", "add_arguments", "config_from_args", "main", "recorded_namespace"]
+
+NAME = "replay"
+PROGRESS_PERIOD_S = 0.5
+READ_AHEAD = 200_000
+"""Messages decoded ahead of their time (tens of MB at most); the clock starts once this many, or all, are
+ready, so a selection that fits is not decoded while it is replayed, beside live services."""
+SWITCH_INTERVAL_S = 0.0002
+"""The interpreter's thread switch interval: the reader must not hold up a due message by more than this."""
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    recording: str
+    plan: ReplayPlan
+    loop: bool = False
+    progress: bool = True
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("recording", help="MCAP file to replay")
+    parser.add_argument(
+        "--rate", type=float, default=1.0, help="speed over the original timing; 0: as fast as possible"
+    )
+    parser.add_argument("--loop", action="store_true", help="start again at the end, until stopped")
+    parser.add_argument("--start", type=float, default=0.0, help="seconds from the beginning to start at")
+    parser.add_argument("--end", type=float, help="seconds from the beginning to stop at")
+    parser.add_argument(
+        "--filter", action="append", default=[], metavar="GLOB", help="only keys matching this pattern, repeatable"
+    )
+    parser.add_argument(
+        "--replace", help="replay only this service's messages (trajectory, controller, emulator) and stand in for it"
+    )
+    parser.add_argument(
+        "--restamp",
+        action="store_true",
+        help="move header stamps into the replay's time (implied by --replace, for live services)",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="do not print progress")
+
+
+def config_from_args(args: argparse.Namespace) -> ReplayConfig:
+    plan = ReplayPlan(
+        rate=args.rate,
+        start_s=args.start,
+        end_s=args.end,
+        key_globs=tuple(args.filter),
+        replace=args.replace,
+        restamp=args.restamp or args.replace is not None,
+    )
+    return ReplayConfig(args.recording, plan, loop=args.loop, progress=not args.no_progress)
+
+
+def _span(path: str) -> tuple[list[str], int, int]:
+    """Recorded keys and the first and last log times, from the summary."""
+    try:
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+    except (OSError, McapError) as exc:
+        raise RecordingError(f"cannot read {path}: {exc}") from None
+    if summary is None or summary.statistics is None:
+        raise RecordingError(f"{path} has no summary section; run `hil recover` on it first")
+    stats = summary.statistics
+    if stats.message_count == 0:
+        raise RecordingError(f"{path} holds no messages")
+    return [c.topic[1:] for c in summary.channels.values()], stats.message_start_time, stats.message_end_time
+
+
+def _messages(path: str, keys: list[str]) -> Iterator[RawMessage]:
+    try:
+        with open(path, "rb") as f:
+            for _, channel, message in make_reader(f).iter_messages(
+                topics=["/" + k for k in keys], log_time_order=True
+            ):
+                yield RawMessage(channel.topic[1:], message.log_time, message.sequence, message.data)
+    except (OSError, McapError) as exc:
+        raise RecordingError(f"cannot read {path}: {exc}") from None
+
+
+def _read_ahead(messages: Iterator[RawMessage], stop: threading.Event) -> Iterator[RawMessage]:
+    """The messages, decoded by a thread that keeps up to READ_AHEAD of them ready: decompressing a
+    chunk takes tens of milliseconds, which would otherwise stall the messages due meanwhile."""
+    ready: queue.Queue[RawMessage | BaseException | None] = queue.Queue(READ_AHEAD)
+
+    def read() -> None:
+        try:
+            for m in messages:
+                while not stop.is_set():
+                    try:
+                        ready.put(m, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            ready.put(None)
+        except BaseException as exc:  # handed to the publishing thread, which reports it
+            ready.put(exc)
+
+    reader = threading.Thread(target=read, name="replay-reader", daemon=True)
+    reader.start()
+    while not ready.full() and reader.is_alive() and not stop.wait(0.01):
+        pass
+    while not stop.is_set():
+        try:
+            item = ready.get(timeout=0.1)
+        except queue.Empty:
+            continue
+        if item is None:
+            return
+        if isinstance(item, BaseException):
+            raise item
+        yield item
+
+
+def recorded_namespace(keys: list[str]) -> str:
+    """The namespace the recording's contract keys live under (the default if none is found)."""
+    for key in keys:
+        for topic in TOPICS:
+            if key.endswith("/" + topic.suffix):
+                return key[: -len(topic.suffix) - 1]
+    return DEFAULT_NS
+
+
+class _Progress:
+    def __init__(self, total_s: float, enabled: bool) -> None:
+        self.total_s, self.enabled, self.last = total_s, enabled and sys.stderr.isatty(), 0.0
+
+    def show(self, done_s: float, count: int, final: bool = False) -> None:
+        now = time.monotonic()
+        if not self.enabled or (not final and now - self.last < PROGRESS_PERIOD_S):
+            return
+        self.last = now
+        share = min(done_s / self.total_s, 1.0) if self.total_s > 0 else 1.0
+        bar = "#" * round(30 * share)
+        print(f"\rreplay [{bar:<30}] {done_s:6.1f}/{self.total_s:.1f} s  {count} messages", end="", file=sys.stderr)
+        if final:
+            print(file=sys.stderr)
+
+
+def main(config: ReplayConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
+    log = setup_logging(NAME)
+    clock = clock or RealClock()
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    if not Path(config.recording).is_file():
+        raise RecordingError(f"{config.recording}: no such file")
+    recorded, first_ns, last_ns = _span(config.recording)
+    from_ns = recorded_namespace(recorded)
+    plan = ReplayPlan(
+        rate=config.plan.rate,
+        start_s=config.plan.start_s,
+        end_s=config.plan.end_s,
+        key_globs=config.plan.key_globs,
+        from_ns=from_ns,
+        to_ns=bus.ns if bus.ns != from_ns else None,
+        replace=config.plan.replace,
+        keys=Keys(from_ns),
+        restamp=config.plan.restamp,
+    )
+    end_s = (last_ns - first_ns) * 1e-9 if plan.end_s is None else min(plan.end_s, (last_ns - first_ns) * 1e-9)
+    total_s = (end_s - plan.start_s) / plan.rate if plan.rate else 0.0
+    selected = [k for k in recorded if plan.wanted(k)]
+    if not selected:
+        raise RecordingError(f"{config.recording}: no recorded key is selected (keys: {', '.join(sorted(recorded))})")
+    with open_session(bus) as session:
+        publishers = {
+            plan.rename(k): session.declare_publisher(plan.rename(k), congestion_control=zenoh.CongestionControl.BLOCK)
+            for k in selected
+        }
+        _token = session.liveliness().declare_token(Keys(bus.ns).alive(plan.replace or NAME))
+        log.info("replaying %s: %d keys at rate %g", config.recording, len(publishers), plan.rate)
+        progress = _Progress(total_s, config.progress)
+        count, lateness = 0, array.array("d")
+        while True:
+            started: float | None = None
+            for m in plan.schedule(_read_ahead(_messages(config.recording, selected), stop), first_ns):
+                if started is None:  # the clock starts with the first message ready
+                    started = time.monotonic() - m.due_s
+                    recording_start_ns, replay_start_ns = m.log_time_ns, clock.now_ns()
+                if (wait := started + m.due_s - time.monotonic()) > 0 and stop.wait(wait):
+                    break
+                payload = m.payload
+                if plan.restamp and (stamp := header_stamp_ns(payload)) is not None:
+                    payload = with_header_stamp(payload, plan.restamped(stamp, recording_start_ns, replay_start_ns))
+                publishers[m.key].put(payload, attachment=Attachment(m.sequence).to_bytes())
+                lateness.append(time.monotonic() - started - m.due_s)
+                count += 1
+                progress.show(m.due_s, count)
+            if stop.is_set() or not config.loop:
+                break
+        progress.show(total_s, count, final=True)
+    late_ms = np.percentile(lateness, [50, 99, 100]) * 1e3 if lateness else np.zeros(3)
+    log.info(
+        "replayed %d messages; published after their time by %.3f ms (median), %.3f ms (p99), %.3f ms (max)",
+        count,
+        *late_ms,
+    )
+    return 0
