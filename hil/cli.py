@@ -40,8 +40,10 @@ def build_parser() -> argparse.ArgumentParser:
     from hil import up
 
     up.add_arguments(sub.add_parser("up", help="run the whole system locally and summarise the run"))
-    from hil import experiment
+    from hil import analyze, experiment, recover
 
+    analyze.add_arguments(sub.add_parser("analyze", help="summaries, figures and a report from recordings"))
+    recover.add_arguments(sub.add_parser("recover", help="every complete chunk of a broken recording, re-indexed"))
     experiment.add_arguments(sub.add_parser("experiment", help="run a matrix of real runs and tabulate them"))
     add_bus_arguments(sub.add_parser("router", help="run a Zenoh router"), mode="router")
     conformance = sub.add_parser("conformance", help="check an arm endpoint against the contract")
@@ -70,6 +72,14 @@ def run(args: argparse.Namespace) -> int:
         from hil import up
 
         return up.run(args)
+    if args.command == "analyze":
+        from hil import analyze
+
+        return analyze.run(args)
+    if args.command == "recover":
+        from hil import recover
+
+        return recover.run(args)
     if args.command == "experiment":
         from hil import experiment
 

@@ -9,11 +9,12 @@ from typing import Any
 
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
+from mcap.summary import Summary
 
 from hil.codec import codec
 from hil.errors import RecordingError
 
-__all__ = ["RecordedMessage", "message_counts", "metadata", "read_by_key", "read_messages"]
+__all__ = ["RecordedMessage", "message_counts", "metadata", "read_by_key", "read_messages", "read_summary"]
 
 
 @dataclass(frozen=True)
@@ -70,15 +71,27 @@ def read_by_key(path: str | Path, keys: Iterable[str]) -> dict[str, list[Recorde
     return by_key
 
 
-def message_counts(path: str | Path) -> dict[str, int]:
-    """Messages per key, from the recording's statistics."""
+def read_summary(path: str | Path) -> Summary:
+    """The summary section of a finished recording; an unfinished or foreign file is refused in one line."""
     try:
         with open(path, "rb") as f:
             summary = make_reader(f).get_summary()
-    except (OSError, McapError) as exc:
-        raise RecordingError(f"cannot read {path}: {exc}") from None
+    except OSError as exc:
+        raise RecordingError(f"cannot read {path}: {exc.strerror}") from None
+    except (McapError, EOFError, ValueError) as exc:
+        raise RecordingError(
+            f"{path} is not a finished MCAP recording ({type(exc).__name__}); "
+            "`hil recover` reads what a cut-short one holds"
+        ) from None
     if summary is None or summary.statistics is None:
-        raise RecordingError(f"{path} has no summary section (was the recorder stopped cleanly?)")
+        raise RecordingError(f"{path} has no summary section (was the recorder stopped cleanly?); try `hil recover`")
+    return summary
+
+
+def message_counts(path: str | Path) -> dict[str, int]:
+    """Messages per key, from the recording's statistics."""
+    summary = read_summary(path)
+    assert summary.statistics is not None
     counts = summary.statistics.channel_message_counts
     return {channel.topic[1:]: counts.get(cid, 0) for cid, channel in summary.channels.items()}
 

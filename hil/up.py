@@ -26,6 +26,7 @@ from hil.bus import DEFAULT_ROUTER, BusConfig, open_session
 from hil.codec import MsgType, codec
 from hil.errors import ConfigError, HilError
 from hil.keys import DEFAULT_NS, Keys
+from hil.recording import metadata
 from hil.runtime import stop_on_signals
 from hil.settings import override, read_settings
 from hil.summary import RunSummary, summarize
@@ -33,6 +34,7 @@ from services.arm_emulator.profile import PROFILES, load_profile
 from services.controller.matching import MATCHING
 from services.controller.registry import CONTROLLERS, DEFAULT_CONTROLLER, ControllerSettings
 from services.recorder.service import RecorderConfig, resolve_output
+from services.recorder.sink import RECORDED_METADATA
 
 __all__ = ["COMPOSE_PLAN", "SERVICE_ORDER", "Plan", "add_arguments", "run", "service_argv"]
 
@@ -314,6 +316,17 @@ class Progress:
             print(text, flush=True)
 
 
+def _published(record: Path) -> dict[str, int]:
+    """Messages published per key while recording, as the recorder counted them from sequence numbers."""
+    counts = metadata(record).get(RECORDED_METADATA, {})
+    out = {}
+    for key, text in counts.items():
+        fields = dict(item.split("=", 1) for item in text.split())
+        if fields.get("published", "?").isdigit():
+            out[key] = int(fields["published"])
+    return out
+
+
 def _format(summary: RunSummary, record: Path) -> str:
     def mm(v: float | None) -> str:
         return "n/a" if v is None else f"{v * 1e3:.2f} mm"
@@ -337,10 +350,14 @@ def _format(summary: RunSummary, record: Path) -> str:
             if summary.max_joint_speed_ratio is None
             else f"{summary.max_joint_speed_ratio:.2f} x its velocity limit"
         ),
-        "recorded messages:",
     ]
+    published = _published(record)
     width = max((len(k) for k in summary.recorded_messages), default=0)
-    lines += [f"  {k:<{width}}  {n:8d}" for k, n in sorted(summary.recorded_messages.items())]
+    lines.append(f"  {'messages per key':<{width}}  {'recorded':>8}  {'published':>9}")
+    lines += [
+        f"  {k:<{width}}  {n:8d}  {published.get(k, '-'):>9}" + ("  LOST" if published.get(k, n) > n else "")
+        for k, n in sorted(summary.recorded_messages.items())
+    ]
     return "\n".join(lines)
 
 

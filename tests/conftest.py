@@ -107,3 +107,23 @@ def wait_alive(session: zenoh.Session, key: str, timeout_s: float = 15.0) -> Non
             return
         time.sleep(0.05)
     raise TimeoutError(f"no liveliness token {key}")
+
+
+DURATION_S = "10"
+"""Seconds of the shared recording."""
+
+
+@pytest.fixture(scope="session")
+def pinv_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A real 10 s run, recorded, with its `hil up` summary beside it: `pinv` (whose error varies least
+    from run to run) on the rectangle, default profile."""
+    record = tmp_path_factory.mktemp("pinv_run") / "run.mcap"
+    result = subprocess.run(
+        hil_command(
+            "up", "--controller", "pinv", "--duration", DURATION_S, "--record", str(record),
+            "--router", f"tcp/127.0.0.1:{free_port()}",
+        ),
+        capture_output=True, text=True, timeout=90, stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stdout + result.stderr
+    return record

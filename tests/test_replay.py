@@ -12,9 +12,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from tests.conftest import Processes, free_port, hil_command, wait_alive, wait_for_port
-
-DURATION_S = "10"
+from tests.conftest import DURATION_S, Processes, free_port, hil_command, wait_alive, wait_for_port
 
 
 def _raw(path: Path) -> dict[str, list[tuple[int, bytes]]]:
@@ -29,21 +27,6 @@ def _raw(path: Path) -> dict[str, list[tuple[int, bytes]]]:
 def _span_s(recording: dict[str, list[tuple[int, bytes]]]) -> float:
     times = [t for messages in recording.values() for t, _ in messages]
     return (max(times) - min(times)) * 1e-9
-
-
-@pytest.fixture(scope="module")
-def original(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A real run: `pinv` (whose error varies least from run to run) on the rectangle, default profile."""
-    record = tmp_path_factory.mktemp("original") / "run.mcap"
-    result = subprocess.run(
-        hil_command(
-            "up", "--controller", "pinv", "--duration", DURATION_S, "--record", str(record),
-            "--router", f"tcp/127.0.0.1:{free_port()}",
-        ),
-        capture_output=True, text=True, timeout=90, stdin=subprocess.DEVNULL,
-    )  # fmt: skip
-    assert result.returncode == 0, result.stdout + result.stderr
-    return record
 
 
 def _replay_into_recorder(processes: Processes, tmp_path: Path, recording: Path, *options: str) -> Path:
@@ -68,9 +51,9 @@ def _replay_into_recorder(processes: Processes, tmp_path: Path, recording: Path,
 
 
 def test_a_replayed_recording_comes_back_identical_with_its_timing(
-    original: Path, processes: Processes, tmp_path: Path
+    pinv_run: Path, processes: Processes, tmp_path: Path
 ) -> None:
-    before, after = _raw(original), _raw(_replay_into_recorder(processes, tmp_path, original))
+    before, after = _raw(pinv_run), _raw(_replay_into_recorder(processes, tmp_path, pinv_run))
     silent = {k for k, v in before.items() if not v}
     assert set(after) == set(before) - silent
     for key, messages in after.items():
@@ -82,11 +65,11 @@ def test_a_replayed_recording_comes_back_identical_with_its_timing(
 
 
 def test_rate_2_takes_half_the_time_and_options_cut_filter_and_rename(
-    original: Path, processes: Processes, tmp_path: Path
+    pinv_run: Path, processes: Processes, tmp_path: Path
 ) -> None:
-    before = _raw(original)
+    before = _raw(pinv_run)
     options = ("--rate", "2", "--start", "2", "--end", "8", "--filter", "*/reference/*", "--filter", "*/state/joints")
-    after = _raw(_replay_into_recorder(processes, tmp_path, original, *options, "--ns", "lab/arm2"))
+    after = _raw(_replay_into_recorder(processes, tmp_path, pinv_run, *options, "--ns", "lab/arm2"))
     assert set(after) == {"/lab/arm2/reference/pose", "/lab/arm2/state/joints"}
     first = min(t for messages in before.values() for t, _ in messages)
     kept = [p for t, p in before["/hil/iiwa14/reference/pose"] if 2e9 <= t - first <= 8e9]
@@ -94,18 +77,18 @@ def test_rate_2_takes_half_the_time_and_options_cut_filter_and_rename(
     assert _span_s(after) == pytest.approx(6.0 / 2, rel=0.05)
 
 
-def test_a_recorded_reference_drives_a_live_controller_to_the_same_error(original: Path, tmp_path: Path) -> None:
+def test_a_recorded_reference_drives_a_live_controller_to_the_same_error(pinv_run: Path, tmp_path: Path) -> None:
     record = tmp_path / "live.mcap"
     result = subprocess.run(
         hil_command(
-            "up", "--controller", "pinv", "--replay-reference", str(original), "--duration", DURATION_S,
+            "up", "--controller", "pinv", "--replay-reference", str(pinv_run), "--duration", DURATION_S,
             "--record", str(record), "--router", f"tcp/127.0.0.1:{free_port()}",
         ),
         capture_output=True, text=True, timeout=90, stdin=subprocess.DEVNULL,
     )  # fmt: skip
     assert result.returncode == 0, result.stdout + result.stderr
     live = json.loads(record.with_suffix(".json").read_text())
-    recorded = json.loads(original.with_suffix(".json").read_text())
+    recorded = json.loads(pinv_run.with_suffix(".json").read_text())
     assert live["rms_error_m"] == pytest.approx(recorded["rms_error_m"], rel=0.2)
     assert (
         live["recorded_messages"]["hil/iiwa14/reference/pose"]

@@ -86,7 +86,9 @@ def test_rectangle_is_tracked_under_10_mm_and_everything_is_recorded(tmp_path: P
     assert summary["max_error_m"] >= summary["rms_error_m"]
     assert summary["iteration_rate_hz"] > 50
     assert summary["convergence_time_s"] is None or 0 <= summary["convergence_time_s"] <= 30.5
-    assert "RMS" in result.stdout and "recorded messages" in result.stdout
+    assert "RMS" in result.stdout and "LOST" not in result.stdout
+    table = result.stdout[result.stdout.index("messages per key") :]
+    assert "recorded" in table and "published" in table
 
     messages = decoded_messages(record)
     for topic in TOPICS:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import threading
 import time
 from collections import deque
@@ -94,11 +95,18 @@ def main(config: RecorderConfig, bus: BusConfig, stop: threading.Event, clock: C
         _token = session.liveliness().declare_token(keys.alive(NAME))
         log.info("recording %s into %s", ", ".join(keys.subscriptions), path)
 
+        synced = stream.tell()
+
         def drain() -> None:
+            nonlocal synced
             while inbox:
                 log_time, key, payload, raw = inbox.popleft()
                 att = Attachment.from_bytes(raw)
                 sink.write(key, log_time, payload, att.seq if att else None)
+            if stream.tell() != synced:  # a chunk was written: on disk before the next one is filled
+                stream.flush()
+                os.fsync(stream.fileno())
+                synced = stream.tell()
 
         try:
             while not stop.wait(DRAIN_PERIOD_S):

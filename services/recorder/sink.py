@@ -11,11 +11,16 @@ import hil
 from hil.codec import header_stamp_ns, msgdef, typestore
 from hil.keys import TOPICS, Keys
 
-__all__ = ["KeyStats", "McapSink"]
+__all__ = ["RECORDED_METADATA", "KeyStats", "McapSink"]
 
 PROFILE: Final = "ros2"
 MESSAGE_ENCODING: Final = "cdr"
 SCHEMA_ENCODING: Final = "ros2msg"
+RECORDED_METADATA: Final = "hil_recorded"
+"""Metadata record of messages recorded and published per key."""
+CHUNK_SIZE: Final = 256 * 1024
+"""Bytes of messages a chunk holds before it is compressed and written: what a crash can lose, about
+a quarter of a second of one arm at full rate."""
 
 
 def _has_header(typename: str) -> bool:
@@ -32,6 +37,14 @@ class KeyStats:
     first_seq: int | None = None
     last_seq: int | None = None
     gaps: int = 0
+
+    @property
+    def published(self) -> int | None:
+        """Samples the publisher sent while recording, from its sequence numbers."""
+        return None if self.first_seq is None or self.last_seq is None else self.last_seq - self.first_seq + 1
+
+    def encode(self) -> str:
+        return f"recorded={self.count} published={self.published if self.published is not None else '?'}"
 
     def add(self, seq: int | None) -> None:
         self.count += 1
@@ -54,7 +67,7 @@ class McapSink:
     stats: dict[str, KeyStats] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        self._writer = Writer(self.stream, compression=CompressionType.ZSTD)
+        self._writer = Writer(self.stream, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
         self._writer.start(profile=PROFILE, library=f"baornn-hil/{hil.__version__}")
         self._writer.add_metadata("hil_run", {"project_version": hil.__version__, **self.metadata})
         self._schemas: dict[str, int] = {}
@@ -86,4 +99,6 @@ class McapSink:
         self.stats[key].add(seq)
 
     def close(self) -> None:
+        """The per-key counts as the metadata record `hil_recorded`, then the summary and indexes."""
+        self._writer.add_metadata(RECORDED_METADATA, {k: s.encode() for k, s in sorted(self.stats.items()) if s.count})
         self._writer.finish()  # type: ignore[no-untyped-call]

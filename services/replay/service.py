@@ -24,6 +24,7 @@ from hil.clock import Clock, RealClock
 from hil.codec import header_stamp_ns, with_header_stamp
 from hil.errors import RecordingError
 from hil.keys import DEFAULT_NS, TOPICS, Keys
+from hil.recording import read_summary
 from hil.runtime import setup_logging
 from services.replay.plan import RawMessage, ReplayPlan
 
@@ -82,14 +83,9 @@ def config_from_args(args: argparse.Namespace) -> ReplayConfig:
 
 def _span(path: str) -> tuple[list[str], int, int]:
     """Recorded keys and the first and last log times, from the summary."""
-    try:
-        with open(path, "rb") as f:
-            summary = make_reader(f).get_summary()
-    except (OSError, McapError) as exc:
-        raise RecordingError(f"cannot read {path}: {exc}") from None
-    if summary is None or summary.statistics is None:
-        raise RecordingError(f"{path} has no summary section; run `hil recover` on it first")
+    summary = read_summary(path)
     stats = summary.statistics
+    assert stats is not None
     if stats.message_count == 0:
         raise RecordingError(f"{path} holds no messages")
     return [c.topic[1:] for c in summary.channels.values()], stats.message_start_time, stats.message_end_time
