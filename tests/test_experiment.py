@@ -16,13 +16,13 @@ def test_a_one_cell_experiment_runs_the_default_controller_within_its_target(tmp
     out = tmp_path / "matrix"
     one_cell = hil_command(
         "experiment", "--controllers", "baornn-secant", "--scenarios", "rectangle", "--profiles", "default",
-        "--seeds", "1", "--duration", "15", "--out", str(out),
+        "--seeds", "1", "--duration", "30", "--out", str(out),  # the paper's 30 s, as the target
     )  # fmt: skip
     result = subprocess.run(
         one_cell,
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=180,
         stdin=subprocess.DEVNULL,
     )
     assert result.returncode == 0, result.stdout + result.stderr

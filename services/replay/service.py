@@ -126,16 +126,20 @@ def _read_ahead(messages: Iterator[RawMessage], stop: threading.Event) -> Iterat
     reader.start()
     while not ready.full() and reader.is_alive() and not stop.wait(0.01):
         pass
-    while not stop.is_set():
-        try:
-            item = ready.get(timeout=0.1)
-        except queue.Empty:
-            continue
-        if item is None:
-            return
-        if isinstance(item, BaseException):
-            raise item
-        yield item
+
+    def drain() -> Iterator[RawMessage]:
+        while not stop.is_set():
+            try:
+                item = ready.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            if item is None:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+
+    return drain()
 
 
 def recorded_namespace(keys: list[str]) -> str:
@@ -192,13 +196,14 @@ def main(config: ReplayConfig, bus: BusConfig, stop: threading.Event, clock: Clo
             plan.rename(k): session.declare_publisher(plan.rename(k), congestion_control=zenoh.CongestionControl.BLOCK)
             for k in selected
         }
-        _token = session.liveliness().declare_token(Keys(bus.ns).alive(plan.replace or NAME))
+        messages = _read_ahead(_messages(config.recording, selected), stop)
+        _token = session.liveliness().declare_token(Keys(bus.ns).alive(plan.replace or NAME))  # once ready
         log.info("replaying %s: %d keys at rate %g", config.recording, len(publishers), plan.rate)
         progress = _Progress(total_s, config.progress)
         count, lateness = 0, array.array("d")
         while True:
             started: float | None = None
-            for m in plan.schedule(_read_ahead(_messages(config.recording, selected), stop), first_ns):
+            for m in plan.schedule(messages, first_ns):
                 if started is None:  # the clock starts with the first message ready
                     started = time.monotonic() - m.due_s
                     recording_start_ns, replay_start_ns = m.log_time_ns, clock.now_ns()
@@ -213,6 +218,7 @@ def main(config: ReplayConfig, bus: BusConfig, stop: threading.Event, clock: Clo
                 progress.show(m.due_s, count)
             if stop.is_set() or not config.loop:
                 break
+            messages = _read_ahead(_messages(config.recording, selected), stop)
         progress.show(total_s, count, final=True)
     late_ms = np.percentile(lateness, [50, 99, 100]) * 1e3 if lateness else np.zeros(3)
     log.info(
