@@ -453,7 +453,9 @@ class _Checker:
         drift = float(np.max(np.abs(after[-1][1] - position))) if after else math.inf
         self.add(
             "bad_commands",
-            not missing and rate_after >= 0.9 * self.rate_j and drift <= self.tol,
+            # publishing on: half the rate at least; a stopped or crashed arm gives none, and one scheduling
+            # stall of a loaded machine within the 1 s window may cost a quarter (state_rates judges steadiness)
+            not missing and rate_after >= 0.5 * self.rate_j and drift <= self.tol,
             f"faults for {len(cases) - len(missing)}/{len(cases)}"
             + (f" (not one each: {', '.join(missing)})" if missing else "")
             + f"; still {rate_after:.0f} Hz, moved {drift:.1e} rad",

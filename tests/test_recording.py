@@ -134,3 +134,28 @@ def test_analyze_refuses_a_file_that_is_not_a_finished_recording(
     )
     assert result.returncode != 0 and result.stderr.startswith("ERROR:") and "bad.mcap" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
+
+
+def test_a_filtered_recorder_records_only_the_keys_it_is_given(processes: Processes, tmp_path: Path) -> None:
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    processes.start("router", hil_command("router", "--listen", endpoint))
+    wait_for_port(port)
+    out = tmp_path / "state.mcap"
+    processes.start(
+        "recorder", hil_command("recorder", "--connect", endpoint, "--out", str(out), "--filter", "hil/iiwa14/state/*")
+    )
+    processes.start("emulator", hil_command("emulator", "--connect", endpoint))
+    time.sleep(4.0)
+    processes.stop("emulator")
+    assert processes.stop("recorder") == 0
+    with open(out, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None
+    counts = {c.topic: summary.statistics.channel_message_counts.get(i, 0) for i, c in summary.channels.items()}
+    assert set(counts) == {TOPIC + "state/joints", TOPIC + "state/ee_pose"} and min(counts.values()) > 500
+    bad = subprocess.run(
+        hil_command("recorder", "--out", str(tmp_path / "x.mcap"), "--filter", "a//b"),
+        capture_output=True, text=True, timeout=30,
+    )  # fmt: skip
+    assert bad.returncode == 2 and bad.stderr.startswith("ERROR: filter:") and len(bad.stderr.splitlines()) == 1

@@ -34,6 +34,15 @@ class RecorderConfig:
     """Overwrite an existing file."""
     metadata: dict[str, str] = field(default_factory=dict)
     """Run configuration, stored as the MCAP metadata record `hil_run`."""
+    filters: tuple[str, ...] = ()
+    """Zenoh key expressions to record instead of every key of the arm."""
+
+    def __post_init__(self) -> None:
+        for expr in self.filters:
+            try:
+                zenoh.KeyExpr(expr)
+            except Exception:  # zenoh raises its own error type for a malformed expression
+                raise ConfigError("filter", f"{expr!r} is not a Zenoh key expression") from None
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,6 +50,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true", help="overwrite an existing file")
     parser.add_argument(
         "--meta", action="append", default=[], metavar="KEY=VALUE", help="run metadata to store, repeatable"
+    )
+    parser.add_argument(
+        "--filter",
+        action="append",
+        default=[],
+        metavar="KEYEXPR",
+        help="record only keys matching this Zenoh key expression (e.g. 'hil/iiwa14/state/*'), repeatable",
     )
 
 
@@ -51,7 +67,7 @@ def config_from_args(args: argparse.Namespace) -> RecorderConfig:
         if not sep or not key:
             raise ConfigError("meta", f"expected KEY=VALUE, got {item!r}")
         metadata[key] = value
-    return RecorderConfig(out=args.out, force=args.force, metadata=metadata)
+    return RecorderConfig(out=args.out, force=args.force, metadata=metadata, filters=tuple(args.filter))
 
 
 def resolve_output(config: RecorderConfig) -> Path:
@@ -81,7 +97,9 @@ def main(config: RecorderConfig, bus: BusConfig, stop: threading.Event, clock: C
     path = resolve_output(config)
     keys = bus.keys()
     with open_session(bus) as session, _create(path, config.force) as stream:
-        sink = McapSink(stream, keys, config.metadata)
+        subscriptions = list(config.filters) or keys.subscriptions
+        selected = [zenoh.KeyExpr(k) for k in subscriptions]
+        sink = McapSink(stream, keys, config.metadata, include=lambda k: any(e.intersects(k) for e in selected))
         inbox: deque[tuple[int, str, bytes, bytes | None]] = deque()
 
         def receive(sample: zenoh.Sample) -> None:
@@ -91,9 +109,9 @@ def main(config: RecorderConfig, bus: BusConfig, stop: threading.Event, clock: C
                 (clock.now_ns(), str(sample.key_expr), sample.payload.to_bytes(), raw.to_bytes() if raw else None)
             )
 
-        _subscribers = [session.declare_subscriber(k, receive) for k in keys.subscriptions]
+        _subscribers = [session.declare_subscriber(k, receive) for k in subscriptions]
         _token = session.liveliness().declare_token(keys.alive(NAME))
-        log.info("recording %s into %s", ", ".join(keys.subscriptions), path)
+        log.info("recording %s into %s", ", ".join(subscriptions), path)
 
         synced = stream.tell()
 

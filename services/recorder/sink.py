@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import IO, Final
 
@@ -65,6 +66,8 @@ class McapSink:
     keys: Keys
     metadata: dict[str, str] = field(default_factory=dict)
     stats: dict[str, KeyStats] = field(default_factory=dict)
+    include: Callable[[str], bool] = lambda key: True
+    """Whether a key is recorded (the recorder's filters)."""
 
     def __post_init__(self) -> None:
         self._writer = Writer(self.stream, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
@@ -72,8 +75,9 @@ class McapSink:
         self._writer.add_metadata("hil_run", {"project_version": hil.__version__, **self.metadata})
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, tuple[int, bool]] = {}
-        for topic in TOPICS:  # every key of the contract has its channel, even one that stays silent
-            self._channel(self.keys.of(topic.role))
+        for topic in TOPICS:  # every key of the contract recorded has its channel, even one that stays silent
+            if self.include(self.keys.of(topic.role)):
+                self._channel(self.keys.of(topic.role))
 
     def _channel(self, key: str) -> tuple[int, bool]:
         typename = self.keys.type_of(key)
