@@ -93,26 +93,30 @@ def test_rate_2_takes_half_the_time_and_options_cut_filter_and_rename(
     assert _span_s(after) == pytest.approx(6.0 / 2, rel=0.05)
 
 
-def test_a_recorded_reference_drives_a_live_controller_to_the_same_error(pinv_run: Path, tmp_path: Path) -> None:
-    record = tmp_path / "live.mcap"
+def _pinv_up(record: Path, *options: str) -> dict[str, object]:
     result = subprocess.run(
         hil_command(
-            "up", "--controller", "pinv", "--replay-reference", str(pinv_run), "--duration", DURATION_S,
-            "--record", str(record), "--router", f"tcp/127.0.0.1:{free_port()}",
+            "up", "--controller", "pinv", "--duration", DURATION_S, "--record", str(record),
+            "--router", f"tcp/127.0.0.1:{free_port()}", *options,
         ),
         capture_output=True, text=True, timeout=90, stdin=subprocess.DEVNULL,
     )  # fmt: skip
     assert result.returncode == 0, result.stdout + result.stderr
-    live = json.loads(record.with_suffix(".json").read_text())
-    recorded = json.loads(pinv_run.with_suffix(".json").read_text())
-    # the median: one scheduling stall of a process on this 2-core machine (tens of ms, either run) moves
-    # a 10 s run's RMS by more than the replay does
-    assert _median_error_m(record) == pytest.approx(_median_error_m(pinv_run), rel=0.2)
-    assert live["rms_error_m"] < 3 * recorded["rms_error_m"]
-    assert (
-        live["recorded_messages"]["hil/iiwa14/reference/pose"]
-        >= 0.95 * recorded["recorded_messages"]["hil/iiwa14/reference/pose"]
-    )
+    return dict(json.loads(record.with_suffix(".json").read_text()))
+
+
+def test_a_recorded_reference_drives_a_live_controller_to_the_same_error(tmp_path: Path) -> None:
+    # the original run just before the replayed one: how fast this shared 2-core machine runs the loop
+    # changes from minute to minute, and the tracking error with it
+    original = tmp_path / "original.mcap"
+    recorded = _pinv_up(original)
+    live = _pinv_up(tmp_path / "live.mcap", "--replay-reference", str(original))
+    # the median: one scheduling stall of a process (tens of ms, in either run) moves a 10 s run's RMS by
+    # more than the replay does
+    assert _median_error_m(tmp_path / "live.mcap") == pytest.approx(_median_error_m(original), rel=0.2)
+    assert float(live["rms_error_m"]) < 3 * float(recorded["rms_error_m"])  # type: ignore[arg-type]
+    counts = (r["recorded_messages"]["hil/iiwa14/reference/pose"] for r in (live, recorded))  # type: ignore[index]
+    assert next(counts) >= 0.95 * next(counts)
 
 
 def test_bad_recordings_and_options_give_one_line_errors(tmp_path: Path) -> None:
