@@ -117,8 +117,12 @@ def test_a_recorder_killed_mid_run_keeps_every_complete_chunk(processes: Process
         reference = [(c.topic, m.data) for _, c, m in make_reader(f).iter_messages(log_time_order=True)]
     joints = [d for t, _, d in recovered if t == TOPIC + "state/joints"]
     everything = [d for t, d in reference if t == TOPIC + "state/joints"]
-    start = everything.index(joints[0])
-    assert everything[start : start + len(joints)] == joints  # what survived is exactly what was recorded
+    position = {d: i for i, d in enumerate(everything)}
+    first = next(i for i, d in enumerate(joints) if d in position)  # the two subscribed moments apart
+    assert first < 50
+    start = position[joints[first]]
+    survived = joints[first:]
+    assert everything[start : start + len(survived)] == survived  # what survived is exactly what was recorded
     lost_s = (killed_at - max(t for _, t, _ in recovered)) * 1e-9
     assert len(joints) > 3000 and lost_s < 1.0  # at most the chunk in memory: 256 KiB, under a second here
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import threading
 import time
 from collections import deque
@@ -24,6 +25,9 @@ __all__ = ["RecorderConfig", "add_arguments", "config_from_args", "main", "resol
 NAME = "recorder"
 DRAIN_PERIOD_S = 0.005
 """How often received samples are written; each is stamped with its log time on receipt."""
+SWITCH_INTERVAL_S = 0.0005
+"""The interpreter's thread switch interval: Zenoh's threads wait at most this long for the writing thread
+to let a sample's callback run, so the recorder never holds the router up for long."""
 
 
 @dataclass(frozen=True)
@@ -93,6 +97,7 @@ def _create(path: Path, force: bool) -> BinaryIO:
 
 def main(config: RecorderConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
     log = setup_logging(NAME)
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     clock = clock or RealClock()
     path = resolve_output(config)
     keys = bus.keys()
