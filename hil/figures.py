@@ -14,10 +14,10 @@ import numpy.typing as npt
 
 from hil.keys import Keys
 from hil.kinematics import Kinematics
-from hil.messages import joint_positions, pose_position, stamp_ns
-from hil.recording import RecordedMessage, read_by_key
+from hil.messages import joint_positions, stamp_ns
+from hil.recording import read_by_key
 from hil.robot import ArmSpec, read_urdf
-from hil.summary import STEADY_STATE_FROM
+from hil.summary import STEADY_STATE_FROM, stamped_positions
 
 __all__ = ["error_figure", "paper_figure"]
 
@@ -27,20 +27,13 @@ LINK_SNAPSHOTS = 12
 """Arm configurations drawn in panel (a)."""
 
 
-def _poses(messages: list[RecordedMessage]) -> tuple[Vector, Vector]:
-    rows = sorted(((stamp_ns(m.msg), pose_position(m.msg)) for m in messages), key=lambda r: r[0])
-    if not rows:
-        return np.zeros(0), np.zeros((0, 3))
-    return np.array([r[0] for r in rows], dtype=np.float64), np.array([r[1] for r in rows])
-
-
 def paper_figure(recording: Path, keys: Keys, out: Path, title: str) -> None:
     """The panels of the paper's Figs. 4 and 5 from one run: (a) the links' motion and the path in space,
     (b) x, y and z against their references, (c) the joint angles, (d) the position error, (e) the
     objective g; and the error norm on a log scale."""
     recorded = read_by_key(recording, [keys.reference_pose, keys.truth_ee_pose, keys.joints, keys.status])
-    t_ref, x_ref = _poses(recorded[keys.reference_pose])
-    t_true, x_true = _poses(recorded[keys.truth_ee_pose])
+    t_ref, x_ref = stamped_positions(recorded[keys.reference_pose])
+    t_true, x_true = stamped_positions(recorded[keys.truth_ee_pose])
     if t_ref.size < 2 or t_true.size == 0:
         raise ValueError(f"{recording} has no reference or true pose to plot")
     t0 = t_ref[0]
@@ -109,8 +102,8 @@ def error_figure(recordings: Sequence[tuple[str, Path]], keys: Keys, out: Path, 
     fig, ax = plt.subplots(figsize=(10, 4.5))
     for label, recording in recordings:
         recorded = read_by_key(recording, [keys.reference_pose, keys.truth_ee_pose])
-        t_ref, x_ref = _poses(recorded[keys.reference_pose])
-        t_true, x_true = _poses(recorded[keys.truth_ee_pose])
+        t_ref, x_ref = stamped_positions(recorded[keys.reference_pose])
+        t_true, x_true = stamped_positions(recorded[keys.truth_ee_pose])
         if t_ref.size < 2 or t_true.size == 0:
             continue
         inside = (t_true >= t_ref[0]) & (t_true <= t_ref[-1])

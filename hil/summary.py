@@ -16,7 +16,14 @@ from hil.messages import joint_positions, pose_position, stamp_ns
 from hil.recording import RecordedMessage, message_counts, read_by_key
 from hil.robot import ArmSpec, read_urdf
 
-__all__ = ["CONVERGENCE_THRESHOLD_M", "STEADY_STATE_FROM", "RunSummary", "summarize", "tracking_error"]
+__all__ = [
+    "CONVERGENCE_THRESHOLD_M",
+    "STEADY_STATE_FROM",
+    "RunSummary",
+    "stamped_positions",
+    "summarize",
+    "tracking_error",
+]
 
 STEADY_STATE_FROM = 0.2
 """Steady state is the last 80% of the run."""
@@ -71,7 +78,8 @@ def convergence_time(t: Vector, err: Vector, threshold: float = CONVERGENCE_THRE
     return float(t[last + 1]) if last + 1 < t.size else None
 
 
-def _stamped_positions(messages: list[RecordedMessage]) -> tuple[Vector, Vector]:
+def stamped_positions(messages: list[RecordedMessage]) -> tuple[Vector, Vector]:
+    """(header stamps in ns, positions) of pose messages, in stamp order."""
     rows = sorted(((stamp_ns(m.msg), pose_position(m.msg)) for m in messages), key=lambda r: r[0])
     if not rows:
         return np.zeros(0), np.zeros((0, 3))
@@ -84,8 +92,8 @@ def summarize(path: str | Path, keys: Keys) -> RunSummary:
     counts = message_counts(path)
     truth = keys.truth_ee_pose if counts.get(keys.truth_ee_pose) else keys.ee_pose
     recorded = read_by_key(path, [keys.reference_pose, truth, keys.status, keys.robot_description, keys.joints])
-    t_ref, x_ref = _stamped_positions(recorded[keys.reference_pose])
-    t_true, x_true = _stamped_positions(recorded[truth])
+    t_ref, x_ref = stamped_positions(recorded[keys.reference_pose])
+    t_true, x_true = stamped_positions(recorded[truth])
     if t_ref.size < 2 or t_true.size == 0:
         return RunSummary(0.0, None, None, None, None, 0.0, 0, counts, truth)
     t0 = t_ref[0]

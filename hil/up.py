@@ -34,7 +34,7 @@ from services.arm_emulator.profile import PROFILES, load_profile
 from services.controller.matching import MATCHING
 from services.controller.registry import CONTROLLERS, DEFAULT_CONTROLLER, ControllerSettings
 from services.recorder.service import RecorderConfig, resolve_output
-from services.recorder.sink import RECORDED_METADATA
+from services.recorder.sink import RECORDED_METADATA, KeyStats
 
 __all__ = ["COMPOSE_PLAN", "SERVICE_ORDER", "Plan", "add_arguments", "run", "service_argv"]
 
@@ -319,12 +319,7 @@ class Progress:
 def _published(record: Path) -> dict[str, int]:
     """Messages published per key while recording, as the recorder counted them from sequence numbers."""
     counts = metadata(record).get(RECORDED_METADATA, {})
-    out = {}
-    for key, text in counts.items():
-        fields = dict(item.split("=", 1) for item in text.split())
-        if fields.get("published", "?").isdigit():
-            out[key] = int(fields["published"])
-    return out
+    return {key: n for key, text in counts.items() if (n := KeyStats.published_of(text)) is not None}
 
 
 def _format(summary: RunSummary, record: Path) -> str:

@@ -13,9 +13,8 @@ import pytest
 from mcap.reader import make_reader
 
 from hil.keys import Keys
-from hil.messages import pose_position, stamp_ns
 from hil.recording import read_by_key
-from hil.summary import STEADY_STATE_FROM, tracking_error
+from hil.summary import STEADY_STATE_FROM, stamped_positions, tracking_error
 from tests.conftest import DURATION_S, Processes, free_port, hil_command, wait_alive, wait_for_port
 
 
@@ -32,10 +31,9 @@ def _median_error_m(path: Path) -> float:
     """Median of the true position error over the steady state, as the summary pairs it."""
     keys = Keys()
     recorded = read_by_key(path, [keys.reference_pose, keys.truth_ee_pose])
-    ref, true = (sorted(recorded[k], key=lambda m: stamp_ns(m.msg)) for k in (keys.reference_pose, keys.truth_ee_pose))
-    t_ref = np.array([stamp_ns(m.msg) for m in ref], dtype=np.float64) * 1e-9
-    t = np.array([stamp_ns(m.msg) for m in true], dtype=np.float64) * 1e-9
-    x_ref, x = np.array([pose_position(m.msg) for m in ref]), np.array([pose_position(m.msg) for m in true])
+    t_ref, x_ref = stamped_positions(recorded[keys.reference_pose])
+    t, x = stamped_positions(recorded[keys.truth_ee_pose])
+    t_ref, t = t_ref * 1e-9, t * 1e-9
     t_err, err = tracking_error(t_ref - t_ref[0], x_ref, t - t_ref[0], x)
     return float(np.median(err[t_err >= STEADY_STATE_FROM * t_err[-1]]))
 

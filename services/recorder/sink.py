@@ -47,6 +47,13 @@ class KeyStats:
     def encode(self) -> str:
         return f"recorded={self.count} published={self.published if self.published is not None else '?'}"
 
+    @staticmethod
+    def published_of(encoded: str) -> int | None:
+        """`published` back from `encode`'s text."""
+        fields = dict(item.split("=", 1) for item in encoded.split() if "=" in item)
+        value = fields.get("published", "?")
+        return int(value) if value.isdigit() else None
+
     def add(self, seq: int | None) -> None:
         self.count += 1
         if seq is None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import array
+import dataclasses
 import queue
 import sys
 import threading
@@ -175,16 +176,8 @@ def main(config: ReplayConfig, bus: BusConfig, stop: threading.Event, clock: Clo
         raise RecordingError(f"{config.recording}: no such file")
     recorded, first_ns, last_ns = _span(config.recording)
     from_ns = recorded_namespace(recorded)
-    plan = ReplayPlan(
-        rate=config.plan.rate,
-        start_s=config.plan.start_s,
-        end_s=config.plan.end_s,
-        key_globs=config.plan.key_globs,
-        from_ns=from_ns,
-        to_ns=bus.ns if bus.ns != from_ns else None,
-        replace=config.plan.replace,
-        keys=Keys(from_ns),
-        restamp=config.plan.restamp,
+    plan = dataclasses.replace(
+        config.plan, from_ns=from_ns, to_ns=bus.ns if bus.ns != from_ns else None, keys=Keys(from_ns)
     )
     end_s = (last_ns - first_ns) * 1e-9 if plan.end_s is None else min(plan.end_s, (last_ns - first_ns) * 1e-9)
     total_s = (end_s - plan.start_s) / plan.rate if plan.rate else 0.0
