@@ -11,8 +11,8 @@ import numpy as np
 
 from hil.errors import ConfigError, RecordingError
 from hil.keys import Keys
-from hil.recording import metadata, read_by_key, read_summary
-from hil.summary import RunSummary, summarize
+from hil.recording import Recorded, metadata, read_by_key, read_summary
+from hil.summary import RunSummary, analysis_keys, summarize
 
 __all__ = ["add_arguments", "report", "run", "timing_figure"]
 
@@ -34,10 +34,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-figures", action="store_true", help="summaries and the table only")
 
 
-def _run_summary(path: Path, keys: Keys) -> dict[str, Any]:
+def _run_summary(path: Path, keys: Keys, recorded: Recorded) -> dict[str, Any]:
     """The same JSON as `hil up --summary-json`, from the recording and its metadata."""
     run_meta = metadata(path).get("hil_run", {})
-    summary: RunSummary = summarize(path, keys)
+    summary: RunSummary = summarize(path, keys, recorded)
     seed = run_meta.get("seed")
     return {
         **summary.to_json(),
@@ -49,7 +49,7 @@ def _run_summary(path: Path, keys: Keys) -> dict[str, Any]:
     }
 
 
-def timing_figure(recording: Path, keys: Keys, out: Path, title: str) -> None:
+def timing_figure(recorded: Recorded, keys: Keys, out: Path, title: str) -> None:
     """Control steps per second over the run, and the time from each command to the controller's next
     step (the wait for the pose measured after it) as a histogram."""
     import matplotlib
@@ -57,7 +57,6 @@ def timing_figure(recording: Path, keys: Keys, out: Path, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    recorded = read_by_key(recording, [keys.command, keys.status])
     status_t = np.sort(np.array([m.log_time_ns for m in recorded[keys.status]], dtype=np.float64)) * 1e-9
     command_t = np.sort(np.array([m.log_time_ns for m in recorded[keys.command]], dtype=np.float64)) * 1e-9
     fig, (ax_rate, ax_wait) = plt.subplots(1, 2, figsize=(12, 4))
@@ -106,8 +105,6 @@ def report(summaries: list[dict[str, Any]], figures: dict[str, list[str]], out: 
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil.figures import error_figure, paper_figure
-
     keys = Keys(args.ns) if args.ns else Keys()
     paths = [Path(r) for r in args.recordings]
     for path in paths:  # every file is checked before anything is written
@@ -118,19 +115,23 @@ def run(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise ConfigError("out", f"{out} is not a directory")
     out.mkdir(parents=True, exist_ok=True)
-    summaries, figures = [], {}
+    if not args.no_figures:
+        from hil.figures import error_figure, error_series, paper_figure
+    summaries, figures, errors = [], {}, []
     stems = [p.stem if [q.stem for q in paths].count(p.stem) == 1 else f"{p.parent.name}-{p.stem}" for p in paths]
     for i, (path, stem) in enumerate(zip(paths, stems, strict=True), start=1):
         print(f"[{i}/{len(paths)}] {path}", flush=True)
-        summary = _run_summary(path, keys)
+        recorded = read_by_key(path, analysis_keys(path, keys), progress=True)
+        summary = _run_summary(path, keys, recorded)
         (out / f"{stem}.json").write_text(json.dumps(summary, indent=2) + "\n")
         summaries.append(summary)
         if not args.no_figures and summary["rms_error_m"] is not None:
-            paper_figure(path, keys, out / f"{stem}-paper.png", f"{stem}: {summary.get('controller') or ''}")
-            timing_figure(path, keys, out / f"{stem}-timing.png", f"{stem}: timing")
+            paper_figure(recorded, keys, out / f"{stem}-paper.png", f"{stem}: {summary.get('controller') or ''}")
+            timing_figure(recorded, keys, out / f"{stem}-timing.png", f"{stem}: timing")
             figures[stem] = [f"{stem}-paper.png", f"{stem}-timing.png"]
-    if len(paths) > 1 and not args.no_figures:
-        error_figure(list(zip(stems, paths, strict=True)), keys, out / "error.png", "position error, true pose")
+            errors.append((stem, error_series(recorded, keys)))
+    if len(errors) > 1:
+        error_figure(errors, out / "error.png", "position error, true pose")
         figures["compared"] = ["error.png"]
     path = report(summaries, figures, out)
     print(f"report: {path}")

@@ -272,7 +272,7 @@ def write_figures(
     """rms-SCENARIO.png (RMS per controller and profile) and error-SCENARIO-PROFILE.png (seed 0 over time)."""
     import matplotlib.pyplot as plt
 
-    from hil.figures import error_figure, paper_figure
+    from hil.figures import error_figure, error_series, paper_figure
 
     for scenario in scenarios:
         name = Path(scenario).stem
@@ -312,5 +312,7 @@ def write_figures(
             recordings = [(c, p) for c, p in recordings if p.exists()]
             if recordings:
                 error_figure(
-                    recordings, Keys(), out / f"error-{name}-{profile}.png", f"{name}, {profile} profile, seed 0"
+                    [(c, error_series(p, Keys())) for c, p in recordings],
+                    out / f"error-{name}-{profile}.png",
+                    f"{name}, {profile} profile, seed 0",
                 )

@@ -15,11 +15,11 @@ import numpy.typing as npt
 from hil.keys import Keys
 from hil.kinematics import Kinematics
 from hil.messages import joint_positions, stamp_ns
-from hil.recording import read_by_key
+from hil.recording import Recorded, read_by_key
 from hil.robot import ArmSpec, read_urdf
-from hil.summary import STEADY_STATE_FROM, stamped_positions
+from hil.summary import STEADY_STATE_FROM, tracked_path
 
-__all__ = ["error_figure", "paper_figure"]
+__all__ = ["error_figure", "error_series", "paper_figure"]
 
 Vector = npt.NDArray[np.float64]
 
@@ -27,29 +27,24 @@ LINK_SNAPSHOTS = 12
 """Arm configurations drawn in panel (a)."""
 
 
-def paper_figure(recording: Path, keys: Keys, out: Path, title: str) -> None:
-    """The panels of the paper's Figs. 4 and 5 from one run: (a) the links' motion and the path in space,
-    (b) x, y and z against their references, (c) the joint angles, (d) the position error, (e) the
-    objective g; and the error norm on a log scale."""
-    recorded = read_by_key(recording, [keys.reference_pose, keys.truth_ee_pose, keys.joints, keys.status])
-    t_ref, x_ref = stamped_positions(recorded[keys.reference_pose])
-    t_true, x_true = stamped_positions(recorded[keys.truth_ee_pose])
-    if t_ref.size < 2 or t_true.size == 0:
-        raise ValueError(f"{recording} has no reference or true pose to plot")
-    t0 = t_ref[0]
-    inside = (t_true >= t_ref[0]) & (t_true <= t_ref[-1])
-    t_true, x_true = t_true[inside], x_true[inside]
-    x_des = x_ref[np.searchsorted(t_ref, t_true, side="right") - 1]
-    t = (t_true - t0) * 1e-9
+def paper_figure(source: Path | Recorded, keys: Keys, out: Path, title: str) -> None:
+    """The panels of the paper's Figs. 4 and 5 from one run (a recording, or its messages already read):
+    (a) the links' motion and the path in space, (b) x, y and z against their references, (c) the joint
+    angles, (d) the position error, (e) the objective g; and the error norm on a log scale."""
+    recorded = _recorded(source, [keys.reference_pose, keys.truth_ee_pose, keys.joints, keys.status])
+    tracked = tracked_path(recorded, keys.reference_pose, keys.truth_ee_pose)
+    if tracked is None:
+        raise ValueError(f"{title}: the recording has no reference or true pose to plot")
+    t, x_des, x_true = tracked.t_s, tracked.x_des, tracked.x
     arm = ArmSpec.from_urdf(read_urdf())
     joints = sorted(
         ((stamp_ns(m.msg), joint_positions(m.msg, arm.joint_names)) for m in recorded[keys.joints]),
         key=lambda j: j[0],
     )
-    t_q = (np.array([j[0] for j in joints], dtype=np.float64) - t0) * 1e-9
+    t_q = (np.array([j[0] for j in joints], dtype=np.float64) - tracked.t0_ns) * 1e-9
     q = np.array([j[1] for j in joints])
     status = sorted((stamp_ns(m.msg), m.msg.objective) for m in recorded[keys.status])
-    t_g = (np.array([s[0] for s in status], dtype=np.float64) - t0) * 1e-9
+    t_g = (np.array([s[0] for s in status], dtype=np.float64) - tracked.t0_ns) * 1e-9
     g = np.array([s[1] for s in status])
 
     fig = plt.figure(figsize=(15, 8.5))
@@ -97,22 +92,28 @@ def paper_figure(recording: Path, keys: Keys, out: Path, title: str) -> None:
     plt.close(fig)
 
 
-def error_figure(recordings: Sequence[tuple[str, Path]], keys: Keys, out: Path, title: str) -> None:
-    """Position error norm over time, one line per labelled recording."""
+def error_series(source: Path | Recorded, keys: Keys) -> tuple[Vector, Vector] | None:
+    """(t from the first reference sample, ||x_r - x|| on the true pose) of a run; None if it has neither."""
+    tracked = tracked_path(
+        _recorded(source, [keys.reference_pose, keys.truth_ee_pose]), keys.reference_pose, keys.truth_ee_pose
+    )
+    return None if tracked is None else (tracked.t_s, tracked.error)
+
+
+def error_figure(series: Sequence[tuple[str, tuple[Vector, Vector] | None]], out: Path, title: str) -> None:
+    """Position error norm over time, one line per labelled `error_series`."""
     fig, ax = plt.subplots(figsize=(10, 4.5))
-    for label, recording in recordings:
-        recorded = read_by_key(recording, [keys.reference_pose, keys.truth_ee_pose])
-        t_ref, x_ref = stamped_positions(recorded[keys.reference_pose])
-        t_true, x_true = stamped_positions(recorded[keys.truth_ee_pose])
-        if t_ref.size < 2 or t_true.size == 0:
-            continue
-        inside = (t_true >= t_ref[0]) & (t_true <= t_ref[-1])
-        x_des = x_ref[np.searchsorted(t_ref, t_true[inside], side="right") - 1]
-        err = np.linalg.norm(x_des - x_true[inside], axis=1)
-        ax.semilogy((t_true[inside] - t_ref[0]) * 1e-9, np.maximum(err * 1e3, 1e-3), lw=0.7, label=label)
+    for label, run in series:
+        if run is not None:
+            t, err = run
+            ax.semilogy(t, np.maximum(err * 1e3, 1e-3), lw=0.7, label=label)
     ax.set(xlabel="t (s)", ylabel="|error| (mm), true pose", title=title)
     ax.legend(fontsize=8, ncol=3)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=90)
     plt.close(fig)
+
+
+def _recorded(source: Path | Recorded, keys: list[str]) -> Recorded:
+    return source if isinstance(source, dict) else read_by_key(source, keys)

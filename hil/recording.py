@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,8 +14,12 @@ from mcap.summary import Summary
 
 from hil.codec import codec
 from hil.errors import RecordingError
+from hil.progress import ProgressBar
 
-__all__ = ["RecordedMessage", "message_counts", "metadata", "read_by_key", "read_messages", "read_summary"]
+__all__ = ["Recorded", "RecordedMessage", "message_counts", "metadata", "read_by_key", "read_messages", "read_summary"]
+
+PROGRESS_EVERY = 4096
+"""Messages between two looks at how far through the file the reader is."""
 
 
 @dataclass(frozen=True)
@@ -23,6 +28,10 @@ class RecordedMessage:
     log_time_ns: int
     publish_time_ns: int
     msg: Any
+
+
+Recorded = dict[str, list[RecordedMessage]]
+"""Decoded messages per key, as `read_by_key` returns them."""
 
 
 def _topic(key: str) -> str:
@@ -48,15 +57,18 @@ def read_messages(path: str | Path, keys: Iterable[str]) -> Iterator[RecordedMes
         raise RecordingError(f"cannot read {path}: {exc}") from None
 
 
-def read_by_key(path: str | Path, keys: Iterable[str]) -> dict[str, list[RecordedMessage]]:
-    """Decoded messages on `keys`, per key in file order, in one pass over the file."""
+def read_by_key(path: str | Path, keys: Iterable[str], progress: bool = False) -> Recorded:
+    """Decoded messages on `keys`, per key in file order, in one pass over the file; with `progress`, a
+    bar on a terminal follows the pass through the file."""
     wanted = list(keys)
-    by_key: dict[str, list[RecordedMessage]] = {k: [] for k in wanted}
+    by_key: Recorded = {k: [] for k in wanted}
     try:
         with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            bar = ProgressBar(f"reading {Path(path).name}", size, progress)
             reader = make_reader(f)
-            for schema, channel, message in reader.iter_messages(
-                topics=[_topic(k) for k in wanted], log_time_order=False
+            for n, (schema, channel, message) in enumerate(
+                reader.iter_messages(topics=[_topic(k) for k in wanted], log_time_order=False)
             ):
                 if schema is None:
                     continue
@@ -66,6 +78,9 @@ def read_by_key(path: str | Path, keys: Iterable[str]) -> dict[str, list[Recorde
                         key, message.log_time, message.publish_time, codec(schema.name).decode(message.data, key)
                     )
                 )
+                if n % PROGRESS_EVERY == 0:
+                    bar.show(f.tell(), f"{f.tell() / 2**20:.0f}/{size / 2**20:.0f} MiB")
+            bar.show(size, f"{size / 2**20:.0f} MiB", final=True)
     except (OSError, McapError) as exc:
         raise RecordingError(f"cannot read {path}: {exc}") from None
     return by_key

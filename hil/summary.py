@@ -12,16 +12,21 @@ import numpy.typing as npt
 
 from hil.errors import MessageError
 from hil.keys import Keys
-from hil.messages import joint_positions, pose_position, stamp_ns
-from hil.recording import RecordedMessage, message_counts, read_by_key
+from hil.messages import joint_positions, stamp_ns
+from hil.recording import Recorded, RecordedMessage, message_counts, read_by_key
 from hil.robot import ArmSpec, read_urdf
 
 __all__ = [
     "CONVERGENCE_THRESHOLD_M",
     "STEADY_STATE_FROM",
     "RunSummary",
+    "TrackedPath",
+    "analysis_keys",
+    "error_key",
+    "paired_reference",
     "stamped_positions",
     "summarize",
+    "tracked_path",
     "tracking_error",
 ]
 
@@ -61,12 +66,17 @@ class RunSummary:
         return asdict(self)
 
 
-def tracking_error(t_ref: Vector, x_ref: Vector, t: Vector, x: Vector) -> tuple[Vector, Vector]:
-    """||x_r - x|| at the times `t` within the reference's span, pairing each with the newest reference."""
+def paired_reference(t_ref: Vector, x_ref: Vector, t: Vector, x: Vector) -> tuple[Vector, Vector, Vector]:
+    """(t, x_r, x) at the times `t` within the reference's span, each x paired with the newest reference."""
     inside = (t >= t_ref[0]) & (t <= t_ref[-1])
     t, x = t[inside], x[inside]
-    idx = np.searchsorted(t_ref, t, side="right") - 1
-    return t, np.linalg.norm(x - x_ref[idx], axis=1)
+    return t, x_ref[np.searchsorted(t_ref, t, side="right") - 1], x
+
+
+def tracking_error(t_ref: Vector, x_ref: Vector, t: Vector, x: Vector) -> tuple[Vector, Vector]:
+    """||x_r - x|| at the times `t` within the reference's span, pairing each with the newest reference."""
+    t, x_des, x = paired_reference(t_ref, x_ref, t, x)
+    return t, np.linalg.norm(x - x_des, axis=1)
 
 
 def convergence_time(t: Vector, err: Vector, threshold: float = CONVERGENCE_THRESHOLD_M) -> float | None:
@@ -79,35 +89,83 @@ def convergence_time(t: Vector, err: Vector, threshold: float = CONVERGENCE_THRE
 
 
 def stamped_positions(messages: list[RecordedMessage]) -> tuple[Vector, Vector]:
-    """(header stamps in ns, positions) of pose messages, in stamp order."""
-    rows = sorted(((stamp_ns(m.msg), pose_position(m.msg)) for m in messages), key=lambda r: r[0])
-    if not rows:
-        return np.zeros(0), np.zeros((0, 3))
-    return np.array([r[0] for r in rows], dtype=np.float64), np.array([r[1] for r in rows])
+    """(header stamps in ns, positions) of pose messages with a finite position, in stamp order."""
+    t = np.array([stamp_ns(m.msg) for m in messages], dtype=np.float64)
+    x = np.array([(p.x, p.y, p.z) for p in (m.msg.pose.position for m in messages)], dtype=np.float64)
+    x = x.reshape(-1, 3)
+    finite = np.isfinite(x).all(axis=1)
+    order = np.argsort(t[finite], kind="stable")
+    return t[finite][order], x[finite][order]
 
 
-def summarize(path: str | Path, keys: Keys) -> RunSummary:
-    """Figures of the run recorded at `path`; the error is taken on the emulator's true pose when the
-    recording has it, else (an external arm) on the measured pose."""
-    counts = message_counts(path)
-    truth = keys.truth_ee_pose if counts.get(keys.truth_ee_pose) else keys.ee_pose
-    recorded = read_by_key(path, [keys.reference_pose, truth, keys.status, keys.robot_description, keys.joints])
-    t_ref, x_ref = stamped_positions(recorded[keys.reference_pose])
-    t_true, x_true = stamped_positions(recorded[truth])
-    if t_ref.size < 2 or t_true.size == 0:
-        return RunSummary(0.0, None, None, None, None, 0.0, 0, counts, truth)
+def error_key(path: str | Path, keys: Keys) -> str:
+    """The key the tracking error is taken on: the emulator's true pose when the recording has it, else
+    (an external arm) the measured pose."""
+    return keys.truth_ee_pose if message_counts(path).get(keys.truth_ee_pose) else keys.ee_pose
+
+
+def analysis_keys(path: str | Path, keys: Keys) -> list[str]:
+    """Every key the summary and the figures of the recording at `path` read, so one pass serves them all."""
+    return [
+        keys.reference_pose,
+        error_key(path, keys),
+        keys.status,
+        keys.command,
+        keys.robot_description,
+        keys.joints,
+    ]
+
+
+@dataclass(frozen=True)
+class TrackedPath:
+    """The end-effector's positions within the reference's span, each paired with the newest reference."""
+
+    t_s: Vector
+    """From the first reference sample."""
+    x_des: Vector
+    x: Vector
+    duration_s: float
+    """From the first to the last reference sample."""
+    t0_ns: float
+    """Stamp of the first reference sample."""
+
+    @property
+    def error(self) -> Vector:
+        err: Vector = np.linalg.norm(self.x_des - self.x, axis=1)
+        return err
+
+
+def tracked_path(recorded: Recorded, reference_key: str, pose_key: str) -> TrackedPath | None:
+    """The path of the poses on `pose_key` against the reference; None without a reference or a pose."""
+    t_ref, x_ref = stamped_positions(recorded[reference_key])
+    t_pose, x_pose = stamped_positions(recorded[pose_key])
+    if t_ref.size < 2 or t_pose.size == 0:
+        return None
     t0 = t_ref[0]
-    duration = (t_ref[-1] - t0) * 1e-9
-    t, err = tracking_error((t_ref - t0) * 1e-9, x_ref, (t_true - t0) * 1e-9, x_true)
+    t, x_des, x = paired_reference((t_ref - t0) * 1e-9, x_ref, (t_pose - t0) * 1e-9, x_pose)
+    return TrackedPath(t, x_des, x, (t_ref[-1] - t0) * 1e-9, t0)
+
+
+def summarize(path: str | Path, keys: Keys, recorded: Recorded | None = None) -> RunSummary:
+    """Figures of the run recorded at `path`, its messages already read if `recorded` is given (see
+    `analysis_keys`); the error is taken on `error_key`."""
+    counts = message_counts(path)
+    truth = error_key(path, keys)
+    if recorded is None:
+        recorded = read_by_key(path, [keys.reference_pose, truth, keys.status, keys.robot_description, keys.joints])
+    tracked = tracked_path(recorded, keys.reference_pose, truth)
+    if tracked is None:
+        return RunSummary(0.0, None, None, None, None, 0.0, 0, counts, truth)
+    t, err, duration = tracked.t_s, tracked.error, tracked.duration_s
     steady = err[t >= STEADY_STATE_FROM * duration]
     status = [m.msg for m in recorded[keys.status]]
-    status_t = np.array([stamp_ns(s) for s in status], dtype=np.float64)
-    during = (status_t >= t0) & (status_t <= t_ref[-1])
+    status_t = (np.array([stamp_ns(s) for s in status], dtype=np.float64) - tracked.t0_ns) * 1e-9
+    during = (status_t >= 0.0) & (status_t <= duration)
     iterations = int(np.count_nonzero(during))
     motions = np.array([s.motions for s in status], dtype=np.float64)[during]
     compute = np.array([s.compute_time for s in status], dtype=np.float64)[during]
     objective = np.array([s.objective for s in status], dtype=np.float64)[
-        during & (status_t >= t0 + STEADY_STATE_FROM * (t_ref[-1] - t0))
+        during & (status_t >= STEADY_STATE_FROM * duration)
     ]
     return RunSummary(
         duration_s=duration,

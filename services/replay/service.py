@@ -25,6 +25,7 @@ from hil.clock import Clock, RealClock
 from hil.codec import header_stamp_ns, with_header_stamp
 from hil.errors import RecordingError
 from hil.keys import DEFAULT_NS, TOPICS, Keys
+from hil.progress import ProgressBar
 from hil.recording import read_summary
 from hil.runtime import setup_logging
 from services.replay.plan import RawMessage, ReplayPlan
@@ -32,7 +33,6 @@ from services.replay.plan import RawMessage, ReplayPlan
 __all__ = ["ReplayConfig", "add_arguments", "config_from_args", "main", "recorded_namespace"]
 
 NAME = "replay"
-PROGRESS_PERIOD_S = 0.5
 READ_AHEAD = 200_000
 """Messages decoded ahead of their time (tens of MB at most); the clock starts once this many, or all, are
 ready, so a selection that fits is not decoded while it is replayed, beside live services."""
@@ -57,7 +57,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--start", type=float, default=0.0, help="seconds from the beginning to start at")
     parser.add_argument("--end", type=float, help="seconds from the beginning to stop at")
     parser.add_argument(
-        "--filter", action="append", default=[], metavar="GLOB", help="only keys matching this pattern, repeatable"
+        "--filter",
+        action="append",
+        default=[],
+        metavar="GLOB",
+        help="only keys matching this pattern, repeatable",
     )
     parser.add_argument(
         "--replace", help="replay only this service's messages (trajectory, controller, emulator) and stand in for it"
@@ -152,22 +156,6 @@ def recorded_namespace(keys: list[str]) -> str:
     return DEFAULT_NS
 
 
-class _Progress:
-    def __init__(self, total_s: float, enabled: bool) -> None:
-        self.total_s, self.enabled, self.last = total_s, enabled and sys.stderr.isatty(), 0.0
-
-    def show(self, done_s: float, count: int, final: bool = False) -> None:
-        now = time.monotonic()
-        if not self.enabled or (not final and now - self.last < PROGRESS_PERIOD_S):
-            return
-        self.last = now
-        share = min(done_s / self.total_s, 1.0) if self.total_s > 0 else 1.0
-        bar = "#" * round(30 * share)
-        print(f"\rreplay [{bar:<30}] {done_s:6.1f}/{self.total_s:.1f} s  {count} messages", end="", file=sys.stderr)
-        if final:
-            print(file=sys.stderr)
-
-
 def main(config: ReplayConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
     log = setup_logging(NAME)
     clock = clock or RealClock()
@@ -192,7 +180,7 @@ def main(config: ReplayConfig, bus: BusConfig, stop: threading.Event, clock: Clo
         messages = _read_ahead(_messages(config.recording, selected), stop)
         _token = session.liveliness().declare_token(Keys(bus.ns).alive(plan.replace or NAME))  # once ready
         log.info("replaying %s: %d keys at rate %g", config.recording, len(publishers), plan.rate)
-        progress = _Progress(total_s, config.progress)
+        progress = ProgressBar("replay", total_s, config.progress)
         count, lateness = 0, array.array("d")
         while True:
             started: float | None = None
@@ -208,11 +196,11 @@ def main(config: ReplayConfig, bus: BusConfig, stop: threading.Event, clock: Clo
                 publishers[m.key].put(payload, attachment=Attachment(m.sequence).to_bytes())
                 lateness.append(time.monotonic() - started - m.due_s)
                 count += 1
-                progress.show(m.due_s, count)
+                progress.show(m.due_s, f"{m.due_s:6.1f}/{total_s:.1f} s  {count} messages")
             if stop.is_set() or not config.loop:
                 break
             messages = _read_ahead(_messages(config.recording, selected), stop)
-        progress.show(total_s, count, final=True)
+        progress.show(total_s, f"{total_s:6.1f}/{total_s:.1f} s  {count} messages", final=True)
     late_ms = np.percentile(lateness, [50, 99, 100]) * 1e3 if lateness else np.zeros(3)
     log.info(
         "replayed %d messages; published after their time by %.3f ms (median), %.3f ms (p99), %.3f ms (max)",
