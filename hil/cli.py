@@ -45,6 +45,10 @@ def build_parser() -> argparse.ArgumentParser:
     analyze.add_arguments(sub.add_parser("analyze", help="summaries, figures and a report from recordings"))
     recover.add_arguments(sub.add_parser("recover", help="every complete chunk of a broken recording, re-indexed"))
     experiment.add_arguments(sub.add_parser("experiment", help="run a matrix of real runs and tabulate them"))
+    from hil import bench
+
+    bench.add_arguments(sub.add_parser("bench", help="measure the loop, recorder, replay, scale"))
+    add_bus_arguments(sub.add_parser("echo", help="send every bench ping straight back (for hil bench)"))
     add_bus_arguments(sub.add_parser("router", help="run a Zenoh router"), mode="router")
     conformance = sub.add_parser("conformance", help="check an arm endpoint against the contract")
     conformance.add_argument(
@@ -84,11 +88,19 @@ def run(args: argparse.Namespace) -> int:
         from hil import experiment
 
         return experiment.run(args)
+    if args.command == "bench":
+        from hil import bench
+
+        return bench.run(args)
     bus = bus_config_from_args(args)
     if args.command == "router":
         from hil import router
 
         return router.main(bus, stop_on_signals())
+    if args.command == "echo":
+        from hil import echo
+
+        return echo.main(bus, stop_on_signals())
     if args.command == "conformance":
         from hil import conformance
 

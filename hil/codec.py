@@ -4,15 +4,27 @@ from __future__ import annotations
 
 import functools
 import struct
+from collections.abc import Callable
 from typing import Any, Final
 
+import numpy as np
+import numpy.typing as npt
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
 from hil.errors import DecodeError
 from schemas import msg_files
 
-__all__ = ["Codec", "MsgType", "codec", "header_stamp_ns", "msgdef", "typestore", "with_header_stamp"]
+__all__ = [
+    "Codec",
+    "FixedLayout",
+    "MsgType",
+    "codec",
+    "header_stamp_ns",
+    "msgdef",
+    "typestore",
+    "with_header_stamp",
+]
 
 
 _STAMP = struct.Struct("<iI")
@@ -85,3 +97,45 @@ def with_header_stamp(payload: bytes, stamp_ns: int) -> bytes:
     if header_stamp_ns(payload) is None:
         return payload
     return payload[:4] + _STAMP.pack(*divmod(stamp_ns, 1_000_000_000)) + payload[4 + _STAMP.size :]
+
+
+_SENTINEL_BASE: Final = -1.0123456789012345e-300
+"""Float64 values no real message field holds, to find where each field lands in an encoded message."""
+
+
+class FixedLayout:
+    """A CDR encoder for messages of one type whose shape never changes (the same joint names, frame and
+    array lengths), only their header stamp and `size` float64 fields.
+
+    rosbags encodes a prototype once, with a distinct marker in each field; each message is then a copy
+    of it with the stamp and the values written in place: what a control loop at 1 kHz needs instead of
+    building and serialising message objects per sample. `encode` gives the same bytes as rosbags.
+    """
+
+    def __init__(self, typename: str, build: Callable[[int, npt.NDArray[np.float64]], Any], size: int) -> None:
+        self.typename, self.size = typename, size
+        markers = _SENTINEL_BASE * (1.0 + np.arange(size) / 1024)
+        payload = codec(typename).encode(build(0, markers))
+        offsets = [payload.find(struct.pack("<d", m)) for m in markers]
+        if any(o < 0 or payload.count(struct.pack("<d", m)) != 1 for o, m in zip(offsets, markers, strict=True)):
+            raise ValueError(f"{typename}: every value must be a float64 field of its own")
+        if header_stamp_ns(payload) is None:
+            raise ValueError(f"{typename}: expected a message that starts with a std_msgs/Header")
+        self._prototype = payload
+        self._runs: list[tuple[int, int, int]] = []  # (byte offset, first value, count) of contiguous fields
+        for i, offset in enumerate(offsets):
+            last = self._runs[-1] if self._runs else None
+            if last is not None and offset == last[0] + 8 * last[2] and i == last[1] + last[2]:
+                self._runs[-1] = (last[0], last[1], last[2] + 1)
+            else:
+                self._runs.append((offset, i, 1))
+
+    def encode(self, t_ns: int, values: npt.ArrayLike) -> bytes:
+        v = np.asarray(values, dtype="<f8")
+        if v.shape != (self.size,):
+            raise ValueError(f"{self.typename}: expected {self.size} values, got shape {v.shape}")
+        buf = bytearray(self._prototype)
+        _STAMP.pack_into(buf, 4, *divmod(t_ns, 1_000_000_000))
+        for offset, first, count in self._runs:
+            buf[offset : offset + 8 * count] = v[first : first + count].tobytes()
+        return bytes(buf)

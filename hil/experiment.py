@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any, Final
 
 import numpy as np
+import numpy.typing as npt
 
 from hil.errors import ConfigError, HilError
 from hil.keys import Keys
@@ -238,9 +239,10 @@ def write_tables(
         writer.writerows(summary_rows)
 
 
-def compute_table(controllers: list[str], duration_s: float = 10.0) -> list[str]:
-    """Compute time per step of each controller alone in this process: the emulator's models in virtual
-    time (`services.arm_emulator.simulation`), the ideal profile, the rectangle, steps after the first 20%."""
+def compute_times_us(controllers: list[str], duration_s: float = 10.0) -> dict[str, npt.NDArray[np.float64]]:
+    """Compute time per step (us) of each controller alone in this process: the emulator's models in
+    virtual time (`services.arm_emulator.simulation`), the ideal profile, the rectangle, steps after the
+    first 20%."""
     from hil.robot import ArmSpec, read_urdf
     from services.arm_emulator.profile import PROFILES
     from services.arm_emulator.simulation import simulate
@@ -248,6 +250,17 @@ def compute_table(controllers: list[str], duration_s: float = 10.0) -> list[str]
     from services.trajectory.paths import rectangle
 
     arm = ArmSpec.from_urdf(read_urdf())
+    times = {}
+    for name in controllers:
+        result = simulate(
+            make_controller(name, ControllerSettings(), arm, 0), rectangle(), PROFILES["ideal"], duration_s
+        )
+        times[name] = result.compute_s[len(result.compute_s) // 5 :] * 1e6
+    return times
+
+
+def compute_table(controllers: list[str], duration_s: float = 10.0) -> list[str]:
+    """The markdown table of `compute_times_us`."""
     lines = [
         "## Compute time per step, in-process",
         "",
@@ -257,11 +270,7 @@ def compute_table(controllers: list[str], duration_s: float = 10.0) -> list[str]
         "| controller | p50 (us) | mean (us) | p99 (us) |",
         "|---|---|---|---|",
     ]
-    for name in controllers:
-        result = simulate(
-            make_controller(name, ControllerSettings(), arm, 0), rectangle(), PROFILES["ideal"], duration_s
-        )
-        us = result.compute_s[len(result.compute_s) // 5 :] * 1e6
+    for name, us in compute_times_us(controllers, duration_s).items():
         lines.append(f"| {name} | {np.median(us):.1f} | {us.mean():.1f} | {np.percentile(us, 99):.1f} |")
     return lines
 

@@ -102,10 +102,16 @@ class Keys:
         return [f"{self.ns}/**", *outside]
 
     def type_of(self, key: str) -> str | None:
-        """The ROS 2 type carried on `key`, or None for a key outside the contract."""
+        """The ROS 2 type carried on `key`, or None for a key outside the contract. Under the `hil` map a
+        key of another arm below this namespace (`<ns>/<arm>/state/joints`) has its contract type too,
+        so one recorder can keep several arms."""
         for topic in TOPICS:
             if self.of(topic.role) == key:
                 return topic.typename
+        if not self.remap and key.startswith(self.ns + "/"):
+            for topic in TOPICS:
+                if key.endswith("/" + topic.suffix):
+                    return topic.typename
         return None
 
     @property

@@ -9,7 +9,7 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
-from hil.codec import MsgType, codec, typestore
+from hil.codec import FixedLayout, MsgType, codec, typestore
 from hil.errors import MessageError
 
 __all__ = [
@@ -19,6 +19,8 @@ __all__ = [
     "fault",
     "joint_positions",
     "joint_state",
+    "joint_state_layout",
+    "pose_layout",
     "pose_orientation",
     "pose_position",
     "pose_stamped",
@@ -110,6 +112,19 @@ def joint_state(t_ns: int, names: Sequence[str], position: Vector, velocity: Vec
     )
 
 
+def pose_layout(frame_id: str = WORLD_FRAME) -> FixedLayout:
+    """PoseStamped in `frame_id` from (x, y, z, qx, qy, qz, qw), encoded in place."""
+    return FixedLayout(MsgType.POSE_STAMPED, lambda t, v: pose_stamped(t, v[:3], v[3:], frame_id), 7)
+
+
+def joint_state_layout(names: Sequence[str], with_velocity: bool) -> FixedLayout:
+    """JointState of `names` from the positions (then the velocities, if `with_velocity`), encoded in place."""
+    m = len(names)
+    if with_velocity:
+        return FixedLayout(MsgType.JOINT_STATE, lambda t, v: joint_state(t, names, v[:m], v[m:]), 2 * m)
+    return FixedLayout(MsgType.JOINT_STATE, lambda t, v: joint_state(t, names, v), m)
+
+
 def joint_positions(msg: Any, joint_names: Sequence[str]) -> Vector:
     """Positions of a JointState in the arm's joint order; MessageError if they do not fit the arm.
 
@@ -120,7 +135,7 @@ def joint_positions(msg: Any, joint_names: Sequence[str]) -> Vector:
     m = len(joint_names)
     if position.shape != (m,):
         raise MessageError(FaultCode.WRONG_JOINT_COUNT, f"expected {m} joint positions, got {position.size}")
-    if names:
+    if names and names != list(joint_names):  # in the arm's order already: nothing to reorder
         if sorted(names) != sorted(joint_names):
             raise MessageError(
                 FaultCode.WRONG_JOINT_NAMES, f"joint names {names} are not a permutation of {list(joint_names)}"

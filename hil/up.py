@@ -36,11 +36,20 @@ from services.controller.registry import CONTROLLERS, DEFAULT_CONTROLLER, Contro
 from services.recorder.service import RecorderConfig, resolve_output
 from services.recorder.sink import RECORDED_METADATA, KeyStats
 
-__all__ = ["COMPOSE_PLAN", "SERVICE_ORDER", "Plan", "add_arguments", "run", "service_argv"]
+__all__ = [
+    "COMPOSE_PLAN",
+    "SERVICE_ORDER",
+    "Plan",
+    "Run",
+    "add_arguments",
+    "run",
+    "service_argv",
+    "wait_alive",
+    "wait_for_router",
+]
 
 SERVICE_ORDER: Final = ("router", "recorder", "emulator", "controller", "trajectory")
 """Start order; processes stop in reverse, the recorder after everything it records, the router last."""
-_STOP_ORDER: Final = ("trajectory", "controller", "emulator", "recorder", "router")
 START_TIMEOUT_S: Final = 20.0
 STOP_TIMEOUT_S: Final = 5.0
 
@@ -210,7 +219,8 @@ class ServiceDiedError(HilError):
 
 
 class Run:
-    """The processes of one `hil up`, started in order and always stopped in reverse."""
+    """The processes of one `hil up` (or of a benchmark), started in order and always stopped in reverse:
+    the recorder after everything it records, the router last."""
 
     def __init__(self, plan: Plan, log_dir: Path) -> None:
         self.plan = plan
@@ -218,12 +228,13 @@ class Run:
         self.children: dict[str, Child] = {}
         self._logs: list[IO[bytes]] = []
 
-    def start(self, name: str) -> Child:
+    def start(self, name: str, argv: list[str] | None = None) -> Child:
+        """Start `hil ARGV` (the plan's command line for `name` by default) in its own process group."""
         log_path = self.log_dir / f"{name}.log"
         log = open(log_path, "wb")
         self._logs.append(log)
         process = subprocess.Popen(
-            [sys.executable, "-m", "hil", *service_argv(name, self.plan)],
+            [sys.executable, "-m", "hil", *(service_argv(name, self.plan) if argv is None else argv)],
             stdin=subprocess.DEVNULL,
             stdout=log,
             stderr=subprocess.STDOUT,
@@ -239,13 +250,13 @@ class Run:
                 raise ServiceDiedError(child)
 
     def stop(self) -> dict[str, int]:
-        codes: dict[str, int] = {name: self.children[name].stop() for name in _STOP_ORDER if name in self.children}
+        codes = {name: self.children[name].stop() for name in reversed(list(self.children))}
         for log in self._logs:
             log.close()
         return codes
 
 
-def _wait_for_port(endpoint: str, run: Run, stop: threading.Event) -> None:
+def wait_for_router(endpoint: str, run: Run, stop: threading.Event) -> None:
     host, _, port = endpoint.split("/", 1)[1].rpartition(":")
     deadline = time.monotonic() + START_TIMEOUT_S
     while not stop.is_set():
@@ -261,7 +272,7 @@ def _wait_for_port(endpoint: str, run: Run, stop: threading.Event) -> None:
             stop.wait(0.05)
 
 
-def _wait_alive(session: zenoh.Session, keys: Keys, names: list[str], run: Run, stop: threading.Event) -> None:
+def wait_alive(session: zenoh.Session, keys: Keys, names: list[str], run: Run, stop: threading.Event) -> None:
     """Block until every named service has declared its liveliness token."""
     deadline = time.monotonic() + START_TIMEOUT_S
     wanted = {keys.alive(n) for n in names}
@@ -413,21 +424,21 @@ def run(args: argparse.Namespace) -> int:
     interrupted = False
     try:
         processes.start("router")
-        _wait_for_port(plan.router_listen, processes, stop)
+        wait_for_router(plan.router_listen, processes, stop)
         with open_session(bus) as session:
             processes.start("recorder")
-            _wait_alive(session, keys, ["recorder"], processes, stop)
+            wait_alive(session, keys, ["recorder"], processes, stop)
             if plan.arm == "emulator":
                 processes.start("emulator")
-                _wait_alive(session, keys, ["emulator"], processes, stop)
+                wait_alive(session, keys, ["emulator"], processes, stop)
             else:
                 _wait_for_samples(session, keys.joints, processes, stop)
             processes.start("controller")
-            _wait_alive(session, keys, ["controller"], processes, stop)
+            wait_alive(session, keys, ["controller"], processes, stop)
             progress = Progress()
             _status = session.declare_subscriber(keys.status, progress)
             processes.start("trajectory")
-            _wait_alive(session, keys, ["trajectory"], processes, stop)
+            wait_alive(session, keys, ["trajectory"], processes, stop)
             started = time.monotonic()
             while not stop.is_set() and (elapsed := time.monotonic() - started) < args.duration:
                 processes.check()

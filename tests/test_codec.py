@@ -10,10 +10,20 @@ from zenoh import ZBytes
 from zenoh.ext import Int64, z_deserialize, z_serialize
 
 from hil.bus import Attachment
-from hil.codec import MsgType, codec, msgdef
+from hil.codec import FixedLayout, MsgType, codec, msgdef
 from hil.errors import DecodeError, MessageError
 from hil.keys import TOPICS
-from hil.messages import FaultCode, fault, joint_positions, joint_state, pose_position, pose_stamped, stamp_ns
+from hil.messages import (
+    FaultCode,
+    fault,
+    joint_positions,
+    joint_state,
+    joint_state_layout,
+    pose_layout,
+    pose_position,
+    pose_stamped,
+    stamp_ns,
+)
 
 
 def ros2_decoder(typename: str):  # type: ignore[no-untyped-def]
@@ -78,3 +88,29 @@ def test_attachment_is_the_zenoh_ext_serialization_of_two_int64() -> None:
     assert z_deserialize(tuple[Int64, Int64], ZBytes(att.to_bytes())) == (41, -1)
     assert Attachment.from_bytes(att.to_bytes()) == att
     assert Attachment.from_bytes(b"short") is None and Attachment.from_bytes(None) is None
+
+
+@pytest.mark.parametrize("kind", ["pose", "joint_state", "joint_command"])
+def test_a_fixed_layout_encodes_the_same_bytes_as_the_codec(kind: str) -> None:
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        t_ns = int(rng.integers(0, 2**31 - 1)) * 1_000_000_000 + int(rng.integers(0, 1_000_000_000))
+        v = rng.normal(size=14)
+        v[rng.integers(0, 14)] = rng.choice([np.nan, np.inf, -np.inf, 0.0, -0.0])
+        if kind == "pose":
+            layout, values = pose_layout(), v[:7]
+            expected = codec(MsgType.POSE_STAMPED).encode(pose_stamped(t_ns, v[:3], v[3:7]))
+        elif kind == "joint_state":
+            layout, values = joint_state_layout(NAMES, with_velocity=True), v
+            expected = codec(MsgType.JOINT_STATE).encode(joint_state(t_ns, NAMES, v[:7], v[7:]))
+        else:
+            layout, values = joint_state_layout(NAMES, with_velocity=False), v[:7]
+            expected = codec(MsgType.JOINT_STATE).encode(joint_state(t_ns, NAMES, v[:7]))
+        assert layout.encode(t_ns, values) == expected
+    with pytest.raises(ValueError, match="expected"):
+        layout.encode(0, np.zeros(3))
+
+
+def test_a_fixed_layout_refuses_a_message_whose_fields_it_cannot_place() -> None:
+    with pytest.raises(ValueError, match="float64 field of its own"):
+        FixedLayout(MsgType.POSE_STAMPED, lambda t, v: pose_stamped(t, np.zeros(3), np.array([0, 0, 0, 1.0])), 7)

@@ -56,7 +56,9 @@ def test_the_emulator_conforms_and_measures_as_its_profile_says(
     else:
         assert noise["position_m"] == pytest.approx(profile.sensor.noise_position_m, rel=0.2)
         assert noise["orientation_deg"] == pytest.approx(profile.sensor.noise_orientation_deg, rel=0.2)
-        assert latency_ms == pytest.approx(profile.actuation.latency_s * 1e3, rel=0.2)
+        # within 20%, or 0.3 ms: the bus's one-way delay subtracted from it is half a measured round trip,
+        # which scheduling on this 2-core machine moves by a few tenths of a millisecond
+        assert latency_ms == pytest.approx(profile.actuation.latency_s * 1e3, rel=0.2, abs=0.3)
         assert checks["velocity_limits"]["figures"]["max_speed_ratio"] <= 1.05
     if any(profile.calibration.link_offsets_m):
         assert offset > 0.002  # calibration error: nominal and true kinematics disagree by millimetres

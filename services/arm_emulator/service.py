@@ -16,7 +16,16 @@ from hil.clock import Clock, RealClock
 from hil.codec import MsgType, codec
 from hil.errors import ConfigError, DecodeError, MessageError
 from hil.kinematics import Kinematics
-from hil.messages import FaultCode, joint_positions, joint_state, pose_stamped, quat_xyzw, stamp_ns, string, tf_message
+from hil.messages import (
+    FaultCode,
+    joint_positions,
+    joint_state_layout,
+    pose_layout,
+    quat_xyzw,
+    stamp_ns,
+    string,
+    tf_message,
+)
 from hil.robot import ArmSpec, read_urdf
 from hil.runtime import FaultReporter, SeqPublisher, payload_of, setup_logging
 from services.arm_emulator.model import Motion, PoseSensor, true_kinematics
@@ -66,7 +75,8 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
     keys = bus.keys()
     command_codec = codec(MsgType.JOINT_STATE)
     description = codec(MsgType.STRING).encode(string(urdf))  # the nominal model: the true one stays here
-    pose_codec = codec(MsgType.POSE_STAMPED)
+    pose_out = pose_layout()  # the state is encoded in place, the same bytes without per-sample objects
+    joints_out = joint_state_layout(arm.joint_names, with_velocity=True)
     links = nominal.link_names
     expiry_ns = round(profile.actuation.command_expiry_s * 1e9)
     sensor_latency_ns = round(profile.sensor.latency_s * 1e9)
@@ -170,11 +180,12 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
             oMee = truth.ee_pose(q + joint_offsets)
             measured = sensor.measure(oMee)
             if measured is not None:
-                poses.append((now + sensor_latency_ns, pose_codec.encode(pose_stamped(now, *measured)), reached))
+                poses.append((now + sensor_latency_ns, pose_out.encode(now, np.concatenate(measured)), reached))
             while poses and poses[0][0] <= now:
                 pub_pose.put_raw(poses[0][1], poses.popleft()[2])
-            pub_joints.put(joint_state(now, arm.joint_names, q, motion.velocity(now)), reached)
-            pub_truth.put(pose_stamped(now, oMee.translation, quat_xyzw(oMee.rotation)), reached)
+            pub_joints.put_raw(joints_out.encode(now, np.concatenate((q, motion.velocity(now)))), reached)
+            truth_pose = np.concatenate((oMee.translation, quat_xyzw(oMee.rotation)))
+            pub_truth.put_raw(pose_out.encode(now, truth_pose), reached)
 
         t_tick = t_tf = t_description = started
         while not stop.is_set():

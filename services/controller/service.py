@@ -24,7 +24,7 @@ from hil.messages import (
     FaultCode,
     controller_status,
     joint_positions,
-    joint_state,
+    joint_state_layout,
     pose_orientation,
     pose_position,
 )
@@ -57,12 +57,17 @@ class ControllerConfig:
     """Re-sends of one command before the step is abandoned and the controller resynchronises."""
     lead_s: float = 0.0
     """Aim at the reference this far ahead, extrapolated from its measured velocity, s (latency compensation)."""
+    max_rate_hz: float = 0.0
+    """Start control steps at most this often, as a fixed-period interface does (KUKA FRI: 1 to 10 ms);
+    0: each step starts as soon as the one before it ends."""
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
             raise ConfigError("controller", f"must be one of {', '.join(CONTROLLERS)}, got {self.controller!r}")
         if not (math.isfinite(self.lead_s) and 0.0 <= self.lead_s <= 1.0):
             raise ConfigError("lead", f"must be within [0, 1] s, got {self.lead_s}")
+        if not (math.isfinite(self.max_rate_hz) and 0.0 <= self.max_rate_hz <= 100_000.0):
+            raise ConfigError("max_rate", f"must be within [0, 100000] Hz, got {self.max_rate_hz}")
         if self.match not in MATCHING:
             raise ConfigError("match", f"must be one of {', '.join(MATCHING)}, got {self.match!r}")
         for name in ("settle_tolerance_rad", "measurement_timeout_s"):
@@ -83,6 +88,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--c2", type=float, help="baornn: step size over antenna length (eq. 17)")
     parser.add_argument(
         "--lead", type=float, default=d.lead_s, help="aim at the reference this far ahead, s (default %(default)s)"
+    )
+    parser.add_argument(
+        "--max-rate",
+        type=float,
+        default=d.max_rate_hz,
+        metavar="HZ",
+        help="start steps at most this often, Hz (default 0: as fast as measurements come)",
     )
     parser.add_argument("--seed", type=int, default=d.seed, help="seed of the search directions (default %(default)s)")
     parser.add_argument("--urdf", help="URDF for joint names and limits (default: the project's iiwa 14)")
@@ -117,6 +129,7 @@ def config_from_args(args: argparse.Namespace) -> ControllerConfig:
         controller=args.controller,
         settings=settings,
         lead_s=args.lead,
+        max_rate_hz=args.max_rate,
         seed=args.seed,
         urdf=args.urdf,
         match=args.match,
@@ -190,6 +203,7 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
     with open_session(bus) as session:
         faults = FaultReporter(session, keys, NAME, log)
         pub_command = SeqPublisher(session, keys.command, MsgType.JOINT_STATE)
+        command_out = joint_state_layout(arm.joint_names, with_velocity=False)
         pub_status = SeqPublisher(session, keys.status, MsgType.CONTROLLER_STATUS)
         reference, joints, pose = (Newest(session, k) for k in (keys.reference_pose, keys.joints, keys.ee_pose))
         _matching = [session.declare_subscriber(keys.ee_pose, on_pose)]
@@ -244,7 +258,7 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
                 seq = pub_command.seq
                 now = clock.now_ns()
                 matcher.expect(seq, theta, now)
-                pub_command.put(joint_state(now, arm.joint_names, theta), command_seq=seq)
+                pub_command.put_raw(command_out.encode(now, theta), command_seq=seq)
                 payload = matcher.wait(timeout)
                 if stop.is_set():
                     return None
@@ -263,7 +277,13 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
             return 0
         log.info("waiting for the reference on %s", keys.reference_pose)
         iteration = 0
+        period_ns = round(1e9 / config.max_rate_hz) if config.max_rate_hz else 0
+        next_step_ns = clock.now_ns()
         while not stop.is_set():
+            if period_ns:
+                if clock.sleep_until(next_step_ns, stop):
+                    break
+                next_step_ns = max(next_step_ns + period_ns, clock.now_ns())
             raw_reference = reference.wait(stop)
             if raw_reference is None:
                 break

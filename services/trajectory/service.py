@@ -13,7 +13,7 @@ from hil.bus import BusConfig, open_session
 from hil.clock import Clock, RealClock
 from hil.codec import MsgType
 from hil.errors import ConfigError
-from hil.messages import pose_stamped
+from hil.messages import pose_layout
 from hil.runtime import SeqPublisher, setup_logging
 from services.trajectory.paths import load_scenario
 
@@ -58,12 +58,13 @@ def main(config: TrajectoryConfig, bus: BusConfig, stop: threading.Event, clock:
     period = round(1e9 / config.rate_hz)
     with open_session(bus) as session:
         pub = SeqPublisher(session, keys.reference_pose, MsgType.POSE_STAMPED)
+        reference = pose_layout()
         _token = session.liveliness().declare_token(keys.alive(NAME))
         log.info("publishing %s on %s at %.0f Hz", config.scenario, keys.reference_pose, config.rate_hz)
         t0 = t_next = clock.now_ns()
         while not stop.is_set():
             now = clock.now_ns()
-            pub.put(pose_stamped(now, path.position((now - t0) * 1e-9), IDENTITY))
+            pub.put_raw(reference.encode(now, np.concatenate((path.position((now - t0) * 1e-9), IDENTITY))))
             t_next += period
             if t_next < now:
                 t_next = now + period

@@ -1,0 +1,577 @@
+"""`hil bench`: the system's figures beside the limits they stand on, measured in one run on this machine.
+
+Every figure comes from the real processes on a real Zenoh bus on loopback, each started in its own
+process group and stopped at the end; only the controllers' compute time and the raw MCAP writer are
+measured in-process, because that is what they are.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import io
+import json
+import os
+import platform
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+import numpy.typing as npt
+import zenoh
+
+from hil.bus import Attachment, BusConfig, open_session
+from hil.codec import MsgType, codec
+from hil.echo import ping_key, pong_key
+from hil.errors import ConfigError, HilError
+from hil.keys import Keys
+from hil.messages import joint_state_layout, pose_stamped
+from hil.recording import message_counts, metadata
+from hil.robot import ArmSpec, read_urdf
+from hil.runtime import SeqPublisher, stop_on_signals
+from hil.up import Plan, Run, wait_alive, wait_for_router
+from services.arm_emulator.profile import PROFILES
+from services.controller.registry import CONTROLLERS, DEFAULT_CONTROLLER
+from services.recorder.sink import CHUNK_SIZE, RECORDED_METADATA, KeyStats
+
+__all__ = ["BenchOptions", "add_arguments", "run"]
+
+NS: Final = "bench"
+IDENTITY: Final = np.array([0.0, 0.0, 0.0, 1.0])
+ROUND_TRIP_TIMEOUT_S: Final = 1.0
+SCALE_LATENCY_P99_US: Final = 2000.0
+"""Scale: an arm counts as carried while the p99 command-to-state time stays under this."""
+IN_FLIGHT_S: Final = 0.5
+"""Wait after the last sample before stopping its recorder: what is still on its way is not a loss."""
+MIN_STEP_HZ: Final = 10.0
+"""Scale: an arm whose controller commands less often than this has stalled."""
+SUSTAINED: Final = 0.95
+"""A load rate counts as sustained when the generator achieved this share of it."""
+
+Vector = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class BenchOptions:
+    """How long and how hard each figure is measured; `quick` only proves that every part works."""
+
+    round_trips: int = 5000
+    step_run_s: float = 20.0
+    compute_s: float = 10.0
+    """Virtual seconds of the rectangle each controller computes."""
+    recorder_rates: tuple[int, ...] = (5_000, 10_000, 20_000, 40_000, 80_000)
+    recorder_s: float = 5.0
+    writer_messages: int = 200_000
+    max_arms: int = 6
+    scale_s: float = 10.0
+    scale_rate_hz: float = 1000.0
+    scale_controller: str = DEFAULT_CONTROLLER
+
+    @classmethod
+    def quick(cls) -> BenchOptions:
+        return cls(
+            round_trips=300,
+            step_run_s=3.0,
+            compute_s=1.0,
+            recorder_rates=(2_000,),
+            recorder_s=1.0,
+            writer_messages=20_000,
+            max_arms=1,
+            scale_s=2.0,
+        )
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--quick", action="store_true", help="a short run that proves every measurement works")
+    parser.add_argument("--json", metavar="FILE", help="write the figures to FILE")
+    parser.add_argument(
+        "--scale-controller",
+        choices=CONTROLLERS,
+        default=DEFAULT_CONTROLLER,
+        help="controller of every arm in the scale runs (default %(default)s)",
+    )
+    parser.add_argument("--max-arms", type=int, help="most arms the scale runs try (default 6; 1 with --quick)")
+    parser.add_argument("--work-dir", metavar="DIR", help="keep the recordings and logs here (default: a temp dir)")
+
+
+def _stats(us: Vector) -> dict[str, float]:
+    return {
+        "p50": float(np.median(us)),
+        "p99": float(np.percentile(us, 99)),
+        "mean": float(us.mean()),
+        "n": int(us.size),
+    }
+
+
+def _free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+class Cluster:
+    """A router on a free loopback port and the processes started on it, stopped in reverse."""
+
+    def __init__(self, log_dir: Path, stop: threading.Event) -> None:
+        self.endpoint = _free_endpoint()
+        self.stop_event = stop
+        log_dir.mkdir(parents=True, exist_ok=True)
+        self.run = Run(Plan(router_listen=self.endpoint, connect=self.endpoint), log_dir)
+        self.run.start("router")
+        wait_for_router(self.endpoint, self.run, stop)
+
+    def bus(self, ns: str = NS) -> BusConfig:
+        return BusConfig(ns=ns, connect=(self.endpoint,))
+
+    def start(self, name: str, command: str, ns: str, *args: str) -> subprocess.Popen[bytes]:
+        return self.run.start(name, [command, "--ns", ns, "--connect", self.endpoint, *args]).process
+
+    def wait_alive(self, session: zenoh.Session, ns: str, names: list[str]) -> None:
+        wait_alive(session, Keys(ns), names, self.run, self.stop_event)
+
+    def stop(self, name: str) -> int:
+        """Stop one process before the others; it is no longer watched."""
+        return self.run.children.pop(name).stop()
+
+    def close(self) -> dict[str, int]:
+        return self.run.stop()
+
+
+@contextmanager
+def cluster(log_dir: Path, stop: threading.Event) -> Iterator[Cluster]:
+    c = Cluster(log_dir, stop)
+    try:
+        yield c
+    finally:
+        c.close()
+
+
+def round_trips(
+    session: zenoh.Session,
+    send: Callable[[int], None],
+    answer_key: str,
+    answers: Callable[[zenoh.Sample, int], bool],
+    n: int,
+    warmup: int = 50,
+) -> Vector:
+    """Times (us) from just before `send(i)` to the sample on `answer_key` that `answers` it, one at a time."""
+    got = threading.Event()
+    expected = -1
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        if answers(sample, expected):
+            got.set()
+
+    _subscriber = session.declare_subscriber(answer_key, on_sample)
+    times = []
+    for i in range(warmup + n):
+        got.clear()
+        expected = i
+        t0 = time.perf_counter_ns()
+        send(i)
+        if not got.wait(ROUND_TRIP_TIMEOUT_S):
+            raise HilError(f"no answer on {answer_key} within {ROUND_TRIP_TIMEOUT_S:.0f} s")
+        if i >= warmup:
+            times.append((time.perf_counter_ns() - t0) * 1e-3)
+    _subscriber.undeclare()  # type: ignore[no-untyped-call]
+    return np.array(times)
+
+
+def bus_round_trip(c: Cluster, session: zenoh.Session, options: BenchOptions) -> Vector:
+    """(1) A pose-sized sample to `hil echo` and back: Zenoh and a Python callback, nothing else."""
+    c.start("echo", "echo", NS)
+    c.wait_alive(session, NS, ["echo"])
+    payload = codec(MsgType.POSE_STAMPED).encode(pose_stamped(time.time_ns(), np.zeros(3), IDENTITY))
+    pub = session.declare_publisher(ping_key(NS), congestion_control=zenoh.CongestionControl.BLOCK)
+    try:
+        return round_trips(session, lambda i: pub.put(payload), pong_key(NS), lambda s, i: True, options.round_trips)
+    finally:
+        pub.undeclare()  # type: ignore[no-untyped-call]
+        c.stop("echo")
+
+
+def hil_round_trip(c: Cluster, session: zenoh.Session, options: BenchOptions) -> Vector:
+    """(2) A joint command to the emulator (ideal profile) and the pose that acknowledges it, encoding
+    and decoding included: what one arm motion costs the controller beyond its arithmetic."""
+    ns = f"{NS}/rtt"
+    keys = Keys(ns)
+    arm = ArmSpec.from_urdf(read_urdf())
+    c.start("emulator-rtt", "emulator", ns, "--profile", "ideal")
+    c.wait_alive(session, ns, ["emulator"])
+    command = SeqPublisher(session, keys.command, MsgType.JOINT_STATE)
+    layout = joint_state_layout(arm.joint_names, with_velocity=False)  # as the controller sends them
+    home, moved = np.zeros(arm.dof), np.full(arm.dof, 0.01)
+
+    def send(i: int) -> None:
+        command.put_raw(layout.encode(time.time_ns(), moved if i % 2 else home), command_seq=command.seq)
+
+    def acknowledges(sample: zenoh.Sample, i: int) -> bool:
+        raw = sample.attachment
+        att = Attachment.from_bytes(raw.to_bytes() if raw is not None else None)
+        return att is not None and att.command_seq == i
+
+    try:
+        return round_trips(session, send, keys.ee_pose, acknowledges, options.round_trips)
+    finally:
+        c.stop("emulator-rtt")
+
+
+def baornn_steps(work: Path, profile: str, options: BenchOptions) -> dict[str, Any]:
+    """(3) The faithful controller in a whole `hil up` run: steps per second and motions per step."""
+    record = work / f"steps-{profile}.mcap"
+    argv = [
+        sys.executable, "-m", "hil", "up", "--controller", "baornn", "--profile", profile,
+        "--duration", str(options.step_run_s), "--record", str(record), "--force",
+        "--router", _free_endpoint(),
+    ]  # fmt: skip
+    with open(work / f"steps-{profile}.log", "wb") as log:
+        code = subprocess.run(argv, stdout=log, stderr=subprocess.STDOUT, start_new_session=True).returncode
+    if code != 0:
+        raise HilError(f"hil up --profile {profile} failed with code {code} (log: {work / f'steps-{profile}.log'})")
+    summary = json.loads(record.with_suffix(".json").read_text())
+    return {
+        "steps_per_s": summary["iteration_rate_hz"],
+        "motions_per_step": summary["motions_per_step"],
+        "recording": str(record),
+    }
+
+
+def compute_per_step(options: BenchOptions) -> dict[str, float]:
+    """(4) Median compute time per step of every controller, in-process (see `hil.experiment`)."""
+    from hil.experiment import compute_times_us
+
+    times = compute_times_us(list(CONTROLLERS), options.compute_s)
+    return {name: float(np.median(us)) for name, us in times.items()}
+
+
+LOAD_KEYS: Final = 8
+"""Keys the recorder's load is spread over."""
+
+
+def _load_payload() -> bytes:
+    return codec(MsgType.POSE_STAMPED).encode(pose_stamped(time.time_ns(), np.zeros(3), IDENTITY))
+
+
+def recorder_at(c: Cluster, session: zenoh.Session, work: Path, rate: int, duration_s: float) -> dict[str, Any]:
+    """(5) Pose-sized samples at `rate` on LOAD_KEYS keys into a recorder process; what it wrote back."""
+    ns = f"{NS}/rec{rate}"
+    out = work / f"recorder-{rate}.mcap"
+    name = f"recorder-{rate}"
+    c.start(name, "recorder", ns, "--out", str(out), "--force")
+    c.wait_alive(session, ns, ["recorder"])
+    payload = _load_payload()
+    pubs = [SeqPublisher(session, f"{ns}/load/k{k}", MsgType.POSE_STAMPED) for k in range(LOAD_KEYS)]
+    batch = max(1, rate // 1000)  # one batch a millisecond
+    sent = 0
+    started = time.perf_counter()
+    while (elapsed := time.perf_counter() - started) < duration_s:
+        due = min(int(elapsed * rate) + batch, int(duration_s * rate))
+        while sent < due:
+            pubs[sent % LOAD_KEYS].put_raw(payload)
+            sent += 1
+        wait = (sent / rate) - (time.perf_counter() - started) - batch / rate
+        if wait > 0:
+            time.sleep(wait)
+    achieved = sent / (time.perf_counter() - started)
+    time.sleep(IN_FLIGHT_S)
+    code = c.stop(name)
+    if code != 0:
+        raise HilError(f"the recorder at {rate} msgs/s exited with code {code}")
+    counts = message_counts(out)
+    recorded = sum(n for k, n in counts.items() if "/load/" in k)
+    published = sum(
+        KeyStats.published_of(v) or 0 for k, v in metadata(out).get(RECORDED_METADATA, {}).items() if "/load/" in k
+    )
+    return {
+        "rate": rate,
+        "achieved_msgs_per_s": achieved,
+        "sent": sent,
+        "recorded": recorded,
+        "published_by_seq": published,
+        "lost": sent - recorded,
+    }
+
+
+def _sustained(run: dict[str, Any]) -> bool:
+    return bool(run["lost"] == 0 and run["achieved_msgs_per_s"] >= SUSTAINED * run["rate"])
+
+
+def raw_writer_rate(messages: int) -> float:
+    """(5) The `mcap` writer alone, with the recorder's chunk size and compression, on the same samples."""
+    from mcap.writer import CompressionType, Writer
+
+    payload = _load_payload()
+    writer = Writer(io.BytesIO(), chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+    writer.start(profile="ros2", library="bench")
+    schema = writer.register_schema(MsgType.POSE_STAMPED, "ros2msg", b"")
+    channels = [writer.register_channel(f"/k{k}", "cdr", schema) for k in range(LOAD_KEYS)]
+    t0 = time.perf_counter()
+    for i in range(messages):
+        now = time.time_ns()
+        writer.add_message(channels[i % LOAD_KEYS], log_time=now, data=payload, publish_time=now, sequence=i)
+    writer.finish()  # type: ignore[no-untyped-call]
+    return messages / (time.perf_counter() - t0)
+
+
+def replay_rate(c: Cluster, session: zenoh.Session, recording: Path) -> dict[str, Any]:
+    """(6) `hil replay --rate 0` of a whole run's recording, counted by a subscriber on the bus."""
+    ns = f"{NS}/replay"
+    times: list[int] = []
+
+    def count(sample: zenoh.Sample) -> None:
+        times.append(time.perf_counter_ns())
+
+    _subscriber = session.declare_subscriber(f"{ns}/**", count)
+    replay = c.start("replay", "replay", ns, str(recording), "--rate", "0", "--no-progress")
+    try:
+        replay.wait(120)
+    except subprocess.TimeoutExpired:
+        raise HilError("replay at rate 0 did not finish within 120 s") from None
+    time.sleep(0.2)  # the last samples in flight
+    _subscriber.undeclare()  # type: ignore[no-untyped-call]
+    expected = sum(message_counts(recording).values())
+    span_s = (times[-1] - times[0]) * 1e-9 if len(times) > 1 else float("nan")
+    return {"messages": expected, "received": len(times), "msgs_per_s": len(times) / span_s}
+
+
+def rss_mib(pid: int) -> float | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        return None
+    return None
+
+
+def scale_with(arms: int, work: Path, stop: threading.Event, options: BenchOptions) -> dict[str, Any]:
+    """(7) `arms` arms, each an emulator (ideal profile, 1 kHz sensor), a controller capped at the sensor
+    rate and a trajectory under its own namespace, all recorded by one recorder."""
+    out = work / f"scale-{arms}.mcap"
+    commands: list[tuple[str, int, int]] = []  # (arm, command seq, received at)
+    acks: list[tuple[str, int, int]] = []  # (arm, acknowledged command seq, received at)
+
+    def arm_of(key: str) -> str:
+        return key[len(NS) + 1 :].split("/", 1)[0]
+
+    def on_command(sample: zenoh.Sample) -> None:
+        raw = sample.attachment
+        if raw is not None and (att := Attachment.from_bytes(raw.to_bytes())) is not None:
+            commands.append((arm_of(str(sample.key_expr)), att.command_seq, time.perf_counter_ns()))
+
+    def on_pose(sample: zenoh.Sample) -> None:
+        raw = sample.attachment
+        if raw is not None and (att := Attachment.from_bytes(raw.to_bytes())) is not None and att.command_seq >= 0:
+            acks.append((arm_of(str(sample.key_expr)), att.command_seq, time.perf_counter_ns()))
+
+    with cluster(work / f"scale-{arms}-logs", stop) as c, open_session(c.bus()) as session:
+        c.start("recorder", "recorder", NS, "--out", str(out), "--force")
+        c.wait_alive(session, NS, ["recorder"])
+        names = [f"arm{i}" for i in range(arms)]
+        for arm in names:
+            ns = f"{NS}/{arm}"
+            c.start(f"{arm}-emulator", "emulator", ns, "--profile", "ideal")
+            c.start(
+                f"{arm}-controller",
+                "controller",
+                ns,
+                "--controller",
+                options.scale_controller,
+                "--max-rate",
+                str(options.scale_rate_hz),
+            )
+        for arm in names:
+            c.wait_alive(session, f"{NS}/{arm}", ["emulator", "controller"])
+        _commands = session.declare_subscriber(f"{NS}/*/command/joint_position", on_command)
+        _poses = session.declare_subscriber(f"{NS}/*/state/ee_pose", on_pose)
+        for arm in names:
+            c.start(f"{arm}-trajectory", "trajectory", f"{NS}/{arm}", "--scenario", "circle")
+        time.sleep(1.0)  # every loop running
+        commands.clear()
+        acks.clear()
+        stop.wait(options.scale_s)
+        _commands.undeclare()  # type: ignore[no-untyped-call]
+        _poses.undeclare()  # type: ignore[no-untyped-call]
+        rss = {name: rss_mib(child.process.pid) for name, child in c.run.children.items()}
+        codes = c.close()
+    failed = {name: code for name, code in codes.items() if code != 0}
+    sent = {(arm, seq): t for arm, seq, t in commands}
+    first_ack: dict[tuple[str, int], int] = {}
+    for arm, seq, t in acks:
+        first_ack.setdefault((arm, seq), t)
+    latency = np.array([(first_ack[k] - t) * 1e-3 for k, t in sent.items() if k in first_ack])
+    recorded = metadata(out).get(RECORDED_METADATA, {})
+    counts = message_counts(out)
+    lost = {k: (KeyStats.published_of(v) or 0) - counts.get(k, 0) for k, v in recorded.items()}
+    per_arm = [sum(1 for a, _, _ in commands if a == arm) / options.scale_s for arm in names]
+    return {
+        "arms": arms,
+        "command_to_state_us": _stats(latency) if latency.size else None,
+        "lost": sum(max(n, 0) for n in lost.values()),
+        "unanswered_commands": len(sent) - latency.size,
+        "recorded_messages": sum(counts.values()),
+        "commands_per_s_per_arm_min": min(per_arm),
+        "rss_mib": rss,
+        "failed": failed,
+    }
+
+
+def _running(result: dict[str, Any]) -> bool:
+    """Every process stopped cleanly, the recorder lost nothing and every arm's loop kept stepping."""
+    return bool(not result["failed"] and result["lost"] == 0 and result["commands_per_s_per_arm_min"] >= MIN_STEP_HZ)
+
+
+def _carried(result: dict[str, Any]) -> bool:
+    latency = result["command_to_state_us"]
+    return _running(result) and latency is not None and latency["p99"] < SCALE_LATENCY_P99_US
+
+
+def machine() -> dict[str, Any]:
+    from importlib.metadata import version
+
+    model = [ln.split(":", 1)[1].strip() for ln in _cpuinfo().splitlines() if ln.startswith("model name")]
+    return {
+        "cpus": os.cpu_count(),
+        "processor": model[0] if model else platform.machine(),
+        "python": platform.python_version(),
+        "zenoh": version("eclipse-zenoh"),
+        "system": f"{platform.system()} {platform.release()}",
+    }
+
+
+def _cpuinfo() -> str:
+    try:
+        return Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return ""
+
+
+def measure(options: BenchOptions, work: Path, stop: threading.Event, say: Callable[[str], None]) -> dict[str, Any]:
+    results: dict[str, Any] = {
+        "machine": machine(),
+        "quick": options.round_trips == BenchOptions.quick().round_trips,
+        "options": dataclasses.asdict(options),
+    }
+    with cluster(work / "logs", stop) as c, open_session(c.bus()) as session:
+        say("(1) bare Zenoh round trip")
+        bus = bus_round_trip(c, session, options)
+        results["bus_rtt_us"] = _stats(bus)
+        say("(2) command-to-state round trip through the emulator")
+        hil = hil_round_trip(c, session, options)
+        results["hil_rtt_us"] = _stats(hil)
+        results["hil_to_bus_ratio"] = results["hil_rtt_us"]["p50"] / results["bus_rtt_us"]["p50"]
+        say("(5) recorder")
+        rates = []
+        for rate in options.recorder_rates:
+            r = recorder_at(c, session, work, rate, options.recorder_s)
+            rates.append(r)
+            say(f"    {rate} msgs/s: achieved {r['achieved_msgs_per_s']:.0f}, lost {r['lost']}")
+            if not _sustained(r):
+                break
+        results["recorder_runs"] = rates
+        ok = [r["achieved_msgs_per_s"] for r in rates if r["lost"] == 0]
+        results["recorder_max_msgs_per_s"] = max(ok) if ok else 0.0
+        last = rates[-1]
+        results["recorder_limited_by"] = (
+            "recorder" if last["lost"] else "generator" if not _sustained(last) else "highest rate tried"
+        )
+    results["raw_writer_msgs_per_s"] = raw_writer_rate(options.writer_messages)
+    steps = {}
+    for profile in ("ideal", "default"):
+        say(f"(3) faithful BAORNN steps, {profile} profile")
+        steps[profile] = baornn_steps(work, profile, options)
+    results["baornn_steps_per_s"] = {p: s["steps_per_s"] for p, s in steps.items()}
+    results["baornn_motions_per_step"] = {p: s["motions_per_step"] for p, s in steps.items()}
+    rtt_s = results["bus_rtt_us"]["p50"] * 1e-6
+    default = PROFILES["default"]
+    per_motion_default = rtt_s + default.actuation.latency_s + 0.5 / default.sensor.rate_hz
+    results["baornn_step_bound_per_s"] = {"ideal": 1.0 / (3 * rtt_s), "default": 1.0 / (3 * per_motion_default)}
+    results["baornn_ideal_to_bound"] = (
+        results["baornn_steps_per_s"]["ideal"] / results["baornn_step_bound_per_s"]["ideal"]
+    )
+    say("(4) compute per step")
+    results["compute_us_per_step"] = compute_per_step(options)
+    with cluster(work / "replay-logs", stop) as c, open_session(c.bus()) as session:
+        say("(6) replay at rate 0")
+        replay = replay_rate(c, session, Path(steps["ideal"]["recording"]))
+    results["replay"] = replay
+    results["replay_msgs_per_s"] = replay["msgs_per_s"]
+    say("(7) scale")
+    scale = []
+    for arms in range(1, options.max_arms + 1):
+        r = scale_with(arms, work, stop, options)
+        scale.append(r)
+        latency = r["command_to_state_us"]
+        say(
+            f"    {arms} arms: p99 command to state {latency['p99'] if latency else float('nan'):.0f} us, "
+            f"lost {r['lost']}, {r['commands_per_s_per_arm_min']:.0f} commands/s on the slowest arm"
+        )
+        if not _running(r) or stop.is_set():
+            break
+    results["scale_runs"] = scale
+    carried = [_carried(r) for r in scale]
+    results["max_arms"] = carried.index(False) if False in carried else len(carried)
+    running = [_running(r) for r in scale]
+    results["max_arms_lossless"] = running.index(False) if False in running else len(running)
+    return results
+
+
+ROWS: Final = (
+    ("bus_rtt_us", "(1) bare Zenoh round trip, p50 / p99 (us)"),
+    ("hil_rtt_us", "(2) command to state through the emulator, p50 / p99 (us)"),
+    ("hil_to_bus_ratio", "(2) / (1), p50 (target <= 1.25)"),
+    ("baornn_steps_per_s", "(3) faithful BAORNN steps/s, ideal / default"),
+    ("baornn_step_bound_per_s", "(3) bound 1 / (3 x (round trip + latency + half a sensor period))"),
+    ("baornn_ideal_to_bound", "(3) ideal over its bound (target >= 0.8)"),
+    ("recorder_max_msgs_per_s", "(5) recorder, highest rate with zero loss (msgs/s)"),
+    ("raw_writer_msgs_per_s", "(5) raw mcap writer, same messages (msgs/s)"),
+    ("replay_msgs_per_s", "(6) replay --rate 0 (msgs/s)"),
+    ("max_arms", "(7) arms at 1 kHz, zero loss, p99 < 2 ms (target >= 4)"),
+    ("max_arms_lossless", "(7) arms at 1 kHz with zero loss, any latency"),
+)
+
+
+def _value(v: Any) -> str:
+    if isinstance(v, dict) and "p50" in v:
+        return f"{v['p50']:.0f} / {v['p99']:.0f}"
+    if isinstance(v, dict):
+        return " / ".join(f"{x:.3g}" if isinstance(x, float) else str(x) for x in v.values())
+    if isinstance(v, float):
+        return f"{v:.3g}"
+    return str(v)
+
+
+def table(results: dict[str, Any]) -> str:
+    lines = ["| figure | measured |", "|---|---|"]
+    lines += [f"| {label} | {_value(results.get(key))} |" for key, label in ROWS]
+    compute = results.get("compute_us_per_step", {})
+    lines += [f"| (4) compute per step, {name} (us, p50) | {us:.0f} |" for name, us in compute.items()]
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    options = BenchOptions.quick() if args.quick else BenchOptions()
+    if args.max_arms is not None:
+        if args.max_arms < 1:
+            raise ConfigError("max_arms", f"must be at least 1, got {args.max_arms}")
+        options = dataclasses.replace(options, max_arms=args.max_arms)
+    options = dataclasses.replace(options, scale_controller=args.scale_controller)
+    stop = stop_on_signals()
+    with tempfile.TemporaryDirectory(prefix="hil-bench-") as tmp:
+        work = Path(args.work_dir) if args.work_dir else Path(tmp)
+        work.mkdir(parents=True, exist_ok=True)
+        results = measure(options, work, stop, lambda text: print(text, flush=True))
+    print(table(results))
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
+        print(f"figures: {args.json}")
+    return 130 if stop.is_set() else 0

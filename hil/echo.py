@@ -1,0 +1,41 @@
+"""`hil echo`: sends every sample on `<ns>/ping` straight back on `<ns>/pong`.
+
+The other end of `hil bench`'s bare round trip: nothing but Zenoh and the Python callback between the
+two puts, so it is the floor every process of the system stands on.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import zenoh
+
+from hil.bus import BusConfig, open_session
+from hil.runtime import setup_logging
+
+__all__ = ["NAME", "main", "ping_key", "pong_key"]
+
+NAME = "echo"
+
+
+def ping_key(ns: str) -> str:
+    return f"{ns}/ping"
+
+
+def pong_key(ns: str) -> str:
+    return f"{ns}/pong"
+
+
+def main(bus: BusConfig, stop: threading.Event) -> int:
+    log = setup_logging(NAME)
+    with open_session(bus) as session:
+        pong = session.declare_publisher(pong_key(bus.ns), congestion_control=zenoh.CongestionControl.BLOCK)
+
+        def echo(sample: zenoh.Sample) -> None:
+            pong.put(sample.payload)
+
+        _subscriber = session.declare_subscriber(ping_key(bus.ns), echo)
+        _token = session.liveliness().declare_token(bus.keys().alive(NAME))
+        log.info("echoing %s to %s", ping_key(bus.ns), pong_key(bus.ns))
+        stop.wait()
+    return 0

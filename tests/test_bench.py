@@ -1,0 +1,38 @@
+"""`hil bench --quick`: every measurement runs on the real processes and lands in the JSON; the figures
+themselves come from full runs (docs/performance.md), not from this test."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from services.controller.registry import CONTROLLERS
+from tests.conftest import Processes, hil_command
+
+
+def test_the_quick_bench_measures_every_figure(processes: Processes, tmp_path: Path) -> None:
+    out = tmp_path / "bench.json"
+    bench = processes.start("bench", hil_command("bench", "--quick", "--json", str(out), "--work-dir", str(tmp_path)))
+    assert bench.wait(180) == 0, processes.log("bench")
+    r = json.loads(out.read_text())
+    for key in ("bus_rtt_us", "hil_rtt_us"):
+        assert 0 < r[key]["p50"] <= r[key]["p99"] < 1e6
+        assert r[key]["n"] == 300
+    assert r["hil_to_bus_ratio"] == r["hil_rtt_us"]["p50"] / r["bus_rtt_us"]["p50"]
+    assert r["hil_rtt_us"]["p50"] > r["bus_rtt_us"]["p50"]  # the emulator's round trip contains the bus's
+    assert set(r["baornn_steps_per_s"]) == set(r["baornn_step_bound_per_s"]) == {"ideal", "default"}
+    assert all(v > 0 for v in r["baornn_steps_per_s"].values())
+    assert r["baornn_steps_per_s"]["ideal"] > r["baornn_steps_per_s"]["default"]
+    assert set(r["compute_us_per_step"]) == set(CONTROLLERS)
+    assert all(0 < us < 1e5 for us in r["compute_us_per_step"].values())
+    (run,) = r["recorder_runs"]
+    assert run["lost"] == 0 and run["recorded"] == run["sent"] == run["published_by_seq"]
+    assert r["recorder_max_msgs_per_s"] == run["achieved_msgs_per_s"] > 0
+    assert r["raw_writer_msgs_per_s"] > r["recorder_max_msgs_per_s"]
+    assert r["replay"]["received"] == r["replay"]["messages"] > 0
+    assert r["replay_msgs_per_s"] > 0
+    (scale,) = r["scale_runs"]
+    assert scale["lost"] == 0 and scale["failed"] == {}
+    assert 0 < scale["commands_per_s_per_arm_min"] <= 1000 * 1.05  # the controller's --max-rate holds
+    assert r["max_arms"] in (0, 1)
+    assert "| (1) bare Zenoh round trip" in processes.log("bench")
