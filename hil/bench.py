@@ -68,12 +68,13 @@ class BenchOptions:
     step_run_s: float = 20.0
     compute_s: float = 10.0
     """Virtual seconds of the rectangle each controller computes."""
-    recorder_rates: tuple[int, ...] = (5_000, 10_000, 20_000, 40_000, 80_000)
+    recorder_rates: tuple[int, ...] = (5_000, 10_000, 20_000, 40_000, 80_000, 160_000)
     recorder_s: float = 5.0
     writer_messages: int = 200_000
     max_arms: int = 6
     scale_s: float = 10.0
     scale_rate_hz: float = 1000.0
+    relay_s: float = 3.0
     scale_controller: str = DEFAULT_CONTROLLER
 
     @classmethod
@@ -87,6 +88,7 @@ class BenchOptions:
             writer_messages=20_000,
             max_arms=1,
             scale_s=2.0,
+            relay_s=0.5,
         )
 
 
@@ -186,17 +188,39 @@ def round_trips(
     return np.array(times)
 
 
-def bus_round_trip(c: Cluster, session: zenoh.Session, options: BenchOptions) -> Vector:
-    """(1) A pose-sized sample to `hil echo` and back: Zenoh and a Python callback, nothing else."""
+def bus_round_trip(c: Cluster, session: zenoh.Session, options: BenchOptions) -> tuple[Vector, float]:
+    """(1) A pose-sized sample to `hil echo` and back: Zenoh and a Python callback, nothing else; and
+    what relaying one costs the echo process in CPU."""
     c.start("echo", "echo", NS)
     c.wait_alive(session, NS, ["echo"])
     payload = codec(MsgType.POSE_STAMPED).encode(pose_stamped(time.time_ns(), np.zeros(3), IDENTITY))
     pub = session.declare_publisher(ping_key(NS), congestion_control=zenoh.CongestionControl.BLOCK)
     try:
-        return round_trips(session, lambda i: pub.put(payload), pong_key(NS), lambda s, i: True, options.round_trips)
+        rtt = round_trips(session, lambda i: pub.put(payload), pong_key(NS), lambda s, i: True, options.round_trips)
+        relay = relay_cost(c.run.children["echo"].process.pid, pub.put, payload, options.relay_s)
+        return rtt, relay
     finally:
         pub.undeclare()  # type: ignore[no-untyped-call]
         c.stop("echo")
+
+
+RELAY_RATE_HZ: Final = 3000
+
+
+def relay_cost(pid: int, put: Callable[[bytes], None], payload: bytes, duration_s: float) -> float:
+    """CPU time (us) the echo process spends per message it receives and sends back, at RELAY_RATE_HZ:
+    the least any process of the system pays for a message, all of it in Zenoh and the kernel but for
+    one Python callback."""
+    before = cpu_seconds(pid)
+    n = round(RELAY_RATE_HZ * duration_s)
+    started = time.perf_counter()
+    for i in range(n):
+        put(payload)
+        if (wait := started + (i + 1) / RELAY_RATE_HZ - time.perf_counter()) > 0:
+            time.sleep(wait)
+    time.sleep(IN_FLIGHT_S)
+    after = cpu_seconds(pid)
+    return float("nan") if before is None or after is None else (after - before) / n * 1e6
 
 
 def hil_round_trip(c: Cluster, session: zenoh.Session, options: BenchOptions) -> Vector:
@@ -353,6 +377,15 @@ def rss_mib(pid: int) -> float | None:
     return None
 
 
+def cpu_seconds(pid: int) -> float | None:
+    """User plus system CPU time of a process so far, from /proc."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def scale_with(arms: int, work: Path, stop: threading.Event, options: BenchOptions) -> dict[str, Any]:
     """(7) `arms` arms, each an emulator (ideal profile, 1 kHz sensor), a controller capped at the sensor
     rate and a trajectory under its own namespace, all recorded by one recorder."""
@@ -398,7 +431,10 @@ def scale_with(arms: int, work: Path, stop: threading.Event, options: BenchOptio
         time.sleep(1.0)  # every loop running
         commands.clear()
         acks.clear()
+        pids = {name: child.process.pid for name, child in c.run.children.items()}
+        cpu0 = {name: cpu_seconds(pid) for name, pid in pids.items()}
         stop.wait(options.scale_s)
+        cpu = {name: _share(cpu0[name], cpu_seconds(pid), options.scale_s) for name, pid in pids.items()}
         _commands.undeclare()  # type: ignore[no-untyped-call]
         _poses.undeclare()  # type: ignore[no-untyped-call]
         rss = {name: rss_mib(child.process.pid) for name, child in c.run.children.items()}
@@ -421,8 +457,13 @@ def scale_with(arms: int, work: Path, stop: threading.Event, options: BenchOptio
         "recorded_messages": sum(counts.values()),
         "commands_per_s_per_arm_min": min(per_arm),
         "rss_mib": rss,
+        "cpu_percent": cpu,
         "failed": failed,
     }
+
+
+def _share(before: float | None, after: float | None, wall_s: float) -> float | None:
+    return None if before is None or after is None else 100.0 * (after - before) / wall_s
 
 
 def _running(result: dict[str, Any]) -> bool:
@@ -463,8 +504,9 @@ def measure(options: BenchOptions, work: Path, stop: threading.Event, say: Calla
     }
     with cluster(work / "logs", stop) as c, open_session(c.bus()) as session:
         say("(1) bare Zenoh round trip")
-        bus = bus_round_trip(c, session, options)
+        bus, relay_us = bus_round_trip(c, session, options)
         results["bus_rtt_us"] = _stats(bus)
+        results["relay_cpu_us_per_msg"] = relay_us
         say("(2) command-to-state round trip through the emulator")
         hil = hil_round_trip(c, session, options)
         results["hil_rtt_us"] = _stats(hil)
@@ -527,6 +569,7 @@ def measure(options: BenchOptions, work: Path, stop: threading.Event, say: Calla
 
 ROWS: Final = (
     ("bus_rtt_us", "(1) bare Zenoh round trip, p50 / p99 (us)"),
+    ("relay_cpu_us_per_msg", "(1) CPU a Python process spends to receive and resend one sample (us)"),
     ("hil_rtt_us", "(2) command to state through the emulator, p50 / p99 (us)"),
     ("hil_to_bus_ratio", "(2) / (1), p50 (target <= 1.25)"),
     ("baornn_steps_per_s", "(3) faithful BAORNN steps/s, ideal / default"),

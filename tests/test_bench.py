@@ -18,6 +18,7 @@ def test_the_quick_bench_measures_every_figure(processes: Processes, tmp_path: P
     for key in ("bus_rtt_us", "hil_rtt_us"):
         assert 0 < r[key]["p50"] <= r[key]["p99"] < 1e6
         assert r[key]["n"] == 300
+    assert 0 < r["relay_cpu_us_per_msg"] < 1e4
     assert r["hil_to_bus_ratio"] == r["hil_rtt_us"]["p50"] / r["bus_rtt_us"]["p50"]
     assert r["hil_rtt_us"]["p50"] > r["bus_rtt_us"]["p50"]  # the emulator's round trip contains the bus's
     assert set(r["baornn_steps_per_s"]) == set(r["baornn_step_bound_per_s"]) == {"ideal", "default"}
