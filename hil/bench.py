@@ -30,7 +30,7 @@ import numpy.typing as npt
 import zenoh
 
 from hil.bus import Attachment, BusConfig, open_session
-from hil.codec import MsgType, codec
+from hil.codec import MsgType, codec, header_stamp_ns
 from hil.echo import ping_key, pong_key
 from hil.errors import ConfigError, HilError
 from hil.keys import Keys
@@ -388,9 +388,11 @@ def cpu_seconds(pid: int) -> float | None:
 
 def scale_with(arms: int, work: Path, stop: threading.Event, options: BenchOptions) -> dict[str, Any]:
     """(7) `arms` arms, each an emulator (ideal profile, 1 kHz sensor), a controller capped at the sensor
-    rate and a trajectory under its own namespace, all recorded by one recorder."""
+    rate and a trajectory under its own namespace, all recorded by one recorder. Command to state is
+    from a command's stamp (the controller's clock, this machine's) to the arrival here of the first
+    pose that acknowledges it."""
     out = work / f"scale-{arms}.mcap"
-    commands: list[tuple[str, int, int]] = []  # (arm, command seq, received at)
+    commands: list[tuple[str, int, int]] = []  # (arm, command seq, sent at: its stamp)
     acks: list[tuple[str, int, int]] = []  # (arm, acknowledged command seq, received at)
 
     def arm_of(key: str) -> str:
@@ -398,13 +400,15 @@ def scale_with(arms: int, work: Path, stop: threading.Event, options: BenchOptio
 
     def on_command(sample: zenoh.Sample) -> None:
         raw = sample.attachment
-        if raw is not None and (att := Attachment.from_bytes(raw.to_bytes())) is not None:
-            commands.append((arm_of(str(sample.key_expr)), att.command_seq, time.perf_counter_ns()))
+        att = Attachment.from_bytes(raw.to_bytes() if raw is not None else None)
+        sent = header_stamp_ns(sample.payload.to_bytes())  # the controller stamps a command as it sends it
+        if att is not None and sent is not None:
+            commands.append((arm_of(str(sample.key_expr)), att.command_seq, sent))
 
     def on_pose(sample: zenoh.Sample) -> None:
         raw = sample.attachment
         if raw is not None and (att := Attachment.from_bytes(raw.to_bytes())) is not None and att.command_seq >= 0:
-            acks.append((arm_of(str(sample.key_expr)), att.command_seq, time.perf_counter_ns()))
+            acks.append((arm_of(str(sample.key_expr)), att.command_seq, time.time_ns()))
 
     with cluster(work / f"scale-{arms}-logs", stop) as c, open_session(c.bus()) as session:
         c.start("recorder", "recorder", NS, "--out", str(out), "--force")
