@@ -13,6 +13,7 @@ import io
 import json
 import os
 import platform
+import signal
 import socket
 import subprocess
 import sys
@@ -54,10 +55,17 @@ IN_FLIGHT_S: Final = 0.5
 """Wait after the last sample before stopping its recorder: what is still on its way is not a loss."""
 MIN_STEP_HZ: Final = 10.0
 """Scale: an arm whose controller commands less often than this has stalled."""
+STOP_WAIT_S: Final = 30.0
+REPLAY_TIMEOUT_S: Final = 120.0
 SUSTAINED: Final = 0.95
 """A load rate counts as sustained when the generator achieved this share of it."""
 
 Vector = npt.NDArray[np.float64]
+
+
+class BenchInterruptedError(HilError):
+    def __init__(self) -> None:
+        super().__init__("interrupted")
 
 
 @dataclass(frozen=True)
@@ -157,6 +165,10 @@ def cluster(log_dir: Path, stop: threading.Event) -> Iterator[Cluster]:
         c.close()
 
 
+def _pose_payload() -> bytes:
+    return codec(MsgType.POSE_STAMPED).encode(pose_stamped(time.time_ns(), np.zeros(3), IDENTITY))
+
+
 def round_trips(
     session: zenoh.Session,
     send: Callable[[int], None],
@@ -173,18 +185,20 @@ def round_trips(
         if answers(sample, expected):
             got.set()
 
-    _subscriber = session.declare_subscriber(answer_key, on_sample)
+    subscriber = session.declare_subscriber(answer_key, on_sample)
     times = []
-    for i in range(warmup + n):
-        got.clear()
-        expected = i
-        t0 = time.perf_counter_ns()
-        send(i)
-        if not got.wait(ROUND_TRIP_TIMEOUT_S):
-            raise HilError(f"no answer on {answer_key} within {ROUND_TRIP_TIMEOUT_S:.0f} s")
-        if i >= warmup:
-            times.append((time.perf_counter_ns() - t0) * 1e-3)
-    _subscriber.undeclare()  # type: ignore[no-untyped-call]
+    try:
+        for i in range(warmup + n):
+            got.clear()
+            expected = i
+            t0 = time.perf_counter_ns()
+            send(i)
+            if not got.wait(ROUND_TRIP_TIMEOUT_S):
+                raise HilError(f"no answer on {answer_key} within {ROUND_TRIP_TIMEOUT_S:.0f} s")
+            if i >= warmup:
+                times.append((time.perf_counter_ns() - t0) * 1e-3)
+    finally:
+        subscriber.undeclare()  # type: ignore[no-untyped-call]
     return np.array(times)
 
 
@@ -193,7 +207,7 @@ def bus_round_trip(c: Cluster, session: zenoh.Session, options: BenchOptions) ->
     what relaying one costs the echo process in CPU."""
     c.start("echo", "echo", NS)
     c.wait_alive(session, NS, ["echo"])
-    payload = codec(MsgType.POSE_STAMPED).encode(pose_stamped(time.time_ns(), np.zeros(3), IDENTITY))
+    payload = _pose_payload()
     pub = session.declare_publisher(ping_key(NS), congestion_control=zenoh.CongestionControl.BLOCK)
     try:
         rtt = round_trips(session, lambda i: pub.put(payload), pong_key(NS), lambda s, i: True, options.round_trips)
@@ -249,7 +263,7 @@ def hil_round_trip(c: Cluster, session: zenoh.Session, options: BenchOptions) ->
         c.stop("emulator-rtt")
 
 
-def baornn_steps(work: Path, profile: str, options: BenchOptions) -> dict[str, Any]:
+def baornn_steps(work: Path, profile: str, options: BenchOptions, stop: threading.Event) -> dict[str, Any]:
     """(3) The faithful controller in a whole `hil up` run: steps per second and motions per step."""
     record = work / f"steps-{profile}.mcap"
     argv = [
@@ -257,10 +271,21 @@ def baornn_steps(work: Path, profile: str, options: BenchOptions) -> dict[str, A
         "--duration", str(options.step_run_s), "--record", str(record), "--force",
         "--router", _free_endpoint(),
     ]  # fmt: skip
-    with open(work / f"steps-{profile}.log", "wb") as log:
-        code = subprocess.run(argv, stdout=log, stderr=subprocess.STDOUT, start_new_session=True).returncode
-    if code != 0:
-        raise HilError(f"hil up --profile {profile} failed with code {code} (log: {work / f'steps-{profile}.log'})")
+    log_path = work / f"steps-{profile}.log"
+    with open(log_path, "wb") as log:
+        up = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        while up.poll() is None:
+            if stop.wait(0.2):
+                os.killpg(up.pid, signal.SIGINT)  # hil up stops its own processes
+                up.wait(STOP_WAIT_S)
+                raise BenchInterruptedError
+    finally:
+        if up.poll() is None:
+            os.killpg(up.pid, signal.SIGKILL)
+            up.wait()
+    if up.returncode != 0:
+        raise HilError(f"hil up --profile {profile} failed with code {up.returncode} (log: {log_path})")
     summary = json.loads(record.with_suffix(".json").read_text())
     return {
         "steps_per_s": summary["iteration_rate_hz"],
@@ -281,10 +306,6 @@ LOAD_KEYS: Final = 8
 """Keys the recorder's load is spread over."""
 
 
-def _load_payload() -> bytes:
-    return codec(MsgType.POSE_STAMPED).encode(pose_stamped(time.time_ns(), np.zeros(3), IDENTITY))
-
-
 def recorder_at(c: Cluster, session: zenoh.Session, work: Path, rate: int, duration_s: float) -> dict[str, Any]:
     """(5) Pose-sized samples at `rate` on LOAD_KEYS keys into a recorder process; what it wrote back."""
     ns = f"{NS}/rec{rate}"
@@ -292,7 +313,7 @@ def recorder_at(c: Cluster, session: zenoh.Session, work: Path, rate: int, durat
     name = f"recorder-{rate}"
     c.start(name, "recorder", ns, "--out", str(out), "--force")
     c.wait_alive(session, ns, ["recorder"])
-    payload = _load_payload()
+    payload = _pose_payload()
     pubs = [SeqPublisher(session, f"{ns}/load/k{k}", MsgType.POSE_STAMPED) for k in range(LOAD_KEYS)]
     batch = max(1, rate // 1000)  # one batch a millisecond
     sent = 0
@@ -333,7 +354,7 @@ def raw_writer_rate(messages: int) -> float:
     """(5) The `mcap` writer alone, with the recorder's chunk size and compression, on the same samples."""
     from mcap.writer import CompressionType, Writer
 
-    payload = _load_payload()
+    payload = _pose_payload()
     writer = Writer(io.BytesIO(), chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
     writer.start(profile="ros2", library="bench")
     schema = writer.register_schema(MsgType.POSE_STAMPED, "ros2msg", b"")
@@ -346,7 +367,7 @@ def raw_writer_rate(messages: int) -> float:
     return messages / (time.perf_counter() - t0)
 
 
-def replay_rate(c: Cluster, session: zenoh.Session, recording: Path) -> dict[str, Any]:
+def replay_rate(c: Cluster, session: zenoh.Session, recording: Path, stop: threading.Event) -> dict[str, Any]:
     """(6) `hil replay --rate 0` of a whole run's recording, counted by a subscriber on the bus."""
     ns = f"{NS}/replay"
     times: list[int] = []
@@ -356,10 +377,12 @@ def replay_rate(c: Cluster, session: zenoh.Session, recording: Path) -> dict[str
 
     _subscriber = session.declare_subscriber(f"{ns}/**", count)
     replay = c.start("replay", "replay", ns, str(recording), "--rate", "0", "--no-progress")
-    try:
-        replay.wait(120)
-    except subprocess.TimeoutExpired:
-        raise HilError("replay at rate 0 did not finish within 120 s") from None
+    deadline = time.monotonic() + REPLAY_TIMEOUT_S
+    while replay.poll() is None:
+        if stop.wait(0.1):
+            raise BenchInterruptedError
+        if time.monotonic() > deadline:
+            raise HilError(f"replay at rate 0 did not finish within {REPLAY_TIMEOUT_S:.0f} s")
     time.sleep(0.2)  # the last samples in flight
     _subscriber.undeclare()  # type: ignore[no-untyped-call]
     expected = sum(message_counts(recording).values())
@@ -501,21 +524,26 @@ def _cpuinfo() -> str:
 
 
 def measure(options: BenchOptions, work: Path, stop: threading.Event, say: Callable[[str], None]) -> dict[str, Any]:
+    def stage(title: str) -> None:
+        if stop.is_set():
+            raise BenchInterruptedError
+        say(title)
+
     results: dict[str, Any] = {
         "machine": machine(),
         "quick": options.round_trips == BenchOptions.quick().round_trips,
         "options": dataclasses.asdict(options),
     }
     with cluster(work / "logs", stop) as c, open_session(c.bus()) as session:
-        say("(1) bare Zenoh round trip")
+        stage("(1) bare Zenoh round trip")
         bus, relay_us = bus_round_trip(c, session, options)
         results["bus_rtt_us"] = _stats(bus)
         results["relay_cpu_us_per_msg"] = relay_us
-        say("(2) command-to-state round trip through the emulator")
+        stage("(2) command-to-state round trip through the emulator")
         hil = hil_round_trip(c, session, options)
         results["hil_rtt_us"] = _stats(hil)
         results["hil_to_bus_ratio"] = results["hil_rtt_us"]["p50"] / results["bus_rtt_us"]["p50"]
-        say("(5) recorder")
+        stage("(5) recorder")
         rates = []
         for rate in options.recorder_rates:
             r = recorder_at(c, session, work, rate, options.recorder_s)
@@ -533,8 +561,8 @@ def measure(options: BenchOptions, work: Path, stop: threading.Event, say: Calla
     results["raw_writer_msgs_per_s"] = raw_writer_rate(options.writer_messages)
     steps = {}
     for profile in ("ideal", "default"):
-        say(f"(3) faithful BAORNN steps, {profile} profile")
-        steps[profile] = baornn_steps(work, profile, options)
+        stage(f"(3) faithful BAORNN steps, {profile} profile")
+        steps[profile] = baornn_steps(work, profile, options, stop)
     results["baornn_steps_per_s"] = {p: s["steps_per_s"] for p, s in steps.items()}
     results["baornn_motions_per_step"] = {p: s["motions_per_step"] for p, s in steps.items()}
     rtt_s = results["bus_rtt_us"]["p50"] * 1e-6
@@ -544,14 +572,14 @@ def measure(options: BenchOptions, work: Path, stop: threading.Event, say: Calla
     results["baornn_ideal_to_bound"] = (
         results["baornn_steps_per_s"]["ideal"] / results["baornn_step_bound_per_s"]["ideal"]
     )
-    say("(4) compute per step")
+    stage("(4) compute per step")
     results["compute_us_per_step"] = compute_per_step(options)
     with cluster(work / "replay-logs", stop) as c, open_session(c.bus()) as session:
-        say("(6) replay at rate 0")
-        replay = replay_rate(c, session, Path(steps["ideal"]["recording"]))
+        stage("(6) replay at rate 0")
+        replay = replay_rate(c, session, Path(steps["ideal"]["recording"]), stop)
     results["replay"] = replay
     results["replay_msgs_per_s"] = replay["msgs_per_s"]
-    say("(7) scale")
+    stage("(7) scale")
     scale = []
     for arms in range(1, options.max_arms + 1):
         r = scale_with(arms, work, stop, options)
@@ -616,7 +644,11 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="hil-bench-") as tmp:
         work = Path(args.work_dir) if args.work_dir else Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
-        results = measure(options, work, stop, lambda text: print(text, flush=True))
+        try:
+            results = measure(options, work, stop, lambda text: print(text, flush=True))
+        except BenchInterruptedError:
+            print("hil bench: interrupted; every process it started is stopped", file=sys.stderr)
+            return 130
     print(table(results))
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2) + "\n")

@@ -4,6 +4,9 @@ themselves come from full runs (docs/performance.md), not from this test."""
 from __future__ import annotations
 
 import json
+import os
+import signal
+import time
 from pathlib import Path
 
 from services.controller.registry import CONTROLLERS
@@ -37,3 +40,24 @@ def test_the_quick_bench_measures_every_figure(processes: Processes, tmp_path: P
     assert 0 < scale["commands_per_s_per_arm_min"] <= 1000 * 1.05  # the controller's --max-rate holds
     assert r["max_arms"] in (0, 1)
     assert "| (1) bare Zenoh round trip" in processes.log("bench")
+
+
+def test_an_interrupted_bench_stops_every_process_it_started(processes: Processes, tmp_path: Path) -> None:
+    bench = processes.start("bench", hil_command("bench", "--quick", "--work-dir", str(tmp_path)))
+    deadline = time.monotonic() + 60
+    while "(3) faithful" not in processes.log("bench"):  # inside a whole `hil up` run
+        assert bench.poll() is None and time.monotonic() < deadline, processes.log("bench")
+        time.sleep(0.1)
+    time.sleep(1.0)
+    os.killpg(bench.pid, signal.SIGINT)
+    assert bench.wait(15) == 130
+    assert "interrupted" in processes.log("bench")
+    left = [p for p in Path("/proc").glob("[0-9]*") if str(tmp_path) in _cmdline(p)]
+    assert left == []
+
+
+def _cmdline(proc: Path) -> str:
+    try:
+        return (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
