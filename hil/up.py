@@ -7,6 +7,7 @@ commands (a test checks it), so a compose deployment and a local run are the sam
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import signal
@@ -40,6 +41,7 @@ __all__ = [
     "COMPOSE_PLAN",
     "SERVICE_ORDER",
     "Plan",
+    "RestartPolicy",
     "Run",
     "add_arguments",
     "run",
@@ -82,6 +84,8 @@ class Plan:
     lead_s: float = 0.0
     replay: str | None = None
     """A recording whose reference stands in for the trajectory service."""
+    path_start_ns: int | None = None
+    """Wall-clock time of the path's t = 0, so a restarted trajectory resumes where the path is."""
 
 
 COMPOSE_PLAN: Final = Plan(
@@ -117,7 +121,8 @@ def service_argv(name: str, plan: Plan) -> list[str]:
     if name == "trajectory":
         if plan.replay:
             return ["replay", *bus, plan.replay, "--replace", "trajectory", "--no-progress"]
-        return ["trajectory", *bus, "--scenario", plan.scenario]
+        start = ["--path-start", str(plan.path_start_ns)] if plan.path_start_ns is not None else []
+        return ["trajectory", *bus, "--scenario", plan.scenario, *start]
     raise ValueError(f"unknown service {name!r}")
 
 
@@ -209,29 +214,55 @@ def _signal_group(process: subprocess.Popen[bytes], sig: int) -> None:
 
 
 class ServiceDiedError(HilError):
-    def __init__(self, child: Child) -> None:
+    def __init__(self, child: Child, why: str = "exited early") -> None:
         detail = child.last_log_line()
         super().__init__(
-            f"{child.name} exited early with code {child.process.returncode}"
+            f"{child.name} {why} with code {child.process.returncode}"
             + (f": {detail}" if detail else "")
             + f" (log: {child.log_path})"
         )
+
+
+@dataclass(frozen=True)
+class RestartPolicy:
+    """`restart: unless-stopped`, as docker compose has it, with a bounded back-off and a limit."""
+
+    services: frozenset[str] = frozenset()
+    """Services started again when they die; the death of any other ends the run."""
+    backoff_s: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)
+    """Wait before the n-th restart of a service within the window (the last one repeats)."""
+    limit: int = 5
+    """More deaths than this within `window_s` and the service is given up on: the run stops."""
+    window_s: float = 60.0
+    permanent_codes: frozenset[int] = frozenset({2})
+    """Exit codes no restart can mend (a bad configuration): the run stops at once."""
+
+
+SUPERVISED: Final = RestartPolicy(services=frozenset({"router", "emulator", "controller", "trajectory"}))
+"""`hil up`'s policy. The recorder is not restarted: its file would end at the kill and a second one
+begin, and the run's summary is taken from one recording."""
 
 
 class Run:
     """The processes of one `hil up` (or of a benchmark), started in order and always stopped in reverse:
     the recorder after everything it records, the router last."""
 
-    def __init__(self, plan: Plan, log_dir: Path) -> None:
+    def __init__(self, plan: Plan, log_dir: Path, policy: RestartPolicy = RestartPolicy()) -> None:
         self.plan = plan
         self.log_dir = log_dir
+        self.policy = policy
         self.children: dict[str, Child] = {}
+        self.restarts: dict[str, int] = {}
+        self._argv: dict[str, list[str] | None] = {}
+        self._deaths: dict[str, list[float]] = {}
+        self._due: dict[str, float] = {}
         self._logs: list[IO[bytes]] = []
 
     def start(self, name: str, argv: list[str] | None = None) -> Child:
-        """Start `hil ARGV` (the plan's command line for `name` by default) in its own process group."""
+        """Start `hil ARGV` (the plan's command line for `name` by default) in its own process group; the
+        log of a restarted service goes on after its earlier lives'."""
         log_path = self.log_dir / f"{name}.log"
-        log = open(log_path, "wb")
+        log = open(log_path, "ab" if name in self.children else "wb")
         self._logs.append(log)
         process = subprocess.Popen(
             [sys.executable, "-m", "hil", *(service_argv(name, self.plan) if argv is None else argv)],
@@ -242,12 +273,45 @@ class Run:
         )
         child = Child(name, process, log_path)
         self.children[name] = child
+        self._argv[name] = argv
         return child
 
     def check(self) -> None:
+        """ServiceDiedError for the first child that has exited (no restarts)."""
         for child in self.children.values():
             if child.process.poll() is not None:
                 raise ServiceDiedError(child)
+
+    def supervise(self, now: float | None = None) -> list[str]:
+        """Restart, after their back-off, the children that died and may restart; what happened, one line
+        each. ServiceDiedError for a death that ends the run."""
+        now = time.monotonic() if now is None else now
+        events = []
+        for name, child in list(self.children.items()):
+            code = child.process.poll()
+            if code is None:
+                continue
+            if name not in self.policy.services:
+                raise ServiceDiedError(child)
+            if code in self.policy.permanent_codes:
+                raise ServiceDiedError(child, "cannot start")
+            if name not in self._due:
+                deaths = [t for t in self._deaths.get(name, []) if now - t < self.policy.window_s] + [now]
+                self._deaths[name] = deaths
+                if len(deaths) > self.policy.limit:
+                    raise ServiceDiedError(child, f"died {len(deaths)} times within {self.policy.window_s:g} s, last")
+                delay = self.policy.backoff_s[min(len(deaths), len(self.policy.backoff_s)) - 1]
+                self._due[name] = now + delay
+                detail = child.last_log_line()
+                events.append(
+                    f"{name} exited with code {code}" + (f" ({detail})" if detail else "") + f"; restart in {delay:g} s"
+                )
+            elif now >= self._due[name]:
+                del self._due[name]
+                self.restarts[name] = self.restarts.get(name, 0) + 1
+                self.start(name, self._argv[name])
+                events.append(f"{name} restarted ({self.restarts[name]} so far)")
+        return events
 
     def stop(self) -> dict[str, int]:
         codes = {name: self.children[name].stop() for name in reversed(list(self.children))}
@@ -419,7 +483,7 @@ def run(args: argparse.Namespace) -> int:
     log_dir.mkdir(parents=True, exist_ok=True)
     stop = stop_on_signals()
     keys = bus.keys()
-    processes = Run(plan, log_dir)
+    processes = Run(plan, log_dir, SUPERVISED)
     print(f"hil up: {args.scenario} for {args.duration:g} s, seed {args.seed}, logs in {log_dir}", flush=True)
     interrupted = False
     try:
@@ -437,11 +501,14 @@ def run(args: argparse.Namespace) -> int:
             wait_alive(session, keys, ["controller"], processes, stop)
             progress = Progress()
             _status = session.declare_subscriber(keys.status, progress)
+            if plan.replay is None:
+                processes.plan = dataclasses.replace(plan, path_start_ns=time.time_ns())
             processes.start("trajectory")
             wait_alive(session, keys, ["trajectory"], processes, stop)
             started = time.monotonic()
             while not stop.is_set() and (elapsed := time.monotonic() - started) < args.duration:
-                processes.check()
+                for event in processes.supervise():
+                    print(f"hil up: {event}", flush=True)
                 progress.show(elapsed, args.duration)
                 stop.wait(0.1)
             interrupted = stop.is_set()
@@ -453,7 +520,15 @@ def run(args: argparse.Namespace) -> int:
         raise HilError(f"processes did not stop cleanly: {failed} (logs in {log_dir})")
     summary = summarize(record, keys)
     print(_format(summary, record))
-    report = {**summary.to_json(), "recording": str(record), "scenario": args.scenario, "seed": args.seed}
+    if processes.restarts:
+        print("restarts: " + ", ".join(f"{name} {n}" for name, n in sorted(processes.restarts.items())))
+    report = {
+        **summary.to_json(),
+        "recording": str(record),
+        "scenario": args.scenario,
+        "seed": args.seed,
+        "restarts": processes.restarts,
+    }
     summary_json.write_text(json.dumps(report, indent=2) + "\n")
     print(f"summary: {summary_json}")
     return 130 if interrupted else 0

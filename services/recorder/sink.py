@@ -32,20 +32,27 @@ def _has_header(typename: str) -> bool:
 
 @dataclass
 class KeyStats:
-    """Messages recorded on one key and the gaps in its publisher's sequence numbers."""
+    """Messages recorded on one key and the gaps in its publisher's sequence numbers. A sample numbered 0
+    after later ones is a restarted publisher: its numbers start a new run, added to the earlier ones."""
 
     count: int = 0
     first_seq: int | None = None
     last_seq: int | None = None
     gaps: int = 0
+    restarts: int = 0
+    _earlier: int = 0
+    """Samples published by the publisher's earlier lives, before its last restart."""
 
     @property
     def published(self) -> int | None:
         """Samples the publisher sent while recording, from its sequence numbers."""
-        return None if self.first_seq is None or self.last_seq is None else self.last_seq - self.first_seq + 1
+        if self.first_seq is None or self.last_seq is None:
+            return None
+        return self._earlier + self.last_seq - self.first_seq + 1
 
     def encode(self) -> str:
-        return f"recorded={self.count} published={self.published if self.published is not None else '?'}"
+        text = f"recorded={self.count} published={self.published if self.published is not None else '?'}"
+        return text + (f" restarts={self.restarts}" if self.restarts else "")
 
     @staticmethod
     def published_of(encoded: str) -> int | None:
@@ -58,6 +65,10 @@ class KeyStats:
         self.count += 1
         if seq is None:
             return
+        if seq == 0 and self.first_seq is not None and self.last_seq is not None and self.last_seq > 0:
+            self.restarts += 1
+            self._earlier += self.last_seq - self.first_seq + 1
+            self.first_seq = self.last_seq = None
         if self.last_seq is not None and seq > self.last_seq + 1:
             self.gaps += seq - self.last_seq - 1
         if self.first_seq is None:

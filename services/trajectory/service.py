@@ -31,8 +31,13 @@ class TrajectoryConfig:
     period_s: float | None = None
     """Period of the rectangle (default 30 s) or circle (default 15 s)."""
     radius_m: float = 0.2
+    path_start_ns: int | None = None
+    """Wall-clock time (ns since the epoch) of the path's t = 0; None: when the publisher starts. Given,
+    a restarted publisher resumes where the path is instead of at its beginning."""
 
     def __post_init__(self) -> None:
+        if self.path_start_ns is not None and self.path_start_ns <= 0:
+            raise ConfigError("path_start", f"must be a positive time in ns since the epoch, got {self.path_start_ns}")
         if not (math.isfinite(self.rate_hz) and 0 < self.rate_hz <= 10_000):
             raise ConfigError("rate", f"must be within (0, 10000] Hz, got {self.rate_hz}")
         load_scenario(self.scenario, self.period_s, self.radius_m)  # refuse a bad path at start-up
@@ -44,10 +49,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate", type=float, default=d.rate_hz, help="publish rate, Hz (default %(default)s)")
     parser.add_argument("--period", type=float, help="period of the rectangle (30 s) or circle (15 s), s")
     parser.add_argument("--radius", type=float, default=d.radius_m, help="circle radius, m (default %(default)s)")
+    parser.add_argument("--path-start", type=int, metavar="NS", help="wall-clock ns of the path's t = 0 (default: now)")
 
 
 def config_from_args(args: argparse.Namespace) -> TrajectoryConfig:
-    return TrajectoryConfig(scenario=args.scenario, rate_hz=args.rate, period_s=args.period, radius_m=args.radius)
+    return TrajectoryConfig(
+        scenario=args.scenario,
+        rate_hz=args.rate,
+        period_s=args.period,
+        radius_m=args.radius,
+        path_start_ns=args.path_start,
+    )
 
 
 def main(config: TrajectoryConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
@@ -61,7 +73,8 @@ def main(config: TrajectoryConfig, bus: BusConfig, stop: threading.Event, clock:
         reference = pose_layout()
         _token = session.liveliness().declare_token(keys.alive(NAME))
         log.info("publishing %s on %s at %.0f Hz", config.scenario, keys.reference_pose, config.rate_hz)
-        t0 = t_next = clock.now_ns()
+        t_next = clock.now_ns()
+        t0 = config.path_start_ns if config.path_start_ns is not None else t_next
         while not stop.is_set():
             now = clock.now_ns()
             pub.put_raw(reference.encode(now, np.concatenate((path.position((now - t0) * 1e-9), IDENTITY))))

@@ -1,0 +1,114 @@
+"""`hil up` supervises its services as docker compose's `restart: unless-stopped` does: a service that
+dies is started again after a bounded back-off and counted; one that cannot start, or keeps dying, ends
+the run with one line naming it."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.errors import HilError
+from hil.keys import Keys
+from hil.recording import metadata, read_by_key
+from hil.summary import tracked_path
+from hil.up import Plan, RestartPolicy, Run
+from services.recorder.sink import RECORDED_METADATA
+from tests.conftest import free_port, hil_command
+
+UNREACHABLE = ["--connect", "tcp/127.0.0.1:9", "--connect-timeout", "0.2"]
+
+
+def supervise_until_it_ends(run: Run, timeout_s: float = 30.0) -> tuple[list[str], str]:
+    events: list[str] = []
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            events += run.supervise()
+        except HilError as exc:
+            return events, str(exc)
+        time.sleep(0.02)
+    raise AssertionError(f"the run did not end: {events}")
+
+
+def test_a_service_that_keeps_dying_is_restarted_then_given_up(tmp_path: Path) -> None:
+    run = Run(Plan(), tmp_path, RestartPolicy(services=frozenset({"controller"}), backoff_s=(0.05, 0.1), limit=2))
+    try:
+        run.start("controller", ["controller", *UNREACHABLE])
+        events, error = supervise_until_it_ends(run)
+    finally:
+        run.stop()
+    assert run.restarts == {"controller": 2}
+    assert [e.split(" ")[1] for e in events] == ["exited", "restarted"] * 2
+    assert "restart in 0.05 s" in events[0] and "restart in 0.1 s" in events[2]
+    assert error.startswith("controller died 3 times within 60 s, last with code 1: ")
+    assert "cannot join the bus" in error
+    assert (tmp_path / "controller.log").read_text().count("cannot join the bus") == 3  # one log, every life
+
+
+def test_a_service_that_cannot_start_ends_the_run_at_once(tmp_path: Path) -> None:
+    run = Run(Plan(), tmp_path, RestartPolicy(services=frozenset({"trajectory"})))
+    try:
+        run.start("trajectory", ["trajectory", "--scenario", str(tmp_path / "missing.csv"), *UNREACHABLE])
+        events, error = supervise_until_it_ends(run)
+    finally:
+        run.stop()
+    assert events == [] and run.restarts == {}
+    assert error.startswith("trajectory cannot start with code 2: ") and "missing.csv" in error
+
+
+def _pids_of(service: str, endpoint: str) -> list[int]:
+    pids = []
+    for proc in Path("/proc").glob("[0-9]*"):
+        try:
+            argv = (proc / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if service.encode() in argv and endpoint.encode() in argv:
+            pids.append(int(proc.name))
+    return pids
+
+
+@pytest.mark.parametrize("victims", [("controller", "trajectory")])
+def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(tmp_path: Path, victims: tuple[str, ...]) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    record, summary_path = tmp_path / "run.mcap", tmp_path / "run.json"
+    argv = ["up", "--profile", "ideal", "--scenario", "circle", "--duration", "14"]
+    argv += ["--record", str(record), "--summary-json", str(summary_path), "--router", endpoint]
+    up = subprocess.Popen(
+        hil_command(*argv), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
+    )
+    try:
+        assert up.stdout is not None
+        for line in up.stdout:  # the run is under way
+            if "steps" in line:
+                break
+        for victim in victims:
+            time.sleep(2.0)
+            (pid,) = _pids_of(victim, endpoint)
+            os.kill(pid, signal.SIGKILL)
+        output = up.communicate(timeout=60)[0]
+    finally:
+        if up.poll() is None:
+            os.killpg(up.pid, signal.SIGKILL)
+    assert up.returncode == 0, output
+    for victim in victims:
+        assert f"hil up: {victim} exited with code -9" in output and f"hil up: {victim} restarted (1 so far)" in output
+    summary = json.loads(summary_path.read_text())
+    assert summary["restarts"] == dict.fromkeys(victims, 1)
+    keys = Keys()
+    counts = metadata(record)[RECORDED_METADATA]
+    assert "restarts=1" in counts[keys.command] and "restarts=1" in counts[keys.reference_pose]
+    # the restarted trajectory resumed the path where it was, and the restarted controller tracked it again
+    tracked = tracked_path(
+        read_by_key(record, [keys.reference_pose, keys.truth_ee_pose]), keys.reference_pose, keys.truth_ee_pose
+    )
+    assert tracked is not None and tracked.duration_s > 12.0
+    last = tracked.t_s > tracked.duration_s - 2.0
+    assert float(np.max(tracked.error[last])) < 0.01
