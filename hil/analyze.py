@@ -10,9 +10,10 @@ from typing import Any, Final
 import numpy as np
 
 from hil.errors import ConfigError, RecordingError
-from hil.keys import Keys
+from hil.keys import SERVICE_ROLES, Keys
 from hil.recording import Recorded, metadata, read_by_key, read_summary
 from hil.summary import RunSummary, analysis_keys, summarize
+from services.recorder.sink import RECORDED_METADATA, KeyStats
 
 __all__ = ["add_arguments", "report", "run", "timing_figure"]
 
@@ -44,9 +45,21 @@ def _run_summary(path: Path, keys: Keys, recorded: Recorded) -> dict[str, Any]:
         "recording": str(path),
         "scenario": run_meta.get("scenario"),
         "seed": int(seed) if seed is not None and seed.lstrip("-").isdigit() else seed,
+        "restarts": service_restarts(path, keys),
         "controller": run_meta.get("controller"),
         "profile": run_meta.get("profile"),
     }
+
+
+def service_restarts(path: Path, keys: Keys) -> dict[str, int]:
+    """Restarts of each service during the recording, seen as its publishers' sequence numbers starting
+    again (what `hil up` counts as it restarts them, but for the router, which publishes nothing)."""
+    recorded = metadata(path).get(RECORDED_METADATA, {})
+    restarts = {
+        service: max((KeyStats.restarts_of(recorded.get(keys.of(role), "")) for role in roles), default=0)
+        for service, roles in SERVICE_ROLES.items()
+    }
+    return {service: n for service, n in restarts.items() if n}
 
 
 def timing_figure(recorded: Recorded, keys: Keys, out: Path, title: str) -> None:

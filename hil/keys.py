@@ -15,7 +15,7 @@ from typing import Final
 from hil.codec import MsgType
 from hil.errors import ConfigError
 
-__all__ = ["DEFAULT_NS", "KEY_MAPS", "TOPICS", "Keys", "Role", "Topic"]
+__all__ = ["DEFAULT_NS", "KEY_MAPS", "SERVICE_ROLES", "TOPICS", "Keys", "Role", "Topic"]
 
 DEFAULT_NS: Final = "hil/iiwa14"
 
@@ -56,6 +56,15 @@ TOPICS: Final = (
     Topic(Role.TF, "tf", MsgType.TF, "arm", "50 Hz"),
 )
 _BY_ROLE: Final = {t.role: t for t in TOPICS}
+
+SERVICE_ROLES: Final[dict[str, tuple[str, ...]]] = {
+    "trajectory": (Role.REFERENCE,),
+    "controller": (Role.COMMAND, Role.STATUS),
+    "emulator": (Role.JOINTS, Role.EE_POSE, Role.TRUTH, Role.DESCRIPTION, Role.TF),
+}
+"""The keys each service publishes (faults come from any service and are replayed only without --replace)."""
+assert {r for roles in SERVICE_ROLES.values() for r in roles} | {Role.FAULTS} == {t.role for t in TOPICS}
+
 
 KEY_MAPS: Final[dict[str, dict[str, str]]] = {
     "hil": {},

@@ -102,6 +102,12 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(tmp_path: Pat
         assert f"hil up: {victim} exited with code -9" in output and f"hil up: {victim} restarted (1 so far)" in output
     summary = json.loads(summary_path.read_text())
     assert summary["restarts"] == dict.fromkeys(victims, 1)
+    analysed = subprocess.run(
+        hil_command("analyze", str(record), "--out", str(tmp_path / "analysis"), "--no-figures"),
+        capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    assert analysed.returncode == 0, analysed.stderr
+    assert json.loads((tmp_path / "analysis" / "run.json").read_text())["restarts"] == summary["restarts"]
     keys = Keys()
     counts = metadata(record)[RECORDED_METADATA]
     assert "restarts=1" in counts[keys.command] and "restarts=1" in counts[keys.reference_pose]

@@ -30,6 +30,10 @@ def _has_header(typename: str) -> bool:
     return bool(fields) and fields[0][1][1] == "std_msgs/msg/Header"
 
 
+def _fields(encoded: str) -> dict[str, str]:
+    return dict(item.split("=", 1) for item in encoded.split() if "=" in item)
+
+
 @dataclass
 class KeyStats:
     """Messages recorded on one key and the gaps in its publisher's sequence numbers. A sample numbered 0
@@ -57,9 +61,14 @@ class KeyStats:
     @staticmethod
     def published_of(encoded: str) -> int | None:
         """`published` back from `encode`'s text."""
-        fields = dict(item.split("=", 1) for item in encoded.split() if "=" in item)
-        value = fields.get("published", "?")
+        value = _fields(encoded).get("published", "?")
         return int(value) if value.isdigit() else None
+
+    @staticmethod
+    def restarts_of(encoded: str) -> int:
+        """`restarts` back from `encode`'s text."""
+        value = _fields(encoded).get("restarts", "0")
+        return int(value) if value.isdigit() else 0
 
     def add(self, seq: int | None) -> None:
         self.count += 1

@@ -7,20 +7,11 @@ import fnmatch
 import math
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import Final
 
 from hil.errors import ConfigError
-from hil.keys import TOPICS, Keys, Role
+from hil.keys import SERVICE_ROLES, Keys
 
 __all__ = ["SERVICE_ROLES", "RawMessage", "ReplayPlan", "Selected"]
-
-SERVICE_ROLES: Final[dict[str, tuple[str, ...]]] = {
-    "trajectory": (Role.REFERENCE,),
-    "controller": (Role.COMMAND, Role.STATUS),
-    "emulator": (Role.JOINTS, Role.EE_POSE, Role.TRUTH, Role.DESCRIPTION, Role.TF),
-}
-"""The keys each service publishes (faults come from any service and are replayed only without --replace)."""
-assert {r for roles in SERVICE_ROLES.values() for r in roles} | {Role.FAULTS} == {t.role for t in TOPICS}
 
 
 @dataclass(frozen=True)
