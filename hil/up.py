@@ -24,7 +24,7 @@ import zenoh
 
 from hil import __version__
 from hil.bus import DEFAULT_ROUTER, BusConfig, open_session
-from hil.codec import MsgType, codec
+from hil.codec import MsgType, codec, header_stamp_ns
 from hil.errors import ConfigError, HilError
 from hil.keys import DEFAULT_NS, Keys
 from hil.recording import metadata
@@ -362,6 +362,26 @@ def _wait_for_samples(session: zenoh.Session, key: str, run: Run, stop: threadin
         stop.wait(0.05)
 
 
+class FirstStamp:
+    """The header stamp of the first sample on a key, kept by a callback."""
+
+    def __init__(self) -> None:
+        self.stamp_ns: int | None = None
+        self._seen = threading.Event()
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        if self.stamp_ns is None:
+            self.stamp_ns = header_stamp_ns(sample.payload.to_bytes())
+            self._seen.set()
+
+    def wait(self, timeout_s: float, stop: threading.Event) -> int | None:
+        deadline = time.monotonic() + timeout_s
+        while not self._seen.wait(0.05):
+            if stop.is_set() or time.monotonic() > deadline:
+                return None
+        return self.stamp_ns
+
+
 class Progress:
     """The newest controller status, kept by a callback and shown once a second."""
 
@@ -501,10 +521,13 @@ def run(args: argparse.Namespace) -> int:
             wait_alive(session, keys, ["controller"], processes, stop)
             progress = Progress()
             _status = session.declare_subscriber(keys.status, progress)
-            if plan.replay is None:
-                processes.plan = dataclasses.replace(plan, path_start_ns=time.time_ns())
+            first_reference = FirstStamp()
+            _reference = session.declare_subscriber(keys.reference_pose, first_reference)
             processes.start("trajectory")
             wait_alive(session, keys, ["trajectory"], processes, stop)
+            if plan.replay is None and first_reference.wait(START_TIMEOUT_S, stop) is not None:
+                # the path's t = 0: a restarted trajectory resumes from there, not from the beginning
+                processes.plan = dataclasses.replace(plan, path_start_ns=first_reference.stamp_ns)
             started = time.monotonic()
             while not stop.is_set() and (elapsed := time.monotonic() - started) < args.duration:
                 for event in processes.supervise():
