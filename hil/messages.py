@@ -61,6 +61,7 @@ class FaultCode:
     OUT_OF_LIMITS: Final = "out_of_limits"
     STALE_COMMAND: Final = "stale_command"
     MEASUREMENT_TIMEOUT: Final = "measurement_timeout"
+    STEP_LIMITED: Final = "step_limited"
 
 
 def _header(t_ns: int, frame_id: str = "") -> Any:

@@ -155,3 +155,29 @@ def test_the_recorder_finalizes_its_file_on_sigterm(
     assert time.monotonic() - started < 2.0
     counts = message_counts(out)  # needs the summary section that finish() writes
     assert counts[KEYS.ee_pose] > 500 and counts[KEYS.joints] > 500
+
+
+def test_a_step_beyond_the_safety_limit_is_cut_to_it_never_jumped(
+    router: str, session: zenoh.Session, processes: Processes, tmp_path: Path
+) -> None:
+    faults, joints = Collector(MsgType.FAULT), Collector(MsgType.JOINT_STATE)
+    subs = [session.declare_subscriber(KEYS.faults, faults), session.declare_subscriber(KEYS.joints, joints)]
+    config = tmp_path / "limited.toml"
+    config.write_text("[actuation]\nlatency_s = 0.0\nlatency_jitter_s = 0.0\nvelocity_limits = false\nmax_step_rad = 0.1\n")
+    processes.start("emulator", hil_command("emulator", "--connect", router, "--config", str(config)))
+    wait_alive(session, KEYS.alive("emulator"))
+    pub = SeqPublisher(session, KEYS.command, MsgType.JOINT_STATE)
+    time.sleep(0.3)
+    small = np.full(7, 0.05)
+    pub.put(joint_state(time.time_ns(), NAMES, small), command_seq=0)  # within the limit: as commanded
+    np.testing.assert_allclose(joints.wait_for(lambda m, a: a is not None and a.command_seq == 0).position, small)
+    far = small + np.r_[1.0, 0.5, 0, 0, 0, 0, 0]
+    pub.put(joint_state(time.time_ns(), NAMES, far), command_seq=1)
+    cut = joints.wait_for(lambda m, a: a is not None and a.command_seq == 1).position
+    np.testing.assert_allclose(cut, small + np.r_[0.1, 0.05, 0, 0, 0, 0, 0])  # same direction, largest step 0.1
+    fault = faults.wait_for(lambda m, a: m.command_seq == 1)
+    assert fault.code == FaultCode.STEP_LIMITED and "1 rad" in fault.reason
+    with joints.lock:
+        steps = np.diff(np.array([m.position for m, _ in joints.items]), axis=0)
+    assert np.abs(steps).max() <= 0.1 + 1e-12  # no sample ever jumped further
+    del subs

@@ -9,7 +9,7 @@ import pytest
 
 from hil.kinematics import Kinematics
 from hil.robot import ArmSpec, read_urdf
-from services.arm_emulator.model import Motion, PoseSensor, true_kinematics
+from services.arm_emulator.model import Motion, PoseSensor, limit_step, true_kinematics
 from services.arm_emulator.profile import Actuation, Calibration, Sensor
 
 URDF = read_urdf()
@@ -129,3 +129,14 @@ def test_no_noise_measures_the_truth() -> None:
     )
     assert measured is not None
     np.testing.assert_array_equal(measured[0], oMee.translation)
+
+
+def test_a_step_is_cut_along_its_direction_to_the_limit() -> None:
+    q0 = np.zeros(3)
+    q, limited = limit_step(q0, np.array([0.4, -0.2, 0.0]), 0.1)
+    np.testing.assert_allclose(q, [0.1, -0.05, 0.0])
+    assert limited
+    q, limited = limit_step(q0, np.array([0.05, 0.0, 0.0]), 0.1)
+    np.testing.assert_array_equal(q, [0.05, 0.0, 0.0])
+    assert not limited
+    assert limit_step(q0, np.array([4.0, 0.0, 0.0]), 0.0) == (pytest.approx([4.0, 0.0, 0.0]), False)  # 0: off

@@ -118,8 +118,9 @@ def test_a_recorder_killed_mid_run_keeps_every_complete_chunk(processes: Process
     joints = [d for t, _, d in recovered if t == TOPIC + "state/joints"]
     everything = [d for t, d in reference if t == TOPIC + "state/joints"]
     position = {d: i for i, d in enumerate(everything)}
-    first = next(i for i, d in enumerate(joints) if d in position)  # the two subscribed moments apart
-    assert first < 50
+    # the two recorders start moments apart, and the emulator learns of each subscription on its own
+    first = next(i for i, d in enumerate(joints) if d in position)
+    assert first < 300  # 0.3 s at 1 kHz
     start = position[joints[first]]
     survived = joints[first:]
     assert everything[start : start + len(survived)] == survived  # what survived is exactly what was recorded

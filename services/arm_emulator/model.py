@@ -72,6 +72,11 @@ class Motion:
             latency = max(0.0, self.rng.normal(a.latency_s, a.latency_jitter_s))
         return round(latency * 1e9)
 
+    @property
+    def last_target(self) -> Vector:
+        """Where the latest command accepted so far sends the arm."""
+        return self._pending[-1][2] if self._pending else self._segment.q1
+
     def submit(self, t_arrival_ns: int, seq: int, q_cmd: Vector) -> None:
         due = max(t_arrival_ns + self.latency_ns(), self._last_due)  # commands act in the order they came
         self._last_due = due
@@ -110,6 +115,16 @@ class Motion:
         """Sequence of the last command whose target the arm had reached at `t_ns` (-1 if none)."""
         segment = self._segment
         return segment.seq if t_ns >= segment.t0 + segment.duration_ns else self._reached_before
+
+
+def limit_step(q_from: Vector, q_to: Vector, max_step: float) -> tuple[Vector, bool]:
+    """q_to, or the point towards it from q_from whose largest joint step is `max_step` (0: no limit);
+    and whether it was shortened."""
+    step = q_to - q_from
+    largest = float(np.max(np.abs(step))) if step.size else 0.0
+    if max_step <= 0.0 or largest <= max_step:
+        return q_to, False
+    return q_from + step * (max_step / largest), True
 
 
 def true_kinematics(urdf: str, calibration: Calibration) -> tuple[Kinematics, Vector]:

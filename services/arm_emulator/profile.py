@@ -30,6 +30,9 @@ class Actuation:
     """A command whose stamp is older than this on arrival is not acted on (0 disables), s."""
     start_guard_s: float = 0.25
     """A command stamped this long before the arm started comes from a stale controller, s."""
+    max_step_rad: float = 0.0
+    """Safety limit: a command farther than this from the previous target on any joint is shortened
+    to it along the same direction (fault `step_limited`), so no command makes the arm jump (0: off), rad."""
 
     def __post_init__(self) -> None:
         check_range("latency_s", self.latency_s, 0.0, 1.0, "s")
@@ -42,6 +45,7 @@ class Actuation:
         check_range("velocity_scale", self.velocity_scale, 0.01, 1.0)
         check_range("command_expiry_s", self.command_expiry_s, 0.0, 60.0, "s")
         check_range("start_guard_s", self.start_guard_s, 0.0, 60.0, "s")
+        check_range("max_step_rad", self.max_step_rad, 0.0, 10.0, "rad")
 
 
 @dataclass(frozen=True)

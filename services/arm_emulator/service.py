@@ -28,7 +28,7 @@ from hil.messages import (
 )
 from hil.robot import ArmSpec, read_urdf
 from hil.runtime import FaultReporter, SeqPublisher, payload_of, setup_logging
-from services.arm_emulator.model import Motion, PoseSensor, true_kinematics
+from services.arm_emulator.model import Motion, PoseSensor, limit_step, true_kinematics
 from services.arm_emulator.profile import PROFILES, EmulatorProfile, load_profile
 
 __all__ = ["EmulatorConfig", "add_arguments", "config_from_args", "main"]
@@ -166,6 +166,17 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
                     keys.command,
                     FaultCode.OUT_OF_LIMITS,
                     f"saturated into the position limits: {joints}",
+                    seq,
+                )
+            previous, requested = motion.last_target, arm.saturate(q_cmd)
+            q_cmd, limited = limit_step(previous, requested, a.max_step_rad)
+            if limited:
+                largest = float(np.max(np.abs(requested - previous)))
+                faults.report(
+                    t_arrival,
+                    keys.command,
+                    FaultCode.STEP_LIMITED,
+                    f"a step of {largest:.3g} rad was cut to the {a.max_step_rad:g} rad limit",
                     seq,
                 )
             motion.submit(t_arrival, seq, q_cmd)

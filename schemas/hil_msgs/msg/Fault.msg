@@ -16,6 +16,7 @@ string NOT_FINITE=not_finite
 string OUT_OF_LIMITS=out_of_limits
 string STALE_COMMAND=stale_command
 string MEASUREMENT_TIMEOUT=measurement_timeout
+string STEP_LIMITED=step_limited
 
 # Human-readable explanation, one line.
 string reason
