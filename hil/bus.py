@@ -97,7 +97,8 @@ def open_session(bus: BusConfig) -> Iterator[zenoh.Session]:
         close_session(session)
 
 
-CLOSE_TIMEOUT_S: Final = 2.0
+CLOSE_TIMEOUT_S: Final = 0.8
+"""So that a process still exits within a second of SIGTERM when Zenoh's close hangs."""
 _left_open = 0
 
 

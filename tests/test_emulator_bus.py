@@ -163,7 +163,9 @@ def test_a_step_beyond_the_safety_limit_is_cut_to_it_never_jumped(
     faults, joints = Collector(MsgType.FAULT), Collector(MsgType.JOINT_STATE)
     subs = [session.declare_subscriber(KEYS.faults, faults), session.declare_subscriber(KEYS.joints, joints)]
     config = tmp_path / "limited.toml"
-    config.write_text("[actuation]\nlatency_s = 0.0\nlatency_jitter_s = 0.0\nvelocity_limits = false\nmax_step_rad = 0.1\n")
+    config.write_text(
+        "[actuation]\nlatency_s = 0.0\nlatency_jitter_s = 0.0\nvelocity_limits = false\nmax_step_rad = 0.1\n"
+    )
     processes.start("emulator", hil_command("emulator", "--connect", router, "--config", str(config)))
     wait_alive(session, KEYS.alive("emulator"))
     pub = SeqPublisher(session, KEYS.command, MsgType.JOINT_STATE)

@@ -118,3 +118,30 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(tmp_path: Pat
     assert tracked is not None and tracked.duration_s > 12.0
     last = tracked.t_s > tracked.duration_s - 2.0
     assert float(np.max(tracked.error[last])) < 0.01
+
+
+def test_every_service_exits_within_a_second_of_sigterm(tmp_path: Path) -> None:
+    run = Run(Plan(), tmp_path)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    bus = ["--connect", endpoint]
+    try:
+        run.start("router", ["router", "--listen", endpoint])
+        for name, argv in {
+            "recorder": ["recorder", *bus, "--out", str(tmp_path / "run.mcap")],
+            "emulator": ["emulator", *bus],
+            "controller": ["controller", *bus],
+            "trajectory": ["trajectory", *bus],
+        }.items():
+            time.sleep(0.5)
+            run.start(name, argv)
+        time.sleep(4.0)  # every loop running: the controller steps, the recorder writes
+        for name in ("trajectory", "controller", "emulator", "recorder", "router"):
+            process = run.children[name].process
+            assert process.poll() is None, f"{name} died: {run.children[name].last_log_line()}"
+            sent = time.monotonic()
+            os.killpg(process.pid, signal.SIGTERM)
+            assert process.wait(5) == 0, run.children[name].last_log_line()
+            assert time.monotonic() - sent < 1.0, name
+    finally:
+        run.stop()
+    assert metadata(tmp_path / "run.mcap")[RECORDED_METADATA]  # finalized on SIGTERM
