@@ -75,7 +75,7 @@ def _pids_of(service: str, endpoint: str) -> list[int]:
     return pids
 
 
-@pytest.mark.parametrize("victims", [("controller", "trajectory")])
+@pytest.mark.parametrize("victims", [("controller", "trajectory"), ("router", "emulator")])
 def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(tmp_path: Path, victims: tuple[str, ...]) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     record, summary_path = tmp_path / "run.mcap", tmp_path / "run.json"
@@ -107,10 +107,12 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(tmp_path: Pat
         capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL,
     )  # fmt: skip
     assert analysed.returncode == 0, analysed.stderr
-    assert json.loads((tmp_path / "analysis" / "run.json").read_text())["restarts"] == summary["restarts"]
+    publishing = {name: n for name, n in summary["restarts"].items() if name != "router"}  # it publishes nothing
+    assert json.loads((tmp_path / "analysis" / "run.json").read_text())["restarts"] == publishing
     keys = Keys()
     counts = metadata(record)[RECORDED_METADATA]
-    assert "restarts=1" in counts[keys.command] and "restarts=1" in counts[keys.reference_pose]
+    for victim, key in (("controller", keys.command), ("trajectory", keys.reference_pose), ("emulator", keys.joints)):
+        assert ("restarts=1" in counts[key]) == (victim in victims), (victim, counts[key])
     # the restarted trajectory resumed the path where it was, and the restarted controller tracked it again
     tracked = tracked_path(
         read_by_key(record, [keys.reference_pose, keys.truth_ee_pose]), keys.reference_pose, keys.truth_ee_pose
