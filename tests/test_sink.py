@@ -23,3 +23,9 @@ def test_a_restarted_publisher_adds_its_new_numbers_to_the_old_ones() -> None:
     assert (s.count, s.published, s.gaps, s.restarts) == (6, 7, 1, 1)
     assert s.encode() == "recorded=6 published=7 restarts=1"
     assert KeyStats.published_of(s.encode()) == 7
+
+
+def test_a_restart_whose_first_samples_were_missed_counts_them_as_lost() -> None:
+    s = stats([7, 8, 9, 3, 4])  # the new life's 0, 1 and 2 never reached the recorder
+    assert (s.count, s.published, s.gaps, s.restarts) == (5, 8, 3, 1)
+    assert stats([7, 8, 8, 9]).restarts == 0  # a repeated number is not a restart

@@ -159,6 +159,12 @@ class Newest:
                 return None
         return payload
 
+    def wait_next(self, stop: threading.Event) -> bytes | None:
+        """The first payload to arrive from now on (what is held may come from a publisher that is gone)."""
+        self._subscriber.try_recv()
+        self.payload = None
+        return self.wait(stop)
+
 
 class ReferenceVelocity:
     """The reference's velocity over its last `window_s`, from the stamped samples the loop has seen."""
@@ -231,7 +237,7 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
             nonlocal commanded
             log.info("waiting for joint state on %s and pose on %s", keys.joints, keys.ee_pose)
             while True:
-                raw_joints, raw_pose = joints.wait(stop), pose.wait(stop)
+                raw_joints, raw_pose = joints.wait_next(stop), pose.wait_next(stop)  # from a live arm
                 if raw_joints is None or raw_pose is None:
                     return False
                 try:

@@ -30,14 +30,18 @@ def _has_header(typename: str) -> bool:
     return bool(fields) and fields[0][1][1] == "std_msgs/msg/Header"
 
 
+RESTART_SEQ = 1000
+"""A sequence number below this, after higher ones, is a restarted publisher (its first second at 1 kHz)."""
+
+
 def _fields(encoded: str) -> dict[str, str]:
     return dict(item.split("=", 1) for item in encoded.split() if "=" in item)
 
 
 @dataclass
 class KeyStats:
-    """Messages recorded on one key and the gaps in its publisher's sequence numbers. A sample numbered 0
-    after later ones is a restarted publisher: its numbers start a new run, added to the earlier ones."""
+    """Messages recorded on one key and the gaps in its publisher's sequence numbers. A small number after
+    higher ones is a restarted publisher: its numbers start a new run, added to the earlier ones."""
 
     count: int = 0
     first_seq: int | None = None
@@ -74,10 +78,12 @@ class KeyStats:
         self.count += 1
         if seq is None:
             return
-        if seq == 0 and self.first_seq is not None and self.last_seq is not None and self.last_seq > 0:
+        if self.first_seq is not None and self.last_seq is not None and seq < self.last_seq and seq < RESTART_SEQ:
+            # numbers start again: a new life, whose first samples (before this recorder was known to it)
+            # count as published and missed
             self.restarts += 1
             self._earlier += self.last_seq - self.first_seq + 1
-            self.first_seq = self.last_seq = None
+            self.first_seq, self.last_seq = 0, -1
         if self.last_seq is not None and seq > self.last_seq + 1:
             self.gaps += seq - self.last_seq - 1
         if self.first_seq is None:
