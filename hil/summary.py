@@ -98,17 +98,17 @@ def stamped_positions(messages: list[RecordedMessage]) -> tuple[Vector, Vector]:
     return t[finite][order], x[finite][order]
 
 
-def error_key(path: str | Path, keys: Keys) -> str:
-    """The key the tracking error is taken on: the emulator's true pose when the recording has it, else
-    (an external arm) the measured pose."""
-    return keys.truth_ee_pose if message_counts(path).get(keys.truth_ee_pose) else keys.ee_pose
+def error_key(counts: dict[str, int], keys: Keys) -> str:
+    """The key the tracking error is taken on, given the recording's messages per key: the emulator's
+    true pose when the recording has it, else (an external arm) the measured pose."""
+    return keys.truth_ee_pose if counts.get(keys.truth_ee_pose) else keys.ee_pose
 
 
 def analysis_keys(path: str | Path, keys: Keys) -> list[str]:
     """Every key the summary and the figures of the recording at `path` read, so one pass serves them all."""
     return [
         keys.reference_pose,
-        error_key(path, keys),
+        error_key(message_counts(path), keys),
         keys.status,
         keys.command,
         keys.robot_description,
@@ -150,7 +150,7 @@ def summarize(path: str | Path, keys: Keys, recorded: Recorded | None = None) ->
     """Figures of the run recorded at `path`, its messages already read if `recorded` is given (see
     `analysis_keys`); the error is taken on `error_key`."""
     counts = message_counts(path)
-    truth = error_key(path, keys)
+    truth = error_key(counts, keys)
     if recorded is None:
         recorded = read_by_key(path, [keys.reference_pose, truth, keys.status, keys.robot_description, keys.joints])
     tracked = tracked_path(recorded, keys.reference_pose, truth)
