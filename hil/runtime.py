@@ -7,12 +7,14 @@ import signal
 import sys
 import threading
 import time
+import zlib
 from typing import Any
 
 import zenoh
 
 from hil.bus import Attachment
 from hil.codec import MsgType, codec
+from hil.injection import Deliverer, Injection
 from hil.keys import Keys
 from hil.messages import fault
 
@@ -49,17 +51,28 @@ class SeqPublisher:
     samples on this machine whenever a process was descheduled, and the recorder must lose nothing.
     """
 
-    def __init__(self, session: zenoh.Session, key: str, typename: str) -> None:
+    def __init__(self, session: zenoh.Session, key: str, typename: str, inject: Injection | None = None) -> None:
         self.key = key
         self._codec = codec(typename)
         self._pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
         self.seq = 0
+        self.injected: Deliverer[tuple[bytes, bytes]] | None = None
+        """With `inject`, the samples go through bus faults on their way out (numbered before them)."""
+        if inject is not None and inject.active:
+            self.injected = Deliverer(inject, self._put, stream=zlib.crc32(key.encode()))
+
+    def _put(self, sample: tuple[bytes, bytes]) -> None:
+        self._pub.put(sample[0], attachment=sample[1])
 
     def put(self, msg: object, command_seq: int = -1) -> None:
         self.put_raw(self._codec.encode(msg), command_seq)
 
     def put_raw(self, payload: bytes, command_seq: int = -1) -> None:
-        self._pub.put(payload, attachment=Attachment(self.seq, command_seq).to_bytes())
+        attachment = Attachment(self.seq, command_seq).to_bytes()
+        if self.injected is None:
+            self._pub.put(payload, attachment=attachment)
+        else:
+            self.injected.push((payload, attachment))
         self.seq += 1
 
 

@@ -22,7 +22,7 @@ from typing import IO, Final
 
 import zenoh
 
-from hil import __version__
+from hil import __version__, injection
 from hil.bus import DEFAULT_ROUTER, BusConfig, open_session
 from hil.codec import MsgType, codec, header_stamp_ns
 from hil.errors import ConfigError, HilError
@@ -86,6 +86,10 @@ class Plan:
     """A recording whose reference stands in for the trajectory service."""
     path_start_ns: int | None = None
     """Wall-clock time of the path's t = 0, so a restarted trajectory resumes where the path is."""
+    inject_state: str = ""
+    """Bus faults on the emulator's state (`hil.injection.Injection` text); empty for none."""
+    inject_commands: str = ""
+    """Bus faults on the commands the emulator receives."""
 
 
 COMPOSE_PLAN: Final = Plan(
@@ -112,6 +116,8 @@ def service_argv(name: str, plan: Plan) -> list[str]:
         return ["recorder", *bus, "--out", plan.record, *(["--force"] if plan.force else []), *meta]
     if name == "emulator":
         config = ["--config", plan.profile_config] if plan.profile_config else []
+        config += ["--inject-state", plan.inject_state] if plan.inject_state else []
+        config += ["--inject-commands", plan.inject_commands] if plan.inject_commands else []
         return ["emulator", *bus, "--profile", plan.profile, *config, "--seed", str(plan.seed)]
     if name == "controller":
         extra = ["--match", plan.match] if plan.match != "ack" else []
@@ -179,6 +185,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="ack",
         help="pair poses with commands by acknowledgement or by the joint state settling (default ack)",
     )
+    injection.add_arguments(parser)
 
 
 @dataclass
@@ -466,6 +473,7 @@ def run(args: argparse.Namespace) -> int:
         load_profile(args.profile, args.config)  # refuse a bad profile before starting anything
     if args.controller_config:
         override(ControllerSettings(), read_settings(args.controller_config))  # and bad hyper-parameters
+    inject_state, inject_commands = injection.from_args(args)  # and bad fault specifications
     if args.replay_reference and not Path(args.replay_reference).is_file():
         raise ConfigError("replay-reference", f"{args.replay_reference}: no such file")
     metadata = {
@@ -478,6 +486,9 @@ def run(args: argparse.Namespace) -> int:
     }
     if args.arm == "emulator":
         metadata["profile"] = args.profile + (f"+{Path(args.config).name}" if args.config else "")
+    for name, spec in (("inject_state", inject_state), ("inject_commands", inject_commands)):
+        if spec.active:
+            metadata[name] = spec.describe()
     plan = Plan(
         scenario=args.scenario,
         seed=args.seed,
@@ -497,6 +508,8 @@ def run(args: argparse.Namespace) -> int:
         controller_config=str(Path(args.controller_config).resolve()) if args.controller_config else None,
         lead_s=args.lead,
         replay=str(Path(args.replay_reference).resolve()) if args.replay_reference else None,
+        inject_state=args.inject_state,
+        inject_commands=args.inject_commands,
     )
     bus = BusConfig(ns=plan.ns, connect=(plan.connect,), key_map=plan.key_map)  # validates namespace and key map
     log_dir = record.with_name(record.stem + "-logs")

@@ -11,10 +11,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
+from hil import injection
 from hil.bus import Attachment, BusConfig, open_session
 from hil.clock import Clock, RealClock
 from hil.codec import MsgType, codec
 from hil.errors import ConfigError, DecodeError, MessageError
+from hil.injection import Deliverer, Injection
 from hil.kinematics import Kinematics
 from hil.messages import (
     FaultCode,
@@ -42,6 +44,10 @@ class EmulatorConfig:
     profile: EmulatorProfile = field(default_factory=lambda: PROFILES["default"])
     urdf: str | None = None
     """Path of the arm's nominal URDF; None for the project's iiwa 14."""
+    inject_state: Injection = field(default_factory=Injection)
+    """Bus faults on the joint states and poses published (the truth is left alone)."""
+    inject_commands: Injection = field(default_factory=Injection)
+    """Bus faults on the commands received, before they are checked."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -49,13 +55,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", help="TOML or YAML file overriding fields of the profile")
     parser.add_argument("--seed", type=int, help="seed of latency jitter, noise and drops (default: the profile's)")
     parser.add_argument("--urdf", help="nominal URDF of the arm (default: the project's iiwa 14)")
+    injection.add_arguments(parser)
 
 
 def config_from_args(args: argparse.Namespace) -> EmulatorConfig:
     profile = load_profile(args.profile, args.config)
     if args.seed is not None:
         profile = dataclasses.replace(profile, seed=args.seed)
-    return EmulatorConfig(profile=profile, urdf=args.urdf)
+    state, commands = injection.from_args(args)
+    return EmulatorConfig(profile=profile, urdf=args.urdf, inject_state=state, inject_commands=commands)
 
 
 def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
@@ -88,17 +96,25 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
 
     arrived = threading.Event()  # wakes a sampling-on-reach loop as soon as a command comes
 
-    def on_command(sample: zenoh.Sample) -> None:
-        inbox.append((clock.now_ns(), *payload_of(sample)))
+    def receive(command: tuple[bytes, bytes | None]) -> None:
+        inbox.append((clock.now_ns(), *command))
         arrived.set()
+
+    injected = Deliverer(config.inject_commands, receive) if config.inject_commands.active else None
+
+    def on_command(sample: zenoh.Sample) -> None:
+        if injected is None:
+            receive(payload_of(sample))
+        else:
+            injected.push(payload_of(sample))
 
     def on_description_query(query: zenoh.Query) -> None:
         query.reply(keys.robot_description, description)
 
     with open_session(bus) as session:
         faults = FaultReporter(session, keys, NAME, log)
-        pub_joints = SeqPublisher(session, keys.joints, MsgType.JOINT_STATE)
-        pub_pose = SeqPublisher(session, keys.ee_pose, MsgType.POSE_STAMPED)
+        pub_joints = SeqPublisher(session, keys.joints, MsgType.JOINT_STATE, config.inject_state)
+        pub_pose = SeqPublisher(session, keys.ee_pose, MsgType.POSE_STAMPED, config.inject_state)
         pub_truth = SeqPublisher(session, keys.truth_ee_pose, MsgType.POSE_STAMPED)
         pub_tf = SeqPublisher(session, keys.tf, MsgType.TF)
         pub_description = SeqPublisher(session, keys.robot_description, MsgType.STRING)
@@ -122,9 +138,14 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
             "off-nominal" if any(c.link_offsets_m + c.joint_offsets_deg) else "nominal",
             profile.seed,
         )
+        for what, spec in (("state", config.inject_state), ("commands", config.inject_commands)):
+            if spec.active:
+                log.warning("injecting bus faults on the %s: %s", what, spec.describe())
         started = clock.now_ns()
         oldest_allowed = started - round(a.start_guard_s * 1e9)
         poses: deque[tuple[int, bytes, int]] = deque()  # (publish at, payload, reached command) of delayed samples
+
+        newest_stamp = [oldest_allowed]
 
         def accept(t_arrival: int, payload: bytes, attachment: bytes | None) -> None:
             att = Attachment.from_bytes(attachment)
@@ -158,6 +179,17 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
                     seq,
                 )
                 return
+            if stamp <= newest_stamp[0]:  # a link that duplicates or reorders must not move the arm back
+                faults.report(
+                    t_arrival,
+                    keys.command,
+                    FaultCode.STALE_COMMAND,
+                    f"stamped {(newest_stamp[0] - stamp) * 1e-6:.3f} ms before the newest command: "
+                    + ("a duplicate" if stamp == newest_stamp[0] else "out of order"),
+                    seq,
+                )
+                return
+            newest_stamp[0] = stamp
             outside = (q_cmd > arm.upper + LIMIT_TOLERANCE_RAD) | (q_cmd < arm.lower - LIMIT_TOLERANCE_RAD)
             if outside.any():
                 joints = ", ".join(arm.joint_names[i] for i in np.flatnonzero(outside))
@@ -229,4 +261,7 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
         log.info(
             "stopping after %d samples, %d commands applied, %d faults", pub_joints.seq, motion.applied, faults.count
         )
+        for name, deliverer in (("pose", pub_pose.injected), ("commands", injected)):
+            if deliverer is not None:
+                log.info("bus faults on the %s: %s", name, deliverer.injector.stats)
     return 0

@@ -32,6 +32,8 @@ def _has_header(typename: str) -> bool:
 
 RESTART_SEQ = 1000
 """A sequence number below this, after higher ones, is a restarted publisher (its first second at 1 kHz)."""
+REORDER_WINDOW = 100
+"""A number at most this far behind the highest one is a duplicate or a late sample, not a restart."""
 
 
 def _fields(encoded: str) -> dict[str, str]:
@@ -40,8 +42,12 @@ def _fields(encoded: str) -> dict[str, str]:
 
 @dataclass
 class KeyStats:
-    """Messages recorded on one key and the gaps in its publisher's sequence numbers. A small number after
-    higher ones is a restarted publisher: its numbers start a new run, added to the earlier ones."""
+    """Messages recorded on one key and the gaps in its publisher's sequence numbers.
+
+    A number seen late (a link that reorders or delays) fills its gap; one seen again (a link that
+    duplicates) is recorded but not counted as published. A small number well behind the highest one
+    is a restarted publisher: its numbers start a new run, added to the earlier ones.
+    """
 
     count: int = 0
     first_seq: int | None = None
@@ -50,6 +56,8 @@ class KeyStats:
     restarts: int = 0
     _earlier: int = 0
     """Samples published by the publisher's earlier lives, before its last restart."""
+    _missing: set[int] = field(default_factory=set, repr=False)
+    """Numbers of the gaps within `REORDER_WINDOW` of the highest one, that a late sample may fill."""
 
     @property
     def published(self) -> int | None:
@@ -78,17 +86,27 @@ class KeyStats:
         self.count += 1
         if seq is None:
             return
-        if self.first_seq is not None and self.last_seq is not None and seq < self.last_seq and seq < RESTART_SEQ:
+        last = self.last_seq
+        if self.first_seq is not None and last is not None and seq <= last:
+            if seq in self._missing:  # late, not lost
+                self._missing.discard(seq)
+                self.gaps -= 1
+                return
+            if last - seq <= REORDER_WINDOW or seq >= RESTART_SEQ:
+                return  # a duplicate, or later than any gap still tracked
             # numbers start again: a new life, whose first samples (before this recorder was known to it)
             # count as published and missed
             self.restarts += 1
-            self._earlier += self.last_seq - self.first_seq + 1
-            self.first_seq, self.last_seq = 0, -1
-        if self.last_seq is not None and seq > self.last_seq + 1:
-            self.gaps += seq - self.last_seq - 1
+            self._earlier += last - self.first_seq + 1
+            self.first_seq, self.last_seq, last = 0, -1, -1
+            self._missing.clear()
+        if last is not None and seq > last + 1:
+            self.gaps += seq - last - 1
+            self._missing.update(range(max(last + 1, seq - REORDER_WINDOW), seq))
+            self._missing = {n for n in self._missing if n >= seq - REORDER_WINDOW}
         if self.first_seq is None:
             self.first_seq = seq
-        self.last_seq = seq if self.last_seq is None else max(seq, self.last_seq)
+        self.last_seq = seq if last is None else max(seq, last)
 
 
 @dataclass
