@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -13,11 +14,12 @@ from mcap.reader import make_reader
 from mcap.summary import Summary
 
 from hil.codec import codec
-from hil.errors import RecordingError
+from hil.errors import DecodeError, RecordingError
 from hil.progress import ProgressBar
 
 __all__ = ["Recorded", "RecordedMessage", "message_counts", "metadata", "read_by_key", "read_messages", "read_summary"]
 
+_log = logging.getLogger("hil.recording")
 PROGRESS_EVERY = 4096
 """Messages between two looks at how far through the file the reader is."""
 
@@ -41,20 +43,23 @@ def _topic(key: str) -> str:
 def read_messages(path: str | Path, keys: Iterable[str]) -> Iterator[RecordedMessage]:
     """Decoded messages on `keys`, in log-time order."""
     topics = [_topic(k) for k in keys]
+    skipped: dict[str, int] = {}
     try:
         with open(path, "rb") as f:
             reader = make_reader(f)
             for schema, channel, message in reader.iter_messages(topics=topics):
                 if schema is None:
                     continue
-                yield RecordedMessage(
-                    channel.topic[1:],
-                    message.log_time,
-                    message.publish_time,
-                    codec(schema.name).decode(message.data, channel.topic[1:]),
-                )
+                key = channel.topic[1:]
+                try:
+                    msg = codec(schema.name).decode(message.data, key)
+                except DecodeError:
+                    skipped[key] = skipped.get(key, 0) + 1
+                    continue
+                yield RecordedMessage(key, message.log_time, message.publish_time, msg)
     except (OSError, McapError) as exc:
         raise RecordingError(f"cannot read {path}: {exc}") from None
+    _warn_skipped(path, skipped)
 
 
 def read_by_key(path: str | Path, keys: Iterable[str], progress: bool = False) -> Recorded:
@@ -62,6 +67,7 @@ def read_by_key(path: str | Path, keys: Iterable[str], progress: bool = False) -
     bar on a terminal follows the pass through the file."""
     wanted = list(keys)
     by_key: Recorded = {k: [] for k in wanted}
+    skipped: dict[str, int] = {}
     try:
         with open(path, "rb") as f:
             size = os.fstat(f.fileno()).st_size
@@ -73,17 +79,25 @@ def read_by_key(path: str | Path, keys: Iterable[str], progress: bool = False) -
                 if schema is None:
                     continue
                 key = channel.topic[1:]
-                by_key[key].append(
-                    RecordedMessage(
-                        key, message.log_time, message.publish_time, codec(schema.name).decode(message.data, key)
-                    )
-                )
+                try:
+                    msg = codec(schema.name).decode(message.data, key)
+                except DecodeError:
+                    skipped[key] = skipped.get(key, 0) + 1
+                else:
+                    by_key[key].append(RecordedMessage(key, message.log_time, message.publish_time, msg))
                 if n % PROGRESS_EVERY == 0:
                     bar.show(f.tell(), f"{f.tell() / 2**20:.0f}/{size / 2**20:.0f} MiB")
             bar.show(size, f"{size / 2**20:.0f} MiB", final=True)
     except (OSError, McapError) as exc:
         raise RecordingError(f"cannot read {path}: {exc}") from None
+    _warn_skipped(path, skipped)
     return by_key
+
+
+def _warn_skipped(path: str | Path, skipped: dict[str, int]) -> None:
+    """Undecodable messages (hostile or broken publishers, recorded as they came) are left out of analysis."""
+    for key, n in sorted(skipped.items()):
+        _log.warning("%s: left out %d messages on %s that do not decode as its type", path, n, key)
 
 
 def read_summary(path: str | Path) -> Summary:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import signal
 import socket
@@ -25,7 +26,7 @@ import zenoh
 from hil import __version__, injection
 from hil.bus import DEFAULT_ROUTER, BusConfig, open_session
 from hil.codec import MsgType, codec, header_stamp_ns
-from hil.errors import ConfigError, HilError
+from hil.errors import ConfigError, DecodeError, HilError
 from hil.keys import DEFAULT_NS, Keys
 from hil.recording import metadata
 from hil.runtime import stop_on_signals
@@ -407,9 +408,13 @@ class Progress:
             return
         self._last_print = now
         text = f"  t {elapsed:5.1f}/{duration:.0f} s"
-        if self.payload is not None:
-            status = self._codec.decode(self.payload)
-            text += f"  measured error {1e3 * status.objective**0.5:7.2f} mm  steps {status.iteration:6d}"
+        try:
+            status = self._codec.decode(self.payload) if self.payload is not None else None
+        except DecodeError:
+            status = None  # not the controller's: nothing to show
+        if status is not None:
+            error = 1e3 * math.sqrt(status.objective) if status.objective >= 0 else math.nan
+            text += f"  measured error {error:7.2f} mm  steps {status.iteration:6d}"
             if elapsed >= 1.0:
                 text += f" ({status.iteration / elapsed:4.0f}/s)"
         if self._tty:

@@ -17,6 +17,20 @@ import zenoh
 from hil.bus import BusConfig, open_session
 
 
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption(
+        "--fuzz-examples",
+        type=int,
+        default=40,
+        help="hypothesis cases per subscriber in tests/test_fuzz.py (default %(default)s; 10000 for the long run)",
+    )
+
+
+@pytest.fixture
+def fuzz_examples(request: pytest.FixtureRequest) -> int:
+    return int(request.config.getoption("--fuzz-examples"))
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

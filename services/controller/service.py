@@ -174,6 +174,8 @@ class ReferenceVelocity:
         self.samples: list[tuple[int, Vector]] = []
 
     def update(self, t_ns: int, x: Vector) -> Vector:
+        if self.samples and t_ns < self.samples[-1][0] - self.window_ns:
+            self.samples.clear()  # the stamps went back (a restarted or replayed source): start again
         if not self.samples or t_ns > self.samples[-1][0]:
             self.samples.append((t_ns, x))
         while len(self.samples) > 2 and self.samples[0][0] < t_ns - self.window_ns:
@@ -283,6 +285,8 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
             return 0
         log.info("waiting for the reference on %s", keys.reference_pose)
         iteration = 0
+        last_reference: bytes | None = None
+        reference_pose: Measurement | None = None
         period_ns = round(1e9 / config.max_rate_hz) if config.max_rate_hz else 0
         next_step_ns = clock.now_ns()
         while not stop.is_set():
@@ -293,7 +297,8 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
             raw_reference = reference.wait(stop)
             if raw_reference is None:
                 break
-            reference_pose = decode_pose(raw_reference, keys.reference_pose)
+            if raw_reference is not last_reference:  # decoded (and a bad one reported) once per sample
+                last_reference, reference_pose = raw_reference, decode_pose(raw_reference, keys.reference_pose)
             if reference_pose is None:
                 stop.wait(0.01)
                 continue
