@@ -17,6 +17,7 @@ import zenoh
 
 from hil.errors import BusError, ConfigError
 from hil.keys import DEFAULT_NS, KEY_MAPS, Keys
+from hil.security import access_control, default_identity, tls_files
 
 __all__ = [
     "DEFAULT_ROUTER",
@@ -47,6 +48,10 @@ class BusConfig:
     connect_timeout_s: float = 5.0
     key_map: str = "hil"
     """Where each role's key lives: `hil`, `ros2`, or a TOML file (see `hil.keys`)."""
+    tls: str | None = None
+    """Directory of the deployment's certificates (`hil certs`) for mutual TLS; None for plain links."""
+    identity: str = ""
+    """With `tls`: the certificate presented, whose Common Name the router's access control knows."""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -58,6 +63,16 @@ class BusConfig:
         if not self.connect_timeout_s > 0:
             raise ConfigError("connect_timeout", "must be positive")
         self.keys()  # refuse a bad key map before joining the bus
+        if self.tls is not None:
+            if self.mode == "peer":
+                raise ConfigError(
+                    "mode", "with --tls a session must be a client of the router (--mode client): peers would "
+                    "exchange samples over direct links, around the router's access control"
+                )  # fmt: skip
+            plain = [e for e in (*self.connect, *self.listen) if not e.startswith(("tls/", "quic/"))]
+            if plain:
+                raise ConfigError("endpoint", f"with --tls every endpoint must be tls/ or quic/, got {plain[0]!r}")
+            tls_files(self.tls, self.identity)
 
     def keys(self) -> Keys:
         return Keys.mapped(self.ns, self.key_map)
@@ -79,6 +94,15 @@ def zenoh_config(bus: BusConfig) -> zenoh.Config:
         if bus.connect and bus.mode != "router":
             conf.insert_json5("connect/exit_on_failure", "true")
             conf.insert_json5("connect/timeout_ms", str(int(bus.connect_timeout_s * 1000)))
+        if bus.tls is not None:
+            files = tls_files(bus.tls, bus.identity)
+            conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(files.ca)))
+            conf.insert_json5("transport/link/tls/enable_mtls", "true")  # a client sends its certificate only so
+            for side in ("connect", "listen"):
+                conf.insert_json5(f"transport/link/tls/{side}_certificate", json.dumps(str(files.certificate)))
+                conf.insert_json5(f"transport/link/tls/{side}_private_key", json.dumps(str(files.key)))
+            if bus.mode == "router":
+                conf.insert_json5("access_control", json.dumps(access_control(bus.keys())))
     except zenoh.ZError as exc:
         raise ConfigError("endpoint", _clean(exc)) from None
     return conf
@@ -159,6 +183,16 @@ def add_bus_arguments(parser: argparse.ArgumentParser, mode: str = "peer") -> No
     )
     group.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh endpoint to listen on, repeatable")
     group.add_argument(
+        "--tls",
+        metavar="DIR",
+        help="mutual TLS with the certificates in DIR (`hil certs`); a router also enforces access control",
+    )
+    group.add_argument(
+        "--identity",
+        metavar="NAME",
+        help="with --tls: the certificate to present (default: the service's name, e.g. controller)",
+    )
+    group.add_argument(
         "--connect-timeout",
         type=float,
         default=5.0,
@@ -176,6 +210,8 @@ def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
         ns=args.ns,
         connect_timeout_s=args.connect_timeout,
         key_map=args.keys,
+        tls=args.tls,
+        identity=args.identity or default_identity(args.command),
     )
 
 

@@ -48,6 +48,16 @@ def build_parser() -> argparse.ArgumentParser:
     from hil import bench
 
     bench.add_arguments(sub.add_parser("bench", help="measure the loop, recorder, replay, scale"))
+    certs = sub.add_parser("certs", help="issue a CA and a certificate per identity for mutual TLS (--tls DIR)")
+    certs.add_argument("out", metavar="DIR", help="directory to write ca.pem and NAME.pem, NAME.key into")
+    certs.add_argument(
+        "--host",
+        action="append",
+        metavar="NAME_OR_IP",
+        help="a name or address clients reach the router at, repeatable (default localhost and 127.0.0.1)",
+    )
+    certs.add_argument("--days", type=int, default=825, help="validity, days (default %(default)s)")
+    certs.add_argument("--force", action="store_true", help="replace an existing CA and its certificates")
     add_bus_arguments(sub.add_parser("echo", help="send every bench ping straight back (for hil bench)"))
     add_bus_arguments(sub.add_parser("router", help="run a Zenoh router"), mode="router")
     conformance = sub.add_parser("conformance", help="check an arm endpoint against the contract")
@@ -92,6 +102,16 @@ def run(args: argparse.Namespace) -> int:
         from hil import bench
 
         return bench.run(args)
+    if args.command == "certs":
+        from hil import security
+
+        if not 1 <= args.days <= 36500:
+            raise ConfigError("days", f"must be within [1, 36500], got {args.days}")
+        hosts = args.host or ["localhost", "127.0.0.1"]
+        written = security.write_certificates(args.out, hosts, days=args.days, force=args.force)
+        identities = len(written) // 2 - 1
+        print(f"hil certs: a CA and {identities} identities in {args.out}; the router's is for {', '.join(hosts)}")
+        return 0
     bus = bus_config_from_args(args)
     if args.command == "router":
         from hil import router

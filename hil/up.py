@@ -30,6 +30,7 @@ from hil.errors import ConfigError, DecodeError, HilError
 from hil.keys import DEFAULT_NS, Keys
 from hil.recording import metadata
 from hil.runtime import stop_on_signals
+from hil.security import default_identity, tls_files
 from hil.settings import override, read_settings
 from hil.summary import RunSummary, summarize
 from services.arm_emulator.profile import PROFILES, load_profile
@@ -87,6 +88,8 @@ class Plan:
     """A recording whose reference stands in for the trajectory service."""
     path_start_ns: int | None = None
     """Wall-clock time of the path's t = 0, so a restarted trajectory resumes where the path is."""
+    tls: str | None = None
+    """Certificates directory: every session a client of the router over mutual TLS, under its access control."""
     inject_state: str = ""
     """Bus faults on the emulator's state (`hil.injection.Injection` text); empty for none."""
     inject_commands: str = ""
@@ -105,13 +108,16 @@ COMPOSE_PLAN: Final = Plan(
 
 def service_argv(name: str, plan: Plan) -> list[str]:
     """Arguments of `hil` that run service `name` under `plan`."""
+    keys = ["--keys", plan.key_map] if plan.key_map != "hil" else []
     if name == "router":
-        return ["router", "--listen", plan.router_listen, *(a for e in plan.router_connect for a in ("--connect", e))]
+        argv = ["router", "--listen", plan.router_listen, *(a for e in plan.router_connect for a in ("--connect", e))]
+        return argv + (["--tls", plan.tls, "--ns", plan.ns, *keys] if plan.tls else [])  # the keys it guards
     bus = ["--ns", plan.ns, "--connect", plan.connect]
-    if plan.peer_listen:
+    if plan.tls:
+        bus += ["--mode", "client", "--tls", plan.tls]
+    elif plan.peer_listen:
         bus += ["--listen", plan.peer_listen]
-    if plan.key_map != "hil":
-        bus += ["--keys", plan.key_map]
+    bus += keys
     if name == "recorder":
         meta = [arg for k, v in sorted(plan.metadata.items()) for arg in ("--meta", f"{k}={v}")]
         return ["recorder", *bus, "--out", plan.record, *(["--force"] if plan.force else []), *meta]
@@ -185,6 +191,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=MATCHING,
         default="ack",
         help="pair poses with commands by acknowledgement or by the joint state settling (default ack)",
+    )
+    parser.add_argument(
+        "--tls",
+        metavar="DIR",
+        help="mutual TLS and access control with the certificates in DIR (`hil certs DIR`); "
+        "--router must then be a tls/ endpoint",
     )
     injection.add_arguments(parser)
 
@@ -515,8 +527,19 @@ def run(args: argparse.Namespace) -> int:
         replay=str(Path(args.replay_reference).resolve()) if args.replay_reference else None,
         inject_state=args.inject_state,
         inject_commands=args.inject_commands,
+        tls=str(Path(args.tls).resolve()) if args.tls else None,
     )
-    bus = BusConfig(ns=plan.ns, connect=(plan.connect,), key_map=plan.key_map)  # validates namespace and key map
+    bus = BusConfig(  # validates namespace, key map and certificates
+        ns=plan.ns,
+        connect=(plan.connect,),
+        key_map=plan.key_map,
+        mode="client" if plan.tls else "peer",
+        tls=plan.tls,
+        identity=default_identity("up"),
+    )
+    if plan.tls is not None:
+        for service in ("router", "controller", "emulator", "trajectory", "recorder"):
+            tls_files(plan.tls, service)
     log_dir = record.with_name(record.stem + "-logs")
     log_dir.mkdir(parents=True, exist_ok=True)
     stop = stop_on_signals()

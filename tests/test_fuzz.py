@@ -133,12 +133,14 @@ class Faults:
     """Every fault sample seen, by source, and by command_seq for the emulator's."""
 
     by_source: dict[str, list[tuple[str, str, int]]] = field(default_factory=lambda: defaultdict(list))
+    """(code, reason, command_seq) of each fault, by service; the controller's by key as `controller:KEY`."""
     changed: threading.Condition = field(default_factory=threading.Condition)
 
     def __call__(self, sample: zenoh.Sample) -> None:
         f = codec(MsgType.FAULT).decode(sample.payload.to_bytes())
         with self.changed:
             self.by_source[f.source].append((f.code, f.reason, f.command_seq))
+            self.by_source[f"{f.source}:{f.key}"].append((f.code, f.reason, f.command_seq))
             self.changed.notify_all()
 
     def wait(self, source: str, count: int, timeout_s: float = 3.0) -> list[tuple[str, str, int]]:
@@ -233,7 +235,8 @@ def test_the_controller_reports_each_bad_reference_once_and_goes_on(
     good = _pose(np.array([0.45, 0.0, 0.7]))
     reference.put(good)
     assert status.wait_beyond(0, 10.0), "the controller does not step"
-    before = len(faults.by_source["controller"])
+    on_reference = f"controller:{KEYS.reference_pose}"  # a stall may also time a measurement out: not counted
+    before = len(faults.by_source[on_reference])
     kinds: dict[str, int] = defaultdict(int)
 
     @settings(max_examples=fuzz_examples, deadline=None, database=None, suppress_health_check=list(HealthCheck))
@@ -242,7 +245,7 @@ def test_the_controller_reports_each_bad_reference_once_and_goes_on(
         kinds[case.kind] += 1
         n = sum(kinds.values())
         reference.put(case.payload)
-        seen = faults.wait("controller", before + n)
+        seen = faults.wait(on_reference, before + n)
         assert len(seen) == before + n, (case, seen[before:][-3:])
         code, reason, _ = seen[-1]
         assert code in REFUSED and reason and (case.code is None or code == case.code), (case, code, reason)
@@ -250,10 +253,12 @@ def test_the_controller_reports_each_bad_reference_once_and_goes_on(
         reference.put(_pose(np.array([0.45, 0.0, 0.7])))
         assert status.wait_beyond(steps), "the controller did not take up a good reference again"
 
-    one()
-    time.sleep(0.3)
-    assert len(faults.by_source["controller"]) == before + sum(kinds.values()), "more than one fault per reference"
-    assert processes.stop("controller") == 0
+    try:
+        one()
+        time.sleep(0.3)
+        assert len(faults.by_source[on_reference]) == before + sum(kinds.values()), "more than one fault per reference"
+    finally:
+        assert processes.stop("controller") == 0
     print(f"controller: {sum(kinds.values())} bad references, one fault each; by kind {dict(kinds)}")
 
 
@@ -294,13 +299,15 @@ def test_the_controller_survives_bad_measurements_answering_its_own_commands(
         joints.put(bad_joints.payload, attachment=Attachment(0, seq).to_bytes())
         sent += 1
 
-    one()
-    steps = status.n
-    assert status.wait_beyond(steps + 10), "the controller stopped stepping"
-    taken = faults.by_source["controller"][before:]
+    try:
+        one()
+        steps = status.n
+        assert status.wait_beyond(steps + 10), "the controller stopped stepping"
+    finally:
+        assert processes.stop("controller") == 0
+    taken = [f for f in faults.by_source["controller"][before:] if f[0] != FaultCode.MEASUREMENT_TIMEOUT]
     assert 0 < len(taken) <= 2 * sent, (len(taken), sent)
     assert {code for code, _, _ in taken} <= REFUSED, taken[:5]
-    assert processes.stop("controller") == 0
     print(f"controller: {sent} bad poses and joint states answering its commands, {len(taken)} taken and refused")
 
 
@@ -311,7 +318,7 @@ def test_the_recorder_keeps_every_sample_as_it_came(
     out = tmp_path / "fuzz.mcap"
     processes.start("recorder", hil_command("recorder", "--connect", router, "--out", str(out)))
     wait_alive(session, KEYS.alive("recorder"))
-    keys = [KEYS.reference_pose, KEYS.status, f"{KEYS.ns}/fuzz", f"{KEYS.ns}/fuzz/deep/key"]
+    keys = [KEYS.reference_pose, KEYS.command, f"{KEYS.ns}/fuzz", f"{KEYS.ns}/fuzz/deep/key"]
     publishers = {k: session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK) for k in keys}
     sent: dict[str, list[bytes]] = defaultdict(list)
 
