@@ -7,6 +7,7 @@ import importlib
 import os
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import NoReturn
 
 from hil import __version__
@@ -58,6 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     certs.add_argument("--days", type=int, default=825, help="validity, days (default %(default)s)")
     certs.add_argument("--force", action="store_true", help="replace an existing CA and its certificates")
+    certs.add_argument("--if-missing", action="store_true", help="do nothing, successfully, if DIR holds a CA already")
     add_bus_arguments(sub.add_parser("echo", help="send every bench ping straight back (for hil bench)"))
     add_bus_arguments(sub.add_parser("router", help="run a Zenoh router"), mode="router")
     conformance = sub.add_parser("conformance", help="check an arm endpoint against the contract")
@@ -108,6 +110,9 @@ def run(args: argparse.Namespace) -> int:
         if not 1 <= args.days <= 36500:
             raise ConfigError("days", f"must be within [1, 36500], got {args.days}")
         hosts = args.host or ["localhost", "127.0.0.1"]
+        if args.if_missing and (Path(args.out) / "ca.pem").exists():
+            print(f"hil certs: {args.out} holds a CA already; nothing issued")
+            return 0
         written = security.write_certificates(args.out, hosts, days=args.days, force=args.force)
         identities = len(written) // 2 - 1
         print(f"hil certs: a CA and {identities} identities in {args.out}; the router's is for {', '.join(hosts)}")

@@ -147,7 +147,7 @@ def write_certificates(
 
 # Access control. Zenoh checks each message as it enters the router (ingress, from its sender) and as it
 # leaves (egress, to each receiver), so each right is a pair of rules: to publish on a key, its puts in
-# and the declarations of its subscribers out (or a Publisher never learns that anyone listens); to
+# and the declarations of subscribers out (or a Publisher never learns that anyone listens); to
 # subscribe, its declaration in and the puts out.
 
 
@@ -165,18 +165,22 @@ class Rights:
     """Queryables it declares and answers."""
     query: tuple[str, ...] = ()
 
-    def rules(self, group: str) -> list[dict[str, Any]]:
-        pairs = (
-            ("put", self.publish, ["put"], ["declare_subscriber"]),
+    def rules(self, group: str, everything: Sequence[str]) -> list[dict[str, Any]]:
+        """The group's rules; `everything` covers the arm's keys."""
+        rules = []
+        if self.publish:  # a wildcard subscription (the recorder's) too must reach a Publisher, or it never sends
+            rules.append(_rule(f"{group}-routes-out", "egress", ["declare_subscriber"], list(everything)))
+        pairs: tuple[tuple[str, tuple[str, ...], list[str], list[str]], ...] = (
+            ("put", self.publish, ["put"], []),
             ("sub", self.subscribe, ["declare_subscriber"], ["put"]),
             ("serve", self.serve, ["declare_queryable", "reply"], ["query"]),
             ("query", self.query, ["query"], ["declare_queryable", "reply"]),
         )
-        rules = []
         for name, keys, ingress, egress in pairs:
             if keys:
                 rules.append(_rule(f"{group}-{name}-in", "ingress", ingress, list(keys)))
-                rules.append(_rule(f"{group}-{name}-out", "egress", egress, list(keys)))
+                if egress:
+                    rules.append(_rule(f"{group}-{name}-out", "egress", egress, list(keys)))
         return rules
 
 
@@ -211,7 +215,7 @@ def access_control(keys: Keys) -> dict[str, Any]:
     liveliness = [_rule(f"liveliness-{flow}", flow, LIVELINESS, alive) for flow in ("ingress", "egress")]
     rules, policies = list(liveliness), []
     for group, (_, rights) in groups.items():
-        own = rights.rules(group)
+        own = rights.rules(group, k.subscriptions)
         rules += own
         ids = [r["id"] for r in own] + [r["id"] for r in liveliness]
         policies.append({"id": group, "rules": ids, "subjects": [group]})

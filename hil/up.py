@@ -41,6 +41,7 @@ from services.recorder.sink import RECORDED_METADATA, KeyStats
 
 __all__ = [
     "COMPOSE_PLAN",
+    "SECURE_COMPOSE_PLAN",
     "SERVICE_ORDER",
     "Plan",
     "RestartPolicy",
@@ -104,6 +105,12 @@ COMPOSE_PLAN: Final = Plan(
     metadata={"scenario": "rectangle", "seed": "0", "controller": DEFAULT_CONTROLLER, "profile": "default"},
 )
 """The plan docker-compose.yml runs: services reach the router by its service name, recordings go to ./runs."""
+
+SECURE_COMPOSE_PLAN: Final = dataclasses.replace(
+    COMPOSE_PLAN, router_listen="tls/0.0.0.0:7447", connect="tls/router:7447", tls="/certs"
+)
+"""The plan docker-compose.secure.yml runs: the same services as clients of the router, over mutual TLS,
+under its access control, with the certificates the `certs` service issues."""
 
 
 def service_argv(name: str, plan: Plan) -> list[str]:

@@ -6,6 +6,7 @@ import shutil
 import subprocess
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 import yaml
@@ -13,11 +14,12 @@ import yaml
 from hil.keys import Keys
 from hil.recording import message_counts
 from hil.summary import joint_speed_ratio
-from hil.up import COMPOSE_PLAN, SERVICE_ORDER, service_argv
+from hil.up import COMPOSE_PLAN, SECURE_COMPOSE_PLAN, SERVICE_ORDER, service_argv
 from tests.conftest import Processes, free_port, hil_command, wait_for_port
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+SECURE = yaml.safe_load((ROOT / "docker-compose.secure.yml").read_text())
 
 
 def test_compose_runs_the_commands_hil_up_runs() -> None:
@@ -29,6 +31,17 @@ def test_compose_runs_the_commands_hil_up_runs() -> None:
         assert services[name]["build"] == "."
 
 
+def test_the_secure_override_runs_the_secure_plan_after_issuing_certificates() -> None:
+    services = SECURE["services"]
+    assert list(services) == ["certs", *SERVICE_ORDER]
+    for name in SERVICE_ORDER:
+        assert services[name]["command"] == service_argv(name, SECURE_COMPOSE_PLAN), name
+        assert services[name]["depends_on"] == {"certs": {"condition": "service_completed_successfully"}}
+        assert "certs:/certs:ro" in services[name]["volumes"]
+    assert services["certs"]["command"][:2] == ["certs", SECURE_COMPOSE_PLAN.tls]
+    assert "router" in services["certs"]["command"]  # the name the services dial the router by
+
+
 def test_the_dockerfile_runs_hil() -> None:
     text = (ROOT / "Dockerfile").read_text()
     assert 'ENTRYPOINT ["hil"]' in text and "FROM python:3.11" in text
@@ -37,22 +50,29 @@ def test_the_dockerfile_runs_hil() -> None:
 @pytest.mark.skipif(shutil.which("docker-compose") is None, reason="docker-compose not installed")
 def test_compose_file_is_valid() -> None:
     subprocess.run(["docker-compose", "-f", str(ROOT / "docker-compose.yml"), "config", "-q"], check=True)
+    files = ["-f", str(ROOT / "docker-compose.yml"), "-f", str(ROOT / "docker-compose.secure.yml")]
+    subprocess.run(["docker-compose", *files, "config", "-q"], check=True)
 
 
-def test_compose_commands_talk_to_each_other_as_local_processes(processes: Processes, tmp_path: Path) -> None:
-    """Every compose service's command, with the router's host name mapped to loopback."""
+def run_compose_commands(processes: Processes, tmp_path: Path, compose: dict[str, Any], scheme: str) -> None:
+    """Every service's command, with the router's host name mapped to loopback, for 6 s; each stops cleanly."""
     port = free_port()
 
     def localise(arg: str) -> str:
         return (
-            arg.replace("tcp/router:7447", f"tcp/127.0.0.1:{port}")
-            .replace("tcp/0.0.0.0:7447", f"tcp/127.0.0.1:{port}")
+            arg.replace(f"{scheme}/router:7447", f"{scheme}/127.0.0.1:{port}")
+            .replace(f"{scheme}/0.0.0.0:7447", f"{scheme}/127.0.0.1:{port}")
             .replace("tcp/0.0.0.0:0", "tcp/127.0.0.1:0")
             .replace("/data/", f"{tmp_path}/")
+            .replace("/certs", f"{tmp_path}/certs")
         )
 
+    services = compose["services"]
+    if "certs" in services:
+        certs = subprocess.run(hil_command(*map(localise, services["certs"]["command"])), timeout=60)
+        assert certs.returncode == 0
     for name in SERVICE_ORDER:
-        processes.start(name, hil_command(*(localise(a) for a in COMPOSE["services"][name]["command"])))
+        processes.start(name, hil_command(*(localise(a) for a in services[name]["command"])))
         if name == "router":
             wait_for_port(port)
     time.sleep(6.0)
@@ -72,3 +92,11 @@ def test_compose_commands_talk_to_each_other_as_local_processes(processes: Proce
         "robot_description",
     ):
         assert counts[f"hil/iiwa14/{suffix}"] > 0, suffix
+
+
+def test_compose_commands_talk_to_each_other_as_local_processes(processes: Processes, tmp_path: Path) -> None:
+    run_compose_commands(processes, tmp_path, COMPOSE, "tcp")
+
+
+def test_secure_compose_commands_talk_to_each_other_as_local_processes(processes: Processes, tmp_path: Path) -> None:
+    run_compose_commands(processes, tmp_path, SECURE, "tls")

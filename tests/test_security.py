@@ -139,7 +139,7 @@ def test_the_loop_runs_under_mutual_tls_and_access_control(certs: Path, tmp_path
     assert result.returncode == 0, result.stdout + result.stderr
     report = json.loads(summary.read_text())
     counts = report["recorded_messages"]
-    for key in (KEYS.command, KEYS.joints, KEYS.ee_pose, KEYS.reference_pose, KEYS.status):
+    for key in (KEYS.command, KEYS.joints, KEYS.ee_pose, KEYS.truth_ee_pose, KEYS.tf, KEYS.reference_pose, KEYS.status):
         assert counts.get(key, 0) > 100, (key, counts)  # every identity's part of the contract got through
     assert report["rms_error_m"] < 0.01, report
 
