@@ -12,6 +12,7 @@ import numpy as np
 from hil.errors import ConfigError, RecordingError
 from hil.keys import SERVICE_ROLES, Keys
 from hil.recording import Recorded, metadata, read_by_key, read_summary
+from hil.recover import SEGMENTS_METADATA
 from hil.summary import RunSummary, analysis_keys, summarize
 from services.recorder.sink import RECORDED_METADATA, KeyStats
 
@@ -53,13 +54,16 @@ def _run_summary(path: Path, keys: Keys, recorded: Recorded) -> dict[str, Any]:
 
 def service_restarts(path: Path, keys: Keys) -> dict[str, int]:
     """Restarts of each service during the recording, seen as its publishers' sequence numbers starting
-    again (what `hil up` counts as it restarts them, but for the router, which publishes nothing)."""
-    recorded = metadata(path).get(RECORDED_METADATA, {})
+    again, and the recorder's as the segments joined (what `hil up` counts as it restarts them, but for
+    the router, which publishes nothing)."""
+    meta = metadata(path)
+    recorded = meta.get(RECORDED_METADATA, {})
     restarts = {
         service: max((KeyStats.restarts_of(recorded.get(keys.of(role), "")) for role in roles), default=0)
         for service, roles in SERVICE_ROLES.items()
     }
-    return {service: n for service, n in restarts.items() if n}
+    restarts["recorder"] = len(meta.get(SEGMENTS_METADATA, {"0": ""})) - 1  # one segment per life
+    return {service: n for service, n in sorted(restarts.items()) if n}
 
 
 def timing_figure(recorded: Recorded, keys: Keys, out: Path, title: str) -> None:

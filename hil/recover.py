@@ -1,10 +1,12 @@
 """`hil recover`: every complete chunk of a recording whose writer died before finishing it, into a new,
-indexed file."""
+indexed file; and `join`, the segments of a recorder restarted during a run, into one recording."""
 
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import BinaryIO
 
 from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
@@ -12,8 +14,17 @@ from mcap.writer import CompressionType, Writer
 
 import hil
 from hil.errors import ConfigError, RecordingError
+from services.recorder.sink import RECORDED_METADATA, KeyStats
 
-__all__ = ["Recovered", "add_arguments", "recover", "run"]
+__all__ = ["SEGMENTS_METADATA", "Recovered", "add_arguments", "join", "recover", "run", "segment_path"]
+
+SEGMENTS_METADATA = "hil_segments"
+"""Metadata record of a joined recording: its segment files, in order."""
+
+
+def segment_path(record: Path, n: int) -> Path:
+    """Where the recorder's n-th life writes (n = 0: the recording itself)."""
+    return record if n == 0 else record.with_name(f"{record.stem}.{n}{record.suffix}")
 
 
 class Recovered:
@@ -24,12 +35,72 @@ class Recovered:
         self.channels = 0
         self.stopped_by: str | None = None
         """None if the file ended cleanly (with its summary and footer)."""
+        self.metadata_seen: set[str] = set()
+        self._schemas: dict[tuple[str, str, bytes], int] = {}
+        self._channels: dict[str, int] = {}
+
+    def schema(self, writer: Writer, record: Schema) -> int:
+        """The writer's id of a schema, registered once across the files copied."""
+        key = (record.name, record.encoding, record.data)
+        if key not in self._schemas:
+            self._schemas[key] = writer.register_schema(record.name, record.encoding, record.data)
+        return self._schemas[key]
+
+    def channel(self, writer: Writer, record: Channel, schema_id: int) -> int:
+        """The writer's id of a channel, one per topic across the files copied."""
+        if record.topic not in self._channels:
+            self._channels[record.topic] = writer.register_channel(
+                record.topic, record.message_encoding, schema_id, record.metadata
+            )
+            self.channels += 1
+        return self._channels[record.topic]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("broken", help="a recording cut short (the recorder killed, the machine lost power)")
     parser.add_argument("fixed", help="the new recording to write")
     parser.add_argument("--force", action="store_true", help="overwrite FIXED if it exists")
+
+
+def _copy(
+    src: BinaryIO, writer: Writer, result: Recovered, on_message: Callable[[str, int], None] | None = None
+) -> None:
+    """Every record read sequentially from `src` until the first incomplete one, into `writer`. With
+    `on_message` (topic, sequence per message), the metadata of a finished file's own statistics is left
+    out, for the caller to write anew."""
+    schemas: dict[int, int] = {}
+    channels: dict[int, int] = {}
+    topics: dict[int, str] = {}
+    try:
+        for record in StreamReader(src, validate_crcs=True).records:
+            if isinstance(record, Schema):
+                schemas[record.id] = result.schema(writer, record)
+            elif isinstance(record, Channel):
+                channels[record.id] = result.channel(writer, record, schemas.get(record.schema_id, 0))
+                topics[record.id] = record.topic
+            elif isinstance(record, Message) and record.channel_id in channels:
+                writer.add_message(
+                    channels[record.channel_id],
+                    log_time=record.log_time,
+                    data=record.data,
+                    publish_time=record.publish_time,
+                    sequence=record.sequence,
+                )
+                result.messages += 1
+                if on_message is not None:
+                    on_message(topics[record.channel_id], record.sequence)
+            elif isinstance(record, Metadata):
+                if on_message is None or record.name not in result.metadata_seen:
+                    writer.add_metadata(record.name, record.metadata)
+                    result.metadata_seen.add(record.name)
+    except Exception as exc:  # any malformed or missing byte ends the readable part
+        result.stopped_by = f"{type(exc).__name__}: {exc}"[:200]
+
+
+def _writer(dst: BinaryIO, how: str) -> Writer:
+    writer = Writer(dst, compression=CompressionType.ZSTD)
+    writer.start(profile="ros2", library=f"baornn-hil/{hil.__version__} ({how})")
+    return writer
 
 
 def recover(broken: Path, fixed: Path, force: bool = False) -> Recovered:
@@ -41,37 +112,41 @@ def recover(broken: Path, fixed: Path, force: bool = False) -> Recovered:
     if fixed.resolve() == broken.resolve():
         raise ConfigError("fixed", "must not be the broken file itself")
     result = Recovered()
-    schemas: dict[int, int] = {}
-    channels: dict[int, int] = {}
     with open(broken, "rb") as src, open(fixed, "wb") as dst:
-        writer = Writer(dst, compression=CompressionType.ZSTD)
-        writer.start(profile="ros2", library=f"baornn-hil/{hil.__version__} (recovered)")
-        try:
-            for record in StreamReader(src, validate_crcs=True).records:
-                if isinstance(record, Schema):
-                    schemas[record.id] = writer.register_schema(record.name, record.encoding, record.data)
-                elif isinstance(record, Channel):
-                    channels[record.id] = writer.register_channel(
-                        record.topic, record.message_encoding, schemas.get(record.schema_id, 0), record.metadata
-                    )
-                    result.channels += 1
-                elif isinstance(record, Message) and record.channel_id in channels:
-                    writer.add_message(
-                        channels[record.channel_id],
-                        log_time=record.log_time,
-                        data=record.data,
-                        publish_time=record.publish_time,
-                        sequence=record.sequence,
-                    )
-                    result.messages += 1
-                elif isinstance(record, Metadata):
-                    writer.add_metadata(record.name, record.metadata)
-        except Exception as exc:  # any malformed or missing byte ends the readable part
-            result.stopped_by = f"{type(exc).__name__}: {exc}"[:200]
+        writer = _writer(dst, "recovered")
+        _copy(src, writer, result)
         writer.finish()  # type: ignore[no-untyped-call]
     if result.messages == 0 and result.channels == 0:
         fixed.unlink()
         raise RecordingError(f"{broken}: nothing recoverable ({result.stopped_by or 'no records'})")
+    return result
+
+
+def join(segments: Sequence[Path], out: Path) -> Recovered:
+    """One recording from the files a restarted recorder wrote in turn (each read to its last complete
+    record): the first's run metadata, every message, and the per-key counts taken anew from the
+    publishers' sequence numbers, so what was published while no recorder ran counts as lost."""
+    result = Recovered()
+    stats: dict[str, KeyStats] = {}
+    unnumbered: dict[str, bool] = {}
+
+    def count(topic: str, sequence: int) -> None:
+        stats.setdefault(topic[1:], KeyStats()).add(sequence)
+        unnumbered[topic[1:]] = unnumbered.get(topic[1:], True) and sequence == 0
+
+    result.metadata_seen.add(RECORDED_METADATA)  # written below, from every segment's messages
+    with open(out, "xb") as dst:
+        writer = _writer(dst, "joined")
+        for segment in segments:
+            with open(segment, "rb") as src:
+                _copy(src, writer, result, count)
+        recorded = {
+            key: (s.encode() if not (unnumbered[key] and s.count > 1) else f"recorded={s.count} published=?")
+            for key, s in sorted(stats.items())
+        }
+        writer.add_metadata(RECORDED_METADATA, recorded)
+        writer.add_metadata(SEGMENTS_METADATA, {str(i): p.name for i, p in enumerate(segments)})
+        writer.finish()  # type: ignore[no-untyped-call]
     return result
 
 

@@ -29,6 +29,7 @@ from hil.codec import MsgType, codec, header_stamp_ns
 from hil.errors import ConfigError, DecodeError, HilError
 from hil.keys import DEFAULT_NS, Keys
 from hil.recording import metadata
+from hil.recover import join, segment_path
 from hil.runtime import stop_on_signals
 from hil.security import default_identity, tls_files
 from hil.settings import override, read_settings
@@ -263,11 +264,16 @@ class RestartPolicy:
     window_s: float = 60.0
     permanent_codes: frozenset[int] = frozenset({2})
     """Exit codes no restart can mend (a bad configuration): the run stops at once."""
+    immediate: frozenset[str] = frozenset()
+    """Services started again at once the first time they die within the window (no back-off)."""
 
 
-SUPERVISED: Final = RestartPolicy(services=frozenset({"router", "emulator", "controller", "trajectory"}))
-"""`hil up`'s policy. The recorder is not restarted: its file would end at the kill and a second one
-begin, and the run's summary is taken from one recording."""
+SUPERVISED: Final = RestartPolicy(
+    services=frozenset({"router", "recorder", "emulator", "controller", "trajectory"}),
+    immediate=frozenset({"recorder"}),  # every moment without it is a moment not recorded
+)
+"""`hil up`'s policy. A restarted recorder writes a new segment (`run.1.mcap`, ...), joined with the
+others into the recording when the run ends."""
 
 
 class Run:
@@ -284,6 +290,8 @@ class Run:
         self._deaths: dict[str, list[float]] = {}
         self._due: dict[str, float] = {}
         self._logs: list[IO[bytes]] = []
+        self.segments = [Path(plan.record)]
+        """The recorder's files, one per life."""
 
     def start(self, name: str, argv: list[str] | None = None) -> Child:
         """Start `hil ARGV` (the plan's command line for `name` by default) in its own process group; the
@@ -328,14 +336,20 @@ class Run:
                 if len(deaths) > self.policy.limit:
                     raise ServiceDiedError(child, f"died {len(deaths)} times within {self.policy.window_s:g} s, last")
                 delay = self.policy.backoff_s[min(len(deaths), len(self.policy.backoff_s)) - 1]
+                if name in self.policy.immediate and len(deaths) == 1:
+                    delay = 0.0
                 self._due[name] = now + delay
                 detail = child.last_log_line()
                 events.append(
                     f"{name} exited with code {code}" + (f" ({detail})" if detail else "") + f"; restart in {delay:g} s"
                 )
-            elif now >= self._due[name]:
+            if name in self._due and now >= self._due[name]:
                 del self._due[name]
                 self.restarts[name] = self.restarts.get(name, 0) + 1
+                if name == "recorder":  # a new segment: the killed one keeps every chunk it completed
+                    segment = segment_path(self.segments[0], len(self.segments))
+                    self.segments.append(segment)
+                    self.plan = dataclasses.replace(self.plan, record=str(segment))
                 self.start(name, self._argv[name])
                 events.append(f"{name} restarted ({self.restarts[name]} so far)")
         return events
@@ -575,7 +589,7 @@ def run(args: argparse.Namespace) -> int:
             wait_alive(session, keys, ["trajectory"], processes, stop)
             if plan.replay is None and first_reference.wait(START_TIMEOUT_S, stop) is not None:
                 # the path's t = 0: a restarted trajectory resumes from there, not from the beginning
-                processes.plan = dataclasses.replace(plan, path_start_ns=first_reference.stamp_ns)
+                processes.plan = dataclasses.replace(processes.plan, path_start_ns=first_reference.stamp_ns)
             started = time.monotonic()
             while not stop.is_set() and (elapsed := time.monotonic() - started) < args.duration:
                 for event in processes.supervise():
@@ -589,6 +603,11 @@ def run(args: argparse.Namespace) -> int:
     failed = {name: code for name, code in codes.items() if code not in (0, -signal.SIGINT)}
     if failed and not interrupted:
         raise HilError(f"processes did not stop cleanly: {failed} (logs in {log_dir})")
+    if len(processes.segments) > 1:
+        parts = [record.rename(record.with_name(f"{record.stem}.0{record.suffix}")), *processes.segments[1:]]
+        joined = join(parts, record)
+        print(f"recorder restarted: {', '.join(p.name for p in parts)} joined into {record.name}", end="")
+        print(f" ({joined.messages} messages)")
     summary = summarize(record, keys)
     print(_format(summary, record))
     if processes.restarts:

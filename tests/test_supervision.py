@@ -19,7 +19,7 @@ from hil.keys import Keys
 from hil.recording import metadata, read_by_key
 from hil.summary import tracked_path
 from hil.up import Plan, RestartPolicy, Run
-from services.recorder.sink import RECORDED_METADATA
+from services.recorder.sink import RECORDED_METADATA, KeyStats
 from tests.conftest import free_port, hil_command
 
 UNREACHABLE = ["--connect", "tcp/127.0.0.1:9", "--connect-timeout", "0.2"]
@@ -75,7 +75,7 @@ def _pids_of(service: str, endpoint: str) -> list[int]:
     return pids
 
 
-@pytest.mark.parametrize("victims", [("controller", "trajectory"), ("router", "emulator")])
+@pytest.mark.parametrize("victims", [("controller", "trajectory"), ("router", "emulator"), ("recorder",)])
 def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(tmp_path: Path, victims: tuple[str, ...]) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     record, summary_path = tmp_path / "run.mcap", tmp_path / "run.json"
@@ -113,6 +113,13 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(tmp_path: Pat
     counts = metadata(record)[RECORDED_METADATA]
     for victim, key in (("controller", keys.command), ("trajectory", keys.reference_pose), ("emulator", keys.joints)):
         assert ("restarts=1" in counts[key]) == (victim in victims), (victim, counts[key])
+    if "recorder" in victims:  # its two lives' files, the first cut short, joined into the recording
+        assert (tmp_path / "run.0.mcap").is_file() and (tmp_path / "run.1.mcap").is_file()
+        assert "recorder restarted: run.0.mcap, run.1.mcap joined into run.mcap" in output
+        published = KeyStats.published_of(counts[keys.joints])
+        recorded = summary["recorded_messages"][keys.joints]
+        assert published is not None and 0 < published - recorded < 0.2 * published, (published, recorded)
+        print(f"recorder killed: {published - recorded} of {published} joint states lost")
     # the restarted trajectory resumed the path where it was, and the restarted controller tracked it again
     tracked = tracked_path(
         read_by_key(record, [keys.reference_pose, keys.truth_ee_pose]), keys.reference_pose, keys.truth_ee_pose
