@@ -4,6 +4,7 @@ indexed file; and `join`, the segments of a recorder restarted during a run, int
 from __future__ import annotations
 
 import argparse
+from collections import deque
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import BinaryIO
@@ -18,6 +19,8 @@ from services.recorder.sink import RECORDED_METADATA, KeyStats
 
 __all__ = ["SEGMENTS_METADATA", "Recovered", "add_arguments", "join", "recover", "run", "segment_path"]
 
+Admit = Callable[[str, Message], bool]
+"""Whether a message read (on its topic) is copied."""
 SEGMENTS_METADATA = "hil_segments"
 """Metadata record of a joined recording: its segment files, in order."""
 
@@ -36,6 +39,8 @@ class Recovered:
         self.stopped_by: str | None = None
         """None if the file ended cleanly (with its summary and footer)."""
         self.metadata_seen: set[str] = set()
+        self.duplicates = 0
+        """Messages left out of a join as already in the segment before."""
         self._schemas: dict[tuple[str, str, bytes], int] = {}
         self._channels: dict[str, int] = {}
 
@@ -62,12 +67,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true", help="overwrite FIXED if it exists")
 
 
-def _copy(
-    src: BinaryIO, writer: Writer, result: Recovered, on_message: Callable[[str, int], None] | None = None
-) -> None:
+def _copy(src: BinaryIO, writer: Writer, result: Recovered, admit: Admit | None = None) -> None:
     """Every record read sequentially from `src` until the first incomplete one, into `writer`. With
-    `on_message` (topic, sequence per message), the metadata of a finished file's own statistics is left
-    out, for the caller to write anew."""
+    `admit`, only the messages it admits, and metadata records only the first time they are seen."""
     schemas: dict[int, int] = {}
     channels: dict[int, int] = {}
     topics: dict[int, str] = {}
@@ -79,6 +81,8 @@ def _copy(
                 channels[record.id] = result.channel(writer, record, schemas.get(record.schema_id, 0))
                 topics[record.id] = record.topic
             elif isinstance(record, Message) and record.channel_id in channels:
+                if admit is not None and not admit(topics[record.channel_id], record):
+                    continue
                 writer.add_message(
                     channels[record.channel_id],
                     log_time=record.log_time,
@@ -87,10 +91,8 @@ def _copy(
                     sequence=record.sequence,
                 )
                 result.messages += 1
-                if on_message is not None:
-                    on_message(topics[record.channel_id], record.sequence)
             elif isinstance(record, Metadata):
-                if on_message is None or record.name not in result.metadata_seen:
+                if admit is None or record.name not in result.metadata_seen:
                     writer.add_metadata(record.name, record.metadata)
                     result.metadata_seen.add(record.name)
     except Exception as exc:  # any malformed or missing byte ends the readable part
@@ -122,24 +124,42 @@ def recover(broken: Path, fixed: Path, force: bool = False) -> Recovered:
     return result
 
 
+OVERLAP_NS = 10_000_000_000
+"""How far back from its end a segment is compared with the next: more than a standby recorder holds."""
+
+
 def join(segments: Sequence[Path], out: Path) -> Recovered:
     """One recording from the files a restarted recorder wrote in turn (each read to its last complete
-    record): the first's run metadata, every message, and the per-key counts taken anew from the
+    record): the first's run metadata, every message once (a standby that took over starts with what it
+    held, which the segment before may have written), and the per-key counts taken anew from the
     publishers' sequence numbers, so what was published while no recorder ran counts as lost."""
     result = Recovered()
     stats: dict[str, KeyStats] = {}
     unnumbered: dict[str, bool] = {}
+    earlier: set[tuple[str, int, int]] = set()  # the end of the segment before
+    recent: deque[tuple[int, tuple[str, int, int]]] = deque()
 
-    def count(topic: str, sequence: int) -> None:
-        stats.setdefault(topic[1:], KeyStats()).add(sequence)
-        unnumbered[topic[1:]] = unnumbered.get(topic[1:], True) and sequence == 0
+    def admit(topic: str, message: Message) -> bool:
+        identity = (topic, message.sequence, hash(message.data))
+        if identity in earlier:
+            result.duplicates += 1
+            return False
+        recent.append((message.log_time, identity))
+        while recent[0][0] < message.log_time - OVERLAP_NS:
+            recent.popleft()
+        key = topic[1:]
+        stats.setdefault(key, KeyStats()).add(message.sequence)
+        unnumbered[key] = unnumbered.get(key, True) and message.sequence == 0
+        return True
 
     result.metadata_seen.add(RECORDED_METADATA)  # written below, from every segment's messages
     with open(out, "xb") as dst:
         writer = _writer(dst, "joined")
         for segment in segments:
             with open(segment, "rb") as src:
-                _copy(src, writer, result, count)
+                _copy(src, writer, result, admit)
+            earlier = {identity for _, identity in recent}
+            recent.clear()
         recorded = {
             key: (s.encode() if not (unnumbered[key] and s.count > 1) else f"recorded={s.count} published=?")
             for key, s in sorted(stats.items())

@@ -37,7 +37,7 @@ from hil.summary import RunSummary, summarize
 from services.arm_emulator.profile import PROFILES, load_profile
 from services.controller.matching import MATCHING
 from services.controller.registry import CONTROLLERS, DEFAULT_CONTROLLER, ControllerSettings
-from services.recorder.service import RecorderConfig, resolve_output
+from services.recorder.service import STANDBY, RecorderConfig, resolve_output
 from services.recorder.sink import RECORDED_METADATA, KeyStats
 
 __all__ = [
@@ -201,6 +201,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="pair poses with commands by acknowledgement or by the joint state settling (default ack)",
     )
     parser.add_argument(
+        "--recorder-standby",
+        action="store_true",
+        help="run a second recorder holding the last 5 s in memory, to take over if the recorder dies",
+    )
+    parser.add_argument(
         "--tls",
         metavar="DIR",
         help="mutual TLS and access control with the certificates in DIR (`hil certs DIR`); "
@@ -269,11 +274,11 @@ class RestartPolicy:
 
 
 SUPERVISED: Final = RestartPolicy(
-    services=frozenset({"router", "recorder", "emulator", "controller", "trajectory"}),
+    services=frozenset({"router", "recorder", STANDBY, "emulator", "controller", "trajectory"}),
     immediate=frozenset({"recorder"}),  # every moment without it is a moment not recorded
 )
 """`hil up`'s policy. A restarted recorder writes a new segment (`run.1.mcap`, ...), joined with the
-others into the recording when the run ends."""
+others into the recording when the run ends; with a standby recorder, the standby takes over instead."""
 
 
 class Run:
@@ -297,7 +302,7 @@ class Run:
         """Start `hil ARGV` (the plan's command line for `name` by default) in its own process group; the
         log of a restarted service goes on after its earlier lives'."""
         log_path = self.log_dir / f"{name}.log"
-        log = open(log_path, "ab" if name in self.children else "wb")
+        log = open(log_path, "ab" if name in self._argv else "wb")  # a later life's log goes on
         self._logs.append(log)
         process = subprocess.Popen(
             [sys.executable, "-m", "hil", *(service_argv(name, self.plan) if argv is None else argv)],
@@ -330,6 +335,9 @@ class Run:
                 raise ServiceDiedError(child)
             if code in self.policy.permanent_codes:
                 raise ServiceDiedError(child, "cannot start")
+            if name == "recorder" and self._standing_by():
+                events.append(self._take_over(child, code))
+                continue
             if name not in self._due:
                 deaths = [t for t in self._deaths.get(name, []) if now - t < self.policy.window_s] + [now]
                 self._deaths[name] = deaths
@@ -347,12 +355,37 @@ class Run:
                 del self._due[name]
                 self.restarts[name] = self.restarts.get(name, 0) + 1
                 if name == "recorder":  # a new segment: the killed one keeps every chunk it completed
-                    segment = segment_path(self.segments[0], len(self.segments))
-                    self.segments.append(segment)
-                    self.plan = dataclasses.replace(self.plan, record=str(segment))
+                    self.segments.append(self._next_segment())
+                    self.plan = dataclasses.replace(self.plan, record=str(self.segments[-1]))
                 self.start(name, self._argv[name])
                 events.append(f"{name} restarted ({self.restarts[name]} so far)")
         return events
+
+    def _next_segment(self) -> Path:
+        return segment_path(self.segments[0], len(self.segments) + (STANDBY in self.children))
+
+    def start_standby(self) -> Child:
+        """A second recorder that holds the last seconds in memory, to take over if the recorder dies."""
+        plan = dataclasses.replace(self.plan, record=str(self._next_segment()))
+        return self.start(STANDBY, [*service_argv("recorder", plan), "--standby"])
+
+    def _standing_by(self) -> bool:
+        standby = self.children.get(STANDBY)
+        return standby is not None and standby.process.poll() is None
+
+    def _take_over(self, dead: Child, code: int) -> str:
+        """The standby records from what it holds on, in the next segment; a new standby is started."""
+        standby = self.children.pop(STANDBY)
+        _signal_group(standby.process, signal.SIGUSR1)
+        self.segments.append(segment_path(self.segments[0], len(self.segments)))
+        self.children["recorder"] = standby
+        self.restarts["recorder"] = self.restarts.get("recorder", 0) + 1
+        self.start_standby()
+        detail = dead.last_log_line()
+        return (
+            f"recorder exited with code {code}" + (f" ({detail})" if detail else "")
+            + f"; its standby took over, into {self.segments[-1].name}"
+        )  # fmt: skip
 
     def stop(self) -> dict[str, int]:
         codes = {name: self.children[name].stop() for name in reversed(list(self.children))}
@@ -574,6 +607,9 @@ def run(args: argparse.Namespace) -> int:
         with open_session(bus) as session:
             processes.start("recorder")
             wait_alive(session, keys, ["recorder"], processes, stop)
+            if args.recorder_standby:
+                processes.start_standby()
+                wait_alive(session, keys, [STANDBY], processes, stop)
             if plan.arm == "emulator":
                 processes.start("emulator")
                 wait_alive(session, keys, ["emulator"], processes, stop)

@@ -75,11 +75,22 @@ def _pids_of(service: str, endpoint: str) -> list[int]:
     return pids
 
 
-@pytest.mark.parametrize("victims", [("controller", "trajectory"), ("router", "emulator"), ("recorder",)])
-def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(tmp_path: Path, victims: tuple[str, ...]) -> None:
+@pytest.mark.parametrize(
+    "victims, standby",
+    [
+        pytest.param(("controller", "trajectory"), False, id="controller+trajectory"),
+        pytest.param(("router", "emulator"), False, id="router+emulator"),
+        pytest.param(("recorder",), False, id="recorder"),
+        pytest.param(("recorder",), True, id="recorder-with-standby"),
+    ],
+)
+def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(
+    tmp_path: Path, victims: tuple[str, ...], standby: bool
+) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     record, summary_path = tmp_path / "run.mcap", tmp_path / "run.json"
     argv = ["up", "--profile", "ideal", "--scenario", "circle", "--duration", "14"]
+    argv += ["--recorder-standby"] if standby else []
     argv += ["--record", str(record), "--summary-json", str(summary_path), "--router", endpoint]
     up = subprocess.Popen(
         hil_command(*argv), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
@@ -91,7 +102,7 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(tmp_path: Pat
                 break
         for victim in victims:
             time.sleep(2.0)
-            (pid,) = _pids_of(victim, endpoint)
+            (pid,) = [p for p in _pids_of(victim, endpoint) if p not in _pids_of("--standby", endpoint)]
             os.kill(pid, signal.SIGKILL)
         output = up.communicate(timeout=60)[0]
     finally:
@@ -99,7 +110,9 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(tmp_path: Pat
             os.killpg(up.pid, signal.SIGKILL)
     assert up.returncode == 0, output
     for victim in victims:
-        assert f"hil up: {victim} exited with code -9" in output and f"hil up: {victim} restarted (1 so far)" in output
+        assert f"hil up: {victim} exited with code -9" in output
+        took_over = "its standby took over, into run.1.mcap" if standby else f"hil up: {victim} restarted (1 so far)"
+        assert took_over in output, output
     summary = json.loads(summary_path.read_text())
     assert summary["restarts"] == dict.fromkeys(victims, 1)
     analysed = subprocess.run(
@@ -118,8 +131,11 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(tmp_path: Pat
         assert "recorder restarted: run.0.mcap, run.1.mcap joined into run.mcap" in output
         published = KeyStats.published_of(counts[keys.joints])
         recorded = summary["recorded_messages"][keys.joints]
-        assert published is not None and 0 < published - recorded < 0.2 * published, (published, recorded)
-        print(f"recorder killed: {published - recorded} of {published} joint states lost")
+        assert published is not None
+        lost = published - recorded
+        print(f"recorder killed{' (standby)' if standby else ''}: {lost} of {published} joint states lost")
+        # a standby holds the last 5 s: nothing lost; without one, the chunk in memory and the restart's time
+        assert lost == 0 if standby else 0 < lost < 0.2 * published, (published, recorded)
     # the restarted trajectory resumed the path where it was, and the restarted controller tracked it again
     tracked = tracked_path(
         read_by_key(record, [keys.reference_pose, keys.truth_ee_pose]), keys.reference_pose, keys.truth_ee_pose

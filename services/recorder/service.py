@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import os
+import signal
 import sys
 import threading
 import time
@@ -17,12 +19,15 @@ import zenoh
 from hil.bus import Attachment, BusConfig, open_session
 from hil.clock import Clock, RealClock
 from hil.errors import ConfigError
+from hil.keys import Keys
 from hil.runtime import setup_logging
 from services.recorder.sink import McapSink
 
 __all__ = ["RecorderConfig", "add_arguments", "config_from_args", "main", "resolve_output"]
 
 NAME = "recorder"
+STANDBY = "recorder_standby"
+"""Liveliness token of a recorder standing by."""
 DRAIN_PERIOD_S = 0.005
 """How often received samples are written; each is stamped with its log time on receipt."""
 SWITCH_INTERVAL_S = 0.0005
@@ -40,8 +45,14 @@ class RecorderConfig:
     """Run configuration, stored as the MCAP metadata record `hil_run`."""
     filters: tuple[str, ...] = ()
     """Zenoh key expressions to record instead of every key of the arm."""
+    standby: bool = False
+    """Receive, but hold only the last `standby_window_s` in memory and write nothing until SIGUSR1: then
+    take over from a recorder that died, from what it held on."""
+    standby_window_s: float = 5.0
 
     def __post_init__(self) -> None:
+        if not (0.1 <= self.standby_window_s <= 600.0):
+            raise ConfigError("standby_window", f"must be within [0.1, 600] s, got {self.standby_window_s}")
         for expr in self.filters:
             try:
                 zenoh.KeyExpr(expr)
@@ -63,6 +74,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="record only keys matching this Zenoh key expression (e.g. 'hil/iiwa14/state/*'), repeatable",
     )
 
+    parser.add_argument(
+        "--standby",
+        action="store_true",
+        help="hold the last seconds in memory, write nothing until SIGUSR1, then record from them on",
+    )
+    parser.add_argument(
+        "--standby-window", type=float, default=5.0, metavar="S", help="with --standby: seconds held (default 5)"
+    )
+
 
 def config_from_args(args: argparse.Namespace) -> RecorderConfig:
     metadata: dict[str, str] = {}
@@ -71,7 +91,14 @@ def config_from_args(args: argparse.Namespace) -> RecorderConfig:
         if not sep or not key:
             raise ConfigError("meta", f"expected KEY=VALUE, got {item!r}")
         metadata[key] = value
-    return RecorderConfig(out=args.out, force=args.force, metadata=metadata, filters=tuple(args.filter))
+    return RecorderConfig(
+        out=args.out,
+        force=args.force,
+        metadata=metadata,
+        filters=tuple(args.filter),
+        standby=args.standby,
+        standby_window_s=args.standby_window,
+    )
 
 
 def resolve_output(config: RecorderConfig) -> Path:
@@ -101,10 +128,11 @@ def main(config: RecorderConfig, bus: BusConfig, stop: threading.Event, clock: C
     clock = clock or RealClock()
     path = resolve_output(config)
     keys = bus.keys()
-    with open_session(bus) as session, _create(path, config.force) as stream:
+    promoted = threading.Event()
+    if config.standby:
+        signal.signal(signal.SIGUSR1, lambda _signum, _frame: promoted.set())
+    with open_session(bus) as session:
         subscriptions = list(config.filters) or keys.subscriptions
-        selected = [zenoh.KeyExpr(k) for k in subscriptions]
-        sink = McapSink(stream, keys, config.metadata, include=lambda k: any(e.intersects(k) for e in selected))
         inbox: deque[tuple[int, str, bytes, bytes | None]] = deque()
 
         def receive(sample: zenoh.Sample) -> None:
@@ -115,31 +143,66 @@ def main(config: RecorderConfig, bus: BusConfig, stop: threading.Event, clock: C
             )
 
         _subscribers = [session.declare_subscriber(k, receive) for k in subscriptions]
-        _token = session.liveliness().declare_token(keys.alive(NAME))
-        log.info("recording %s into %s", ", ".join(subscriptions), path)
-
-        synced = stream.tell()
-
-        def drain() -> None:
-            nonlocal synced
-            while inbox:
-                log_time, key, payload, raw = inbox.popleft()
-                att = Attachment.from_bytes(raw)
-                sink.write(key, log_time, payload, att.seq if att else None)
-            if stream.tell() != synced:  # a chunk was written: on disk before the next one is filled
-                stream.flush()
-                os.fsync(stream.fileno())
-                synced = stream.tell()
-
-        try:
-            while not stop.wait(DRAIN_PERIOD_S):
-                drain()
-            drain()
-        finally:
-            sink.close()
+        if config.standby:
+            _standby = session.liveliness().declare_token(keys.alive(STANDBY))
+            log.info(
+                "standing by on %s, holding %.1f s, for %s", ", ".join(subscriptions), config.standby_window_s, path
+            )
+            window_ns = round(config.standby_window_s * 1e9)
+            while not promoted.wait(DRAIN_PERIOD_S):
+                if stop.is_set():
+                    return 0
+                while inbox and inbox[0][0] < clock.now_ns() - window_ns:
+                    inbox.popleft()
+            del _standby
+            log.info(
+                "taking over: recording into %s from %.1f s ago",
+                path,
+                (clock.now_ns() - inbox[0][0]) * 1e-9 if inbox else 0.0,
+            )
+        with _create(path, config.force) as stream:
+            sink = record(config, path, keys, session, subscriptions, inbox, stream, stop, log)
     total = sum(s.count for s in sink.stats.values())
     gaps = {k: s.gaps for k, s in sink.stats.items() if s.gaps}
     log.info(
         "wrote %d messages on %d keys to %s%s", total, len(sink.stats), path, f"; sequence gaps {gaps}" if gaps else ""
     )
     return 0
+
+
+def record(
+    config: RecorderConfig,
+    path: Path,
+    keys: Keys,
+    session: zenoh.Session,
+    subscriptions: list[str],
+    inbox: deque[tuple[int, str, bytes, bytes | None]],
+    stream: BinaryIO,
+    stop: threading.Event,
+    log: logging.Logger,
+) -> McapSink:
+    """Write what arrives in `inbox` until stopped; each chunk is on disk before the next one is filled."""
+    selected = [zenoh.KeyExpr(k) for k in subscriptions]
+    sink = McapSink(stream, keys, config.metadata, include=lambda k: any(e.intersects(k) for e in selected))
+    _token = session.liveliness().declare_token(keys.alive(NAME))
+    log.info("recording %s into %s", ", ".join(subscriptions), path)
+    synced = stream.tell()
+
+    def drain() -> None:
+        nonlocal synced
+        while inbox:
+            log_time, key, payload, raw = inbox.popleft()
+            att = Attachment.from_bytes(raw)
+            sink.write(key, log_time, payload, att.seq if att else None)
+        if stream.tell() != synced:  # a chunk was written: on disk before the next one is filled
+            stream.flush()
+            os.fsync(stream.fileno())
+            synced = stream.tell()
+
+    try:
+        while not stop.wait(DRAIN_PERIOD_S):
+            drain()
+        drain()
+    finally:
+        sink.close()
+    return sink
