@@ -90,6 +90,8 @@ class Plan:
     """A recording whose reference stands in for the trajectory service."""
     path_start_ns: int | None = None
     """Wall-clock time of the path's t = 0, so a restarted trajectory resumes where the path is."""
+    emulator_state: str | None = None
+    """The emulator's state file, so a restarted emulator holds the arm where it was."""
     tls: str | None = None
     """Certificates directory: every session a client of the router over mutual TLS, under its access control."""
     inject_state: str = ""
@@ -131,6 +133,7 @@ def service_argv(name: str, plan: Plan) -> list[str]:
         return ["recorder", *bus, "--out", plan.record, *(["--force"] if plan.force else []), *meta]
     if name == "emulator":
         config = ["--config", plan.profile_config] if plan.profile_config else []
+        config += ["--state-file", plan.emulator_state] if plan.emulator_state else []
         config += ["--inject-state", plan.inject_state] if plan.inject_state else []
         config += ["--inject-commands", plan.inject_commands] if plan.inject_commands else []
         return ["emulator", *bus, "--profile", plan.profile, *config, "--seed", str(plan.seed)]
@@ -596,6 +599,10 @@ def run(args: argparse.Namespace) -> int:
             tls_files(plan.tls, service)
     log_dir = record.with_name(record.stem + "-logs")
     log_dir.mkdir(parents=True, exist_ok=True)
+    if plan.arm == "emulator":  # where a restarted emulator finds the arm; none from an earlier run
+        state = log_dir / "emulator-state.json"
+        state.unlink(missing_ok=True)
+        plan = dataclasses.replace(plan, emulator_state=str(state))
     stop = stop_on_signals()
     keys = bus.keys()
     processes = Run(plan, log_dir, SUPERVISED)

@@ -136,10 +136,16 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(
         print(f"recorder killed{' (standby)' if standby else ''}: {lost} of {published} joint states lost")
         # a standby holds the last 5 s: nothing lost; without one, the chunk in memory and the restart's time
         assert lost == 0 if standby else 0 < lost < 0.2 * published, (published, recorded)
+    recorded_path = read_by_key(record, [keys.reference_pose, keys.truth_ee_pose])
+    if "emulator" in victims:  # the restarted emulator held the arm where it was: no jump across its outage
+        truth = recorded_path[keys.truth_ee_pose]
+        t = np.array([m.log_time_ns for m in truth]) * 1e-9
+        (outage,) = np.flatnonzero(np.diff(t) > 0.3)
+        before, after = (truth[i].msg.pose.position for i in (outage, outage + 1))
+        jump = float(np.linalg.norm([after.x - before.x, after.y - before.y, after.z - before.z]))
+        assert jump < 0.01, f"the arm jumped {jump:.3f} m across the emulator's restart"
     # the restarted trajectory resumed the path where it was, and the restarted controller tracked it again
-    tracked = tracked_path(
-        read_by_key(record, [keys.reference_pose, keys.truth_ee_pose]), keys.reference_pose, keys.truth_ee_pose
-    )
+    tracked = tracked_path(recorded_path, keys.reference_pose, keys.truth_ee_pose)
     assert tracked is not None and tracked.duration_s > 12.0
     last = tracked.t_s > tracked.duration_s - 2.0
     assert float(np.max(tracked.error[last])) < 0.01

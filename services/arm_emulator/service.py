@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+import logging
+import os
 import threading
 from collections import deque
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import zenoh
@@ -30,7 +34,7 @@ from hil.messages import (
 )
 from hil.robot import ArmSpec, read_urdf
 from hil.runtime import FaultReporter, SeqPublisher, payload_of, setup_logging
-from services.arm_emulator.model import Motion, PoseSensor, limit_step, true_kinematics
+from services.arm_emulator.model import Motion, PoseSensor, Vector, limit_step, true_kinematics
 from services.arm_emulator.profile import PROFILES, EmulatorProfile, load_profile
 
 __all__ = ["EmulatorConfig", "add_arguments", "config_from_args", "main"]
@@ -48,6 +52,9 @@ class EmulatorConfig:
     """Bus faults on the joint states and poses published (the truth is left alone)."""
     inject_commands: Injection = field(default_factory=Injection)
     """Bus faults on the commands received, before they are checked."""
+    state_file: str | None = None
+    """Where the joint positions are kept while running, and taken from at start: a restarted emulator
+    holds the arm where it was, as a real arm's absolute encoders do when its driver restarts."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -55,6 +62,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", help="TOML or YAML file overriding fields of the profile")
     parser.add_argument("--seed", type=int, help="seed of latency jitter, noise and drops (default: the profile's)")
     parser.add_argument("--urdf", help="nominal URDF of the arm (default: the project's iiwa 14)")
+    parser.add_argument(
+        "--state-file",
+        metavar="FILE",
+        help="keep the joint positions in FILE and start from them, so a restart holds the arm where it was",
+    )
     injection.add_arguments(parser)
 
 
@@ -63,7 +75,36 @@ def config_from_args(args: argparse.Namespace) -> EmulatorConfig:
     if args.seed is not None:
         profile = dataclasses.replace(profile, seed=args.seed)
     state, commands = injection.from_args(args)
-    return EmulatorConfig(profile=profile, urdf=args.urdf, inject_state=state, inject_commands=commands)
+    return EmulatorConfig(
+        profile=profile, urdf=args.urdf, inject_state=state, inject_commands=commands, state_file=args.state_file
+    )
+
+
+STATE_PERIOD_NS = 20_000_000
+"""How often the state file is rewritten: what a restart can lose of the arm's last motion."""
+
+
+def read_held_position(path: Path, arm: ArmSpec, log: logging.Logger) -> Vector | None:
+    """The joint positions a state file holds, saturated into the limits; None (and why, logged) if there
+    are none to trust."""
+    if not path.exists():
+        return None
+    try:
+        q = np.asarray(json.loads(path.read_text())["position"], dtype=np.float64)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        log.warning("state file %s unreadable (%s): starting at home", path, type(exc).__name__)
+        return None
+    if q.shape != (arm.dof,) or not np.all(np.isfinite(q)):
+        log.warning("state file %s holds no %d finite joint positions: starting at home", path, arm.dof)
+        return None
+    return arm.saturate(q)
+
+
+def hold_position(path: Path, q: Vector) -> None:
+    """Write the positions atomically: a reader sees the old file or the new one, never half of one."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps({"position": [float(v) for v in q]}))
+    os.replace(tmp, path)
 
 
 def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
@@ -78,7 +119,11 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
     profile.calibration.check_dof(arm.dof)
     truth, joint_offsets = true_kinematics(urdf, profile.calibration)
     rng = np.random.default_rng(profile.seed)
-    motion = Motion(arm, np.zeros(arm.dof), profile.actuation, rng)
+    state_file = Path(config.state_file) if config.state_file else None
+    held = read_held_position(state_file, arm, log) if state_file else None
+    if held is not None:
+        log.info("holding the arm where it was: %s", np.array2string(held, precision=4))
+    motion = Motion(arm, np.zeros(arm.dof) if held is None else held, profile.actuation, rng)
     sensor = PoseSensor(profile.sensor, rng)
     keys = bus.keys()
     command_codec = codec(MsgType.JOINT_STATE)
@@ -230,12 +275,15 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
             truth_pose = np.concatenate((oMee.translation, quat_xyzw(oMee.rotation)))
             pub_truth.put_raw(pose_out.encode(now, truth_pose), reached)
 
-        t_tick = t_tf = t_description = started
+        t_tick = t_tf = t_description = t_state = started
         while not stop.is_set():
             now = clock.now_ns()
             while inbox:
                 accept(*inbox.popleft())
             motion.advance(now)
+            if state_file is not None and now >= t_state:
+                hold_position(state_file, motion.position(now))
+                t_state = now + STATE_PERIOD_NS
             if now >= t_tick:
                 sample(now)
                 q = motion.position(now)
