@@ -53,7 +53,10 @@ def check_the_loop_went_on(record: Path, keys: Keys, pose_key: str) -> Counter[t
     assert tracked is not None
     last = tracked.t_s > tracked.duration_s - 2.0
     assert float(np.median(tracked.error[last])) < 0.005
-    return Counter((m.msg.source, m.msg.code) for m in recorded[keys.faults])
+    faults = Counter((m.msg.source, m.msg.code) for m in recorded[keys.faults])
+    error_mm = 1e3 * float(np.median(tracked.error[last]))
+    print(f"{len(status)} steps; median error in the last 2 s {error_mm:.2f} mm; faults {dict(faults)}")
+    return faults
 
 
 def test_the_loop_survives_the_emulators_fault_layer(tmp_path: Path) -> None:
@@ -79,6 +82,7 @@ def test_the_loop_survives_the_emulators_fault_layer(tmp_path: Path) -> None:
     assert summary["recorded_messages"][keys.ee_pose] == delivered  # type: ignore[index]
     published = KeyStats.published_of(metadata(record)[RECORDED_METADATA][keys.ee_pose])
     assert published is not None and injected["received"] - 20 <= published <= injected["received"]
+    print(f"emulator fault layer on the poses: {injected}; recorded {delivered}, all it delivered")
 
 
 def test_the_loop_survives_a_faulty_relay_between_arm_and_controller(
@@ -108,3 +112,4 @@ def test_the_loop_survives_a_faulty_relay_between_arm_and_controller(
     stats = injection_stats(processes.log("relay"))
     for key in (keys.ee_pose, Keys("hil/raw").command):
         assert all(stats[key][name] > 0 for name in ("dropped", "duplicated", "reordered", "delayed")), stats
+        print(f"relay fault layer on {key}: {stats[key]}")

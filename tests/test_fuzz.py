@@ -29,7 +29,7 @@ from mcap.reader import make_reader
 from hil.bus import Attachment, BusConfig, open_session
 from hil.codec import MsgType, codec
 from hil.keys import Keys
-from hil.messages import FaultCode, joint_state, pose_stamped, string
+from hil.messages import FaultCode, joint_positions, joint_state, pose_stamped, string
 from hil.robot import ArmSpec, read_urdf
 from tests.conftest import Processes, free_port, hil_command, wait_alive, wait_for_port
 
@@ -183,12 +183,20 @@ def bus(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Processes, s
         processes.stop_all()
 
 
-def _publishing(session: zenoh.Session, key: str, within_s: float = 1.0) -> int:
+def _publishing(session: zenoh.Session, key: str, within_s: float = 1.0) -> tuple[int, np.ndarray | None]:
+    """Samples on `key` within the time, and the last one's joint positions if it is a joint state."""
     seen = Counter()
-    subscriber = session.declare_subscriber(key, seen)
+    last: list[bytes] = []
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        last[:] = [sample.payload.to_bytes()]
+        seen(sample)
+
+    subscriber = session.declare_subscriber(key, on_sample)
     time.sleep(within_s)
     subscriber.undeclare()
-    return seen.n
+    q = joint_positions(codec(MsgType.JOINT_STATE).decode(last[0]), ARM.joint_names) if last else None
+    return seen.n, q
 
 
 def test_the_emulator_refuses_each_bad_command_with_one_fault(
@@ -199,6 +207,7 @@ def test_the_emulator_refuses_each_bad_command_with_one_fault(
     sent: dict[int, Case] = {}
     kinds: dict[str, int] = defaultdict(int)
     before = len(faults.by_source["emulator"])
+    _, held = _publishing(session, KEYS.joints, 0.2)
 
     @settings(max_examples=fuzz_examples, deadline=None, database=None, suppress_health_check=list(HealthCheck))
     @given(case=bad_commands())
@@ -219,7 +228,9 @@ def test_the_emulator_refuses_each_bad_command_with_one_fault(
     emulator_faults = faults.by_source["emulator"][before:]
     assert len(emulator_faults) == len(sent), "a bad command gave more than one fault"
     assert processes.children["emulator"].poll() is None
-    assert _publishing(session, KEYS.joints) > 500  # still at its sensor rate, about 1 kHz
+    rate, q = _publishing(session, KEYS.joints)
+    assert rate > 500  # still at its sensor rate, about 1 kHz
+    assert held is not None and q is not None and np.array_equal(q, held), "a bad command moved the arm"
     print(f"emulator: {len(sent)} bad commands, one fault each; by kind {dict(kinds)}")
 
 
@@ -336,6 +347,7 @@ def test_the_recorder_keeps_every_sample_as_it_came(
         for _, channel, message in make_reader(f).iter_messages(topics=["/" + k for k in keys]):
             got[channel.topic[1:]].append(message.data)
     assert got == sent
+    print(f"recorder: {sum(map(len, sent.values()))} bad samples on {len(keys)} keys, every one kept byte for byte")
     analysed = subprocess.run(
         hil_command("analyze", str(out), "--out", str(tmp_path / "analysis"), "--no-figures"),
         capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL,

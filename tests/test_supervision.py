@@ -144,11 +144,14 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(
         before, after = (truth[i].msg.pose.position for i in (outage, outage + 1))
         jump = float(np.linalg.norm([after.x - before.x, after.y - before.y, after.z - before.z]))
         assert jump < 0.01, f"the arm jumped {jump:.3f} m across the emulator's restart"
+        print(f"emulator killed: down {t[outage + 1] - t[outage]:.2f} s, the arm moved {jump * 1e3:.2f} mm across it")
     # the restarted trajectory resumed the path where it was, and the restarted controller tracked it again
     tracked = tracked_path(recorded_path, keys.reference_pose, keys.truth_ee_pose)
     assert tracked is not None and tracked.duration_s > 12.0
     last = tracked.t_s > tracked.duration_s - 2.0
     assert float(np.max(tracked.error[last])) < 0.01
+    worst_mm = 1e3 * float(np.max(tracked.error[last]))
+    print(f"killed {'+'.join(victims)}: error in the last 2 s at most {worst_mm:.2f} mm")
 
 
 def test_every_service_exits_within_a_second_of_sigterm(tmp_path: Path) -> None:
@@ -172,7 +175,9 @@ def test_every_service_exits_within_a_second_of_sigterm(tmp_path: Path) -> None:
             sent = time.monotonic()
             os.killpg(process.pid, signal.SIGTERM)
             assert process.wait(5) == 0, run.children[name].last_log_line()
-            assert time.monotonic() - sent < 1.0, name
+            took = time.monotonic() - sent
+            assert took < 1.0, name
+            print(f"SIGTERM: {name} exited with code 0 in {took * 1e3:.0f} ms")
     finally:
         run.stop()
     assert metadata(tmp_path / "run.mcap")[RECORDED_METADATA]  # finalized on SIGTERM
