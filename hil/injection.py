@@ -94,10 +94,8 @@ class InjectionStats:
     duplicated: int = 0
     reordered: int = 0
     delayed: int = 0
-
-    @property
-    def delivered(self) -> int:
-        return self.received - self.dropped - self.burst_dropped + self.duplicated
+    delivered: int = 0
+    """Samples let out so far (the others that came in are lost, or still held back)."""
 
 
 class Injector(Generic[T]):
@@ -159,6 +157,7 @@ class Injector(Generic[T]):
         out: list[T] = []
         while self._due and self._due[0][0] <= now_ns:
             out.append(heapq.heappop(self._due)[2])
+        self.stats.delivered += len(out)
         return out
 
     def next_due_ns(self) -> int | None:

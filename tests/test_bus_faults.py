@@ -78,8 +78,10 @@ def test_the_loop_survives_the_emulators_fault_layer(tmp_path: Path) -> None:
     # the recorder kept every sample the link delivered, and counts the ones it dropped as lost
     injected = injection_stats((tmp_path / "run-logs" / "emulator.log").read_text())["pose"]
     assert injected["dropped"] > 0 and injected["burst_dropped"] > 0 and injected["duplicated"] > 0
-    delivered = injected["received"] - injected["dropped"] - injected["burst_dropped"] + injected["duplicated"]
+    delivered = injected["delivered"]  # what was still held back when the emulator stopped never went out
     assert summary["recorded_messages"][keys.ee_pose] == delivered  # type: ignore[index]
+    in_flight = injected["received"] - injected["dropped"] - injected["burst_dropped"] + injected["duplicated"]
+    assert 0 <= in_flight - delivered <= 10
     published = KeyStats.published_of(metadata(record)[RECORDED_METADATA][keys.ee_pose])
     assert published is not None and injected["received"] - 20 <= published <= injected["received"]
     print(f"emulator fault layer on the poses: {injected}; recorded {delivered}, all it delivered")
@@ -108,6 +110,7 @@ def test_the_loop_survives_a_faulty_relay_between_arm_and_controller(
     keys = Keys()
     faults = check_the_loop_went_on(record, keys, keys.ee_pose)  # the relay forwards no ground truth
     assert faults[("controller", "measurement_timeout")] >= 1, faults
+    assert set(faults) <= {("controller", "measurement_timeout"), ("emulator", "stale_command")}, faults
     assert processes.stop("relay") == 0
     stats = injection_stats(processes.log("relay"))
     for key in (keys.ee_pose, Keys("hil/raw").command):

@@ -42,6 +42,15 @@ def assert_one_error_line(result: subprocess.CompletedProcess[str], *fragments: 
         (["recorder", "--out", "run.txt"], ["out", ".mcap"]),
         (["recorder", "--out", "x.mcap", "--meta", "novalue"], ["meta"]),
         (["controller", "--ns", "hil/*"], ["ns"]),
+        (["emulator", "--inject-state", "drop=2"], ["inject_state.drop"]),
+        (["relay", "--inject-commands", "lose=0.1"], ["inject_commands"]),
+        (["up", "--inject-state", "delay_max_s=-1"], ["inject_state.delay_max_s"]),
+        (["controller", "--tls", "/nonexistent", "--mode", "client", "--connect", "tls/127.0.0.1:7447"], ["ca.pem"]),
+        (["controller", "--tls", "/nonexistent", "--mode", "client"], ["endpoint", "tls/"]),
+        (["controller", "--tls", "/nonexistent"], ["mode", "client"]),
+        (["up", "--tls", "/nonexistent", "--router", "tls/127.0.0.1:7447"], ["tls"]),
+        (["certs", "/tmp/x", "--days", "0"], ["days"]),
+        (["recorder", "--out", "x.mcap", "--standby", "--standby-window", "0"], ["standby_window"]),
     ],
 )
 def test_bad_arguments_give_one_error_line(args: list[str], fragments: list[str]) -> None:

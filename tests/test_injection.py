@@ -29,6 +29,10 @@ def run(spec: Injection, n: int, period_ns: int = 1_000_000) -> list[int]:
 
 def test_no_faults_is_the_identity() -> None:
     assert run(Injection(), 100) == list(range(100))
+    injector: Injector[int] = Injector(Injection(delay=1.0))
+    for i in range(10):
+        injector.push(0, i)
+    assert injector.stats.delivered == 0 and len(injector.pop_due(10**10)) == injector.stats.delivered == 10
     assert not Injection().active
 
 

@@ -126,16 +126,20 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(
     counts = metadata(record)[RECORDED_METADATA]
     for victim, key in (("controller", keys.command), ("trajectory", keys.reference_pose), ("emulator", keys.joints)):
         assert ("restarts=1" in counts[key]) == (victim in victims), (victim, counts[key])
+    lost = {k: n - summary["recorded_messages"].get(k, 0) for k in counts if (n := KeyStats.published_of(counts[k]))}
+    print(f"killed {'+'.join(victims)}{' (standby)' if standby else ''}: lost per key {lost}")
     if "recorder" in victims:  # its two lives' files, the first cut short, joined into the recording
         assert (tmp_path / "run.0.mcap").is_file() and (tmp_path / "run.1.mcap").is_file()
         assert "recorder restarted: run.0.mcap, run.1.mcap joined into run.mcap" in output
         published = KeyStats.published_of(counts[keys.joints])
         recorded = summary["recorded_messages"][keys.joints]
         assert published is not None
-        lost = published - recorded
-        print(f"recorder killed{' (standby)' if standby else ''}: {lost} of {published} joint states lost")
+        print(f"recorder killed: {published - recorded} of {published} joint states lost")
         # a standby holds the last 5 s: nothing lost; without one, the chunk in memory and the restart's time
-        assert lost == 0 if standby else 0 < lost < 0.2 * published, (published, recorded)
+        if standby:
+            assert published == recorded
+        else:
+            assert 0 < published - recorded < 0.2 * published, (published, recorded)
     recorded_path = read_by_key(record, [keys.reference_pose, keys.truth_ee_pose])
     if "emulator" in victims:  # the restarted emulator held the arm where it was: no jump across its outage
         truth = recorded_path[keys.truth_ee_pose]
