@@ -33,6 +33,7 @@ __all__ = [
 
 DEFAULT_ROUTER: Final = "tcp/127.0.0.1:7447"
 MODES: Final = ("peer", "client", "router")
+CLOCKS: Final = ("real", "sim")
 _RUST_LOCATION = re.compile(r"\s+at /\S+\.rs:\d+\.?")
 _NS = re.compile(r"[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*")
 
@@ -52,8 +53,12 @@ class BusConfig:
     """Directory of the deployment's certificates (`hil certs`) for mutual TLS; None for plain links."""
     identity: str = ""
     """With `tls`: the certificate presented, whose Common Name the router's access control knows."""
+    clock: str = "real"
+    """`real` (the wall clock) or `sim` (virtual time granted by `hil clock`, see `hil.simtime`)."""
 
     def __post_init__(self) -> None:
+        if self.clock not in CLOCKS:
+            raise ConfigError("clock", f"must be one of {', '.join(CLOCKS)}, got {self.clock!r}")
         if self.mode not in MODES:
             raise ConfigError("mode", f"must be one of {', '.join(MODES)}, got {self.mode!r}")
         if not _NS.fullmatch(self.ns):
@@ -183,6 +188,12 @@ def add_bus_arguments(parser: argparse.ArgumentParser, mode: str = "peer") -> No
     )
     group.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh endpoint to listen on, repeatable")
     group.add_argument(
+        "--clock",
+        choices=CLOCKS,
+        default="real",
+        help="the wall clock, or virtual time granted by `hil clock` on this namespace (default %(default)s)",
+    )
+    group.add_argument(
         "--tls",
         metavar="DIR",
         help="mutual TLS with the certificates in DIR (`hil certs`); a router also enforces access control",
@@ -212,10 +223,12 @@ def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
         key_map=args.keys,
         tls=args.tls,
         identity=args.identity or default_identity(args.command),
+        clock=args.clock,
     )
 
 
 _ATTACHMENT = struct.Struct("<qq")
+_TIMED_ATTACHMENT = struct.Struct("<qqq")
 
 
 @dataclass(frozen=True, slots=True)
@@ -225,17 +238,25 @@ class Attachment:
     Two little-endian int64, the zenoh-ext serialization of an (int64, int64) tuple:
     `seq` counts the publisher's samples on its key; `command_seq` is, on a command, its own
     sequence number, and on a state sample the sequence of the last command the state reflects
-    (-1 before the first).
+    (-1 before the first). In virtual time a third int64, `time_ns`, is when the sample was
+    published, for the recorder's log time.
     """
 
     seq: int
     command_seq: int = -1
+    time_ns: int | None = None
 
     def to_bytes(self) -> bytes:
-        return _ATTACHMENT.pack(self.seq, self.command_seq)
+        if self.time_ns is None:
+            return _ATTACHMENT.pack(self.seq, self.command_seq)
+        return _TIMED_ATTACHMENT.pack(self.seq, self.command_seq, self.time_ns)
 
     @classmethod
     def from_bytes(cls, data: bytes | None) -> Attachment | None:
-        if data is None or len(data) != _ATTACHMENT.size:
+        if data is None:
             return None
-        return cls(*_ATTACHMENT.unpack(data))
+        if len(data) == _ATTACHMENT.size:
+            return cls(*_ATTACHMENT.unpack(data))
+        if len(data) == _TIMED_ATTACHMENT.size:
+            return cls(*_TIMED_ATTACHMENT.unpack(data))
+        return None

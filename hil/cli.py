@@ -23,6 +23,7 @@ SERVICES = {
     "recorder": "services.recorder.service",
     "relay": "services.relay.service",
     "replay": "services.replay.service",
+    "clock": "services.clock.service",
 }
 """`hil` subcommand to the module of the service it runs; each has add_arguments, config_from_args, main."""
 

@@ -9,13 +9,24 @@ __all__ = ["Clock", "RealClock"]
 
 
 class Clock:
-    """Interface of a clock; `RealClock` is the wall clock."""
+    """Interface of a clock; `RealClock` is the wall clock, `hil.simtime.SimClock` virtual time."""
+
+    virtual = False
+    """Time is granted, not measured: durations are virtual and compute time is not reported."""
 
     def now_ns(self) -> int:
         raise NotImplementedError
 
     def sleep_until(self, t_ns: int, stop: threading.Event) -> bool:
         """Sleep until `t_ns` or until `stop` is set; True if stopped."""
+        raise NotImplementedError
+
+    def wait_for(self, event: threading.Event, timeout_s: float) -> bool:
+        """Wait for `event` at most `timeout_s` of this clock's time; whether it is set."""
+        raise NotImplementedError
+
+    def idle(self, stop: threading.Event, poll_s: float) -> bool:
+        """Let time pass while waiting for input (`poll_s` of it on the wall clock); True if stopped."""
         raise NotImplementedError
 
 
@@ -28,3 +39,9 @@ class RealClock(Clock):
         if delay > 0:
             return stop.wait(delay)
         return stop.is_set()
+
+    def wait_for(self, event: threading.Event, timeout_s: float) -> bool:
+        return event.wait(timeout_s)
+
+    def idle(self, stop: threading.Event, poll_s: float) -> bool:
+        return stop.wait(poll_s)

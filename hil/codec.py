@@ -40,6 +40,7 @@ class MsgType:
     CONTROLLER_STATUS: Final = "hil_msgs/msg/ControllerStatus"
     FAULT: Final = "hil_msgs/msg/Fault"
     TF: Final = "tf2_msgs/msg/TFMessage"
+    CLOCK: Final = "rosgraph_msgs/msg/Clock"
 
 
 @functools.cache

@@ -71,6 +71,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 per cell (default %(default)s)")
     parser.add_argument("--duration", type=float, default=30.0, help="seconds per run (default %(default)s)")
     parser.add_argument("--out", required=True, help="folder for recordings, summaries, results and figures")
+    parser.add_argument(
+        "--clock",
+        choices=("real", "sim"),
+        default="real",
+        help="each run on the wall clock or in virtual time (faster, and the same run for the same seed)",
+    )
 
 
 def _free_port() -> int:
@@ -79,7 +85,7 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _run_cell(cell: Cell, duration: float, runs: Path) -> dict[str, Any]:
+def _run_cell(cell: Cell, duration: float, runs: Path, clock: str = "real") -> dict[str, Any]:
     summary = runs / f"{cell.stem}.json"
     record = runs / f"{cell.stem}.mcap"
     if summary.exists():  # a finished cell; one summarised by an older version is summarised again
@@ -110,6 +116,8 @@ def _run_cell(cell: Cell, duration: float, runs: Path) -> dict[str, Any]:
         str(summary),
         "--router",
         f"tcp/127.0.0.1:{_free_port()}",
+        "--clock",
+        clock,
     ]
     for _attempt in range(2):  # a run that fails is tried once more, then reported
         result = subprocess.run(argv, capture_output=True, text=True, stdin=subprocess.DEVNULL)
@@ -168,7 +176,7 @@ def run(args: argparse.Namespace) -> int:
     for i, cell in enumerate(cells, start=1):
         print(f"[{i}/{len(cells)}] {cell.stem}", flush=True)
         try:
-            summary = _run_cell(cell, args.duration, runs)
+            summary = _run_cell(cell, args.duration, runs, args.clock)
         except HilError as exc:
             failures.append(str(exc))
             continue

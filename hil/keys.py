@@ -32,6 +32,7 @@ class Role:
     FAULTS: Final = "faults"
     DESCRIPTION: Final = "robot_description"
     TF: Final = "tf"
+    CLOCK: Final = "clock"
 
 
 @dataclass(frozen=True)
@@ -54,6 +55,7 @@ TOPICS: Final = (
     Topic(Role.FAULTS, "faults", MsgType.FAULT, "any service", "on event"),
     Topic(Role.DESCRIPTION, "robot_description", MsgType.STRING, "arm", "1 Hz, and on query"),
     Topic(Role.TF, "tf", MsgType.TF, "arm", "50 Hz"),
+    Topic(Role.CLOCK, "clock", MsgType.CLOCK, "clock owner (virtual time)", "each time it advances"),
 )
 _BY_ROLE: Final = {t.role: t for t in TOPICS}
 
@@ -61,6 +63,7 @@ SERVICE_ROLES: Final[dict[str, tuple[str, ...]]] = {
     "trajectory": (Role.REFERENCE,),
     "controller": (Role.COMMAND, Role.STATUS),
     "emulator": (Role.JOINTS, Role.EE_POSE, Role.TRUTH, Role.DESCRIPTION, Role.TF),
+    "clock": (Role.CLOCK,),
 }
 """The keys each service publishes (faults come from any service and are replayed only without --replace)."""
 assert {r for roles in SERVICE_ROLES.values() for r in roles} | {Role.FAULTS} == {t.role for t in TOPICS}
@@ -158,6 +161,10 @@ class Keys:
     @property
     def tf(self) -> str:
         return self.of(Role.TF)
+
+    @property
+    def clock(self) -> str:
+        return self.of(Role.CLOCK)
 
     def alive(self, service: str) -> str:
         """Liveliness token of a running service."""

@@ -12,13 +12,15 @@ from typing import Any
 
 import zenoh
 
-from hil.bus import Attachment
+from hil.bus import Attachment, BusConfig
+from hil.clock import Clock, RealClock
 from hil.codec import MsgType, codec
 from hil.injection import Deliverer, Injection
 from hil.keys import Keys
 from hil.messages import fault
+from hil.simtime import SimClock
 
-__all__ = ["FaultReporter", "SeqPublisher", "payload_of", "setup_logging", "stop_on_signals"]
+__all__ = ["FaultReporter", "SeqPublisher", "open_clock", "payload_of", "setup_logging", "stop_on_signals"]
 
 
 def setup_logging(service: str, level: int = logging.INFO) -> logging.Logger:
@@ -51,11 +53,22 @@ class SeqPublisher:
     samples on this machine whenever a process was descheduled, and the recorder must lose nothing.
     """
 
-    def __init__(self, session: zenoh.Session, key: str, typename: str, inject: Injection | None = None) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        typename: str,
+        inject: Injection | None = None,
+        clock: Clock | None = None,
+    ) -> None:
         self.key = key
         self._codec = codec(typename)
         self._pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
         self.seq = 0
+        self._clock = clock if clock is not None and clock.virtual else None
+        """In virtual time: the samples are counted for the clock's rounds and carry their time."""
+        if isinstance(self._clock, SimClock):
+            self._clock.track(self)
         self.injected: Deliverer[tuple[bytes, bytes]] | None = None
         """With `inject`, the samples go through bus faults on their way out (numbered before them)."""
         if inject is not None and inject.active:
@@ -67,8 +80,10 @@ class SeqPublisher:
     def put(self, msg: object, command_seq: int = -1) -> None:
         self.put_raw(self._codec.encode(msg), command_seq)
 
-    def put_raw(self, payload: bytes, command_seq: int = -1) -> None:
-        attachment = Attachment(self.seq, command_seq).to_bytes()
+    def put_raw(self, payload: bytes, command_seq: int = -1, at_ns: int | None = None) -> None:
+        """Publish `payload`; in virtual time stamped as published at `at_ns` (default: now)."""
+        at = None if self._clock is None else (self._clock.now_ns() if at_ns is None else at_ns)
+        attachment = Attachment(self.seq, command_seq, at).to_bytes()
         if self.injected is None:
             self._pub.put(payload, attachment=attachment)
         else:
@@ -79,9 +94,11 @@ class SeqPublisher:
 class FaultReporter:
     """Publishes every fault on `<ns>/faults` and logs it, at most one log line per code per second."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, source: str, log: logging.Logger) -> None:
+    def __init__(
+        self, session: zenoh.Session, keys: Keys, source: str, log: logging.Logger, clock: Clock | None = None
+    ) -> None:
         self.source = source
-        self._pub = SeqPublisher(session, keys.faults, MsgType.FAULT)
+        self._pub = SeqPublisher(session, keys.faults, MsgType.FAULT, clock=clock)
         self._log = log
         self._last_logged: dict[str, float] = {}
         self._suppressed: dict[str, int] = {}
@@ -104,3 +121,12 @@ def payload_of(sample: Any) -> tuple[bytes, bytes | None]:
     """Raw payload and attachment bytes of a Zenoh sample."""
     attachment = sample.attachment
     return sample.payload.to_bytes(), (attachment.to_bytes() if attachment is not None else None)
+
+
+def open_clock(
+    bus: BusConfig, session: zenoh.Session, name: str, stop: threading.Event, observer: bool = False
+) -> Clock:
+    """The clock `bus.clock` names: the wall clock, or this process's side of the virtual one."""
+    if bus.clock == "sim":
+        return SimClock(session, bus.ns, name, stop, observer)
+    return RealClock()

@@ -28,11 +28,13 @@ from hil.bus import DEFAULT_ROUTER, BusConfig, open_session
 from hil.codec import MsgType, codec, header_stamp_ns
 from hil.errors import ConfigError, DecodeError, HilError
 from hil.keys import DEFAULT_NS, Keys
+from hil.messages import stamp_ns
 from hil.recording import metadata
 from hil.recover import join, segment_path
 from hil.runtime import stop_on_signals
 from hil.security import default_identity, tls_files
 from hil.settings import override, read_settings
+from hil.simtime import SIM_EPOCH_NS
 from hil.summary import RunSummary, summarize
 from services.arm_emulator.profile import PROFILES, load_profile
 from services.controller.matching import MATCHING
@@ -55,6 +57,8 @@ __all__ = [
 ]
 
 SERVICE_ORDER: Final = ("router", "recorder", "emulator", "controller", "trajectory")
+SIM_PARTICIPANTS: Final = ("trajectory", "emulator", "controller")
+"""The services every round of virtual time waits for (the recorder only follows the rounds)."""
 """Start order; processes stop in reverse, the recorder after everything it records, the router last."""
 START_TIMEOUT_S: Final = 20.0
 STOP_TIMEOUT_S: Final = 5.0
@@ -90,6 +94,10 @@ class Plan:
     """A recording whose reference stands in for the trajectory service."""
     path_start_ns: int | None = None
     """Wall-clock time of the path's t = 0, so a restarted trajectory resumes where the path is."""
+    clock: str = "real"
+    """`real`, or `sim`: every service in virtual time granted by `hil clock` (`hil.simtime`)."""
+    duration_s: float | None = None
+    """With the `sim` clock: the virtual seconds the clock grants."""
     emulator_state: str | None = None
     """The emulator's state file, so a restarted emulator holds the arm where it was."""
     tls: str | None = None
@@ -128,6 +136,11 @@ def service_argv(name: str, plan: Plan) -> list[str]:
     elif plan.peer_listen:
         bus += ["--listen", plan.peer_listen]
     bus += keys
+    if plan.clock != "real":
+        bus += ["--clock", plan.clock]
+    if name == "clock":
+        duration = ["--duration", f"{plan.duration_s:g}"] if plan.duration_s else []
+        return ["clock", *bus, "--participants", ",".join(SIM_PARTICIPANTS), *duration]
     if name == "recorder":
         meta = [arg for k, v in sorted(plan.metadata.items()) for arg in ("--meta", f"{k}={v}")]
         return ["recorder", *bus, "--out", plan.record, *(["--force"] if plan.force else []), *meta]
@@ -202,6 +215,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=MATCHING,
         default="ack",
         help="pair poses with commands by acknowledgement or by the joint state settling (default ack)",
+    )
+    parser.add_argument(
+        "--clock",
+        choices=("real", "sim"),
+        default="real",
+        help="the wall clock, or virtual time in lockstep: as fast as the bus allows, the same run for the "
+        "same seed (default %(default)s)",
     )
     parser.add_argument(
         "--recorder-standby",
@@ -471,16 +491,23 @@ class Progress:
     def __call__(self, sample: zenoh.Sample) -> None:
         self.payload = sample.payload.to_bytes()
 
-    def show(self, elapsed: float, duration: float, final: bool = False) -> None:
+    def show(self, elapsed: float, duration: float, final: bool = False, virtual: bool = False) -> None:
+        """`elapsed` of `duration`; with `virtual`, the virtual time reached (from the status stamps) beside
+        the real `elapsed`."""
         now = time.monotonic()
         if not final and now - self._last_print < (1.0 if self._tty else 5.0):
             return
         self._last_print = now
-        text = f"  t {elapsed:5.1f}/{duration:.0f} s"
         try:
             status = self._codec.decode(self.payload) if self.payload is not None else None
         except DecodeError:
             status = None  # not the controller's: nothing to show
+        if virtual:
+            reached = (stamp_ns(status) - SIM_EPOCH_NS) * 1e-9 if status is not None else 0.0
+            text = f"  virtual t {reached:5.1f}/{duration:.0f} s in {elapsed:5.1f} s"
+            elapsed = reached
+        else:
+            text = f"  t {elapsed:5.1f}/{duration:.0f} s"
         if status is not None:
             error = 1e3 * math.sqrt(status.objective) if status.objective >= 0 else math.nan
             text += f"  measured error {error:7.2f} mm  steps {status.iteration:6d}"
@@ -530,6 +557,27 @@ def _format(summary: RunSummary, record: Path) -> str:
         for k, n in sorted(summary.recorded_messages.items())
     ]
     return "\n".join(lines)
+
+
+def _run_virtual(processes: Run, progress: Progress, duration_s: float, stop: threading.Event) -> int:
+    """Start the clock and wait for it to grant the whole run; its exit code."""
+    clock = processes.start("clock")
+    started = time.monotonic()
+    while clock.process.poll() is None and not stop.is_set():
+        for child in processes.children.values():  # participants leave with 0 once time has ended
+            if child.process.poll() not in (None, 0):
+                raise ServiceDiedError(child)
+        progress.show(time.monotonic() - started, duration_s, virtual=True)
+        stop.wait(0.1)
+    progress.show(time.monotonic() - started, duration_s, final=True, virtual=True)
+    if clock.process.poll() is None:
+        return 130
+    code = clock.process.returncode
+    if code != 0:
+        raise ServiceDiedError(clock)
+    detail = clock.last_log_line()
+    print(f"hil up: {detail.split(' INFO ', 1)[-1]}" if detail else "hil up: virtual time granted", flush=True)
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
@@ -585,7 +633,12 @@ def run(args: argparse.Namespace) -> int:
         inject_state=args.inject_state,
         inject_commands=args.inject_commands,
         tls=str(Path(args.tls).resolve()) if args.tls else None,
+        clock=args.clock,
+        duration_s=args.duration,
     )
+    virtual = plan.clock == "sim"
+    if virtual and (args.recorder_standby or inject_state.active or inject_commands.active or plan.arm != "emulator"):
+        raise ConfigError("clock", "virtual time runs the emulator, without a standby recorder or bus faults")
     bus = BusConfig(  # validates namespace, key map and certificates
         ns=plan.ns,
         connect=(plan.connect,),
@@ -605,7 +658,7 @@ def run(args: argparse.Namespace) -> int:
         plan = dataclasses.replace(plan, emulator_state=str(state))
     stop = stop_on_signals()
     keys = bus.keys()
-    processes = Run(plan, log_dir, SUPERVISED)
+    processes = Run(plan, log_dir, RestartPolicy() if virtual else SUPERVISED)  # no restarts in lockstep
     print(f"hil up: {args.scenario} for {args.duration:g} s, seed {args.seed}, logs in {log_dir}", flush=True)
     interrupted = False
     try:
@@ -630,17 +683,21 @@ def run(args: argparse.Namespace) -> int:
             _reference = session.declare_subscriber(keys.reference_pose, first_reference)
             processes.start("trajectory")
             wait_alive(session, keys, ["trajectory"], processes, stop)
-            if plan.replay is None and first_reference.wait(START_TIMEOUT_S, stop) is not None:
+            if virtual:
+                code = _run_virtual(processes, progress, args.duration, stop)
+                interrupted = stop.is_set() and code != 0
+            elif plan.replay is None and first_reference.wait(START_TIMEOUT_S, stop) is not None:
                 # the path's t = 0: a restarted trajectory resumes from there, not from the beginning
                 processes.plan = dataclasses.replace(processes.plan, path_start_ns=first_reference.stamp_ns)
-            started = time.monotonic()
-            while not stop.is_set() and (elapsed := time.monotonic() - started) < args.duration:
-                for event in processes.supervise():
-                    print(f"hil up: {event}", flush=True)
-                progress.show(elapsed, args.duration)
-                stop.wait(0.1)
-            interrupted = stop.is_set()
-            progress.show(min(time.monotonic() - started, args.duration), args.duration, final=True)
+            if not virtual:
+                started = time.monotonic()
+                while not stop.is_set() and (elapsed := time.monotonic() - started) < args.duration:
+                    for event in processes.supervise():
+                        print(f"hil up: {event}", flush=True)
+                    progress.show(elapsed, args.duration)
+                    stop.wait(0.1)
+                interrupted = stop.is_set()
+                progress.show(min(time.monotonic() - started, args.duration), args.duration, final=True)
     finally:
         codes = processes.stop()
     failed = {name: code for name, code in codes.items() if code not in (0, -signal.SIGINT)}

@@ -17,7 +17,7 @@ import zenoh
 
 from hil import injection
 from hil.bus import Attachment, BusConfig, open_session
-from hil.clock import Clock, RealClock
+from hil.clock import Clock
 from hil.codec import MsgType, codec
 from hil.errors import ConfigError, DecodeError, MessageError
 from hil.injection import Deliverer, Injection
@@ -33,7 +33,8 @@ from hil.messages import (
     tf_message,
 )
 from hil.robot import ArmSpec, read_urdf
-from hil.runtime import FaultReporter, SeqPublisher, payload_of, setup_logging
+from hil.runtime import FaultReporter, SeqPublisher, open_clock, payload_of, setup_logging
+from hil.simtime import SimClock
 from services.arm_emulator.model import Motion, PoseSensor, Vector, limit_step, true_kinematics
 from services.arm_emulator.profile import PROFILES, EmulatorProfile, load_profile
 
@@ -109,7 +110,6 @@ def hold_position(path: Path, q: Vector) -> None:
 
 def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
     log = setup_logging(NAME)
-    clock = clock or RealClock()
     profile = config.profile
     urdf = read_urdf(config.urdf)
     arm = ArmSpec.from_urdf(urdf)
@@ -142,8 +142,10 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
     arrived = threading.Event()  # wakes a sampling-on-reach loop as soon as a command comes
 
     def receive(command: tuple[bytes, bytes | None]) -> None:
-        inbox.append((clock.now_ns(), *command))
+        inbox.append((wall.now_ns() if sim is None else 0, *command))
         arrived.set()
+        if sim is not None:
+            sim.received(keys.command)
 
     injected = Deliverer(config.inject_commands, receive) if config.inject_commands.active else None
 
@@ -157,12 +159,16 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
         query.reply(keys.robot_description, description)
 
     with open_session(bus) as session:
-        faults = FaultReporter(session, keys, NAME, log)
-        pub_joints = SeqPublisher(session, keys.joints, MsgType.JOINT_STATE, config.inject_state)
-        pub_pose = SeqPublisher(session, keys.ee_pose, MsgType.POSE_STAMPED, config.inject_state)
-        pub_truth = SeqPublisher(session, keys.truth_ee_pose, MsgType.POSE_STAMPED)
-        pub_tf = SeqPublisher(session, keys.tf, MsgType.TF)
-        pub_description = SeqPublisher(session, keys.robot_description, MsgType.STRING)
+        wall = clock = clock or open_clock(bus, session, NAME, stop)
+        sim = clock if isinstance(clock, SimClock) else None
+        if sim is not None and (config.inject_state.active or config.inject_commands.active):
+            raise ConfigError("inject", "bus faults run on the wall clock: not with --clock sim")
+        faults = FaultReporter(session, keys, NAME, log, clock)
+        pub_joints = SeqPublisher(session, keys.joints, MsgType.JOINT_STATE, config.inject_state, clock)
+        pub_pose = SeqPublisher(session, keys.ee_pose, MsgType.POSE_STAMPED, config.inject_state, clock)
+        pub_truth = SeqPublisher(session, keys.truth_ee_pose, MsgType.POSE_STAMPED, clock=clock)
+        pub_tf = SeqPublisher(session, keys.tf, MsgType.TF, clock=clock)
+        pub_description = SeqPublisher(session, keys.robot_description, MsgType.STRING, clock=clock)
         _subscriber = session.declare_subscriber(keys.command, on_command)
         _queryable = session.declare_queryable(keys.robot_description, on_description_query)
         _token = session.liveliness().declare_token(keys.alive(NAME))
@@ -186,7 +192,11 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
         for what, spec in (("state", config.inject_state), ("commands", config.inject_commands)):
             if spec.active:
                 log.warning("injecting bus faults on the %s: %s", what, spec.describe())
+        if sim is not None:
+            sim.listen([keys.command])
+            sim.join()
         started = clock.now_ns()
+        t_tick = t_tf = t_description = t_state = started
         oldest_allowed = started - round(a.start_guard_s * 1e9)
         poses: deque[tuple[int, bytes, int]] = deque()  # (publish at, payload, reached command) of delayed samples
 
@@ -269,17 +279,23 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
             measured = sensor.measure(oMee)
             if measured is not None:
                 poses.append((now + sensor_latency_ns, pose_out.encode(now, np.concatenate(measured)), reached))
-            while poses and poses[0][0] <= now:
-                pub_pose.put_raw(poses[0][1], poses.popleft()[2])
-            pub_joints.put_raw(joints_out.encode(now, np.concatenate((q, motion.velocity(now)))), reached)
+            publish_poses(now)
+            pub_joints.put_raw(joints_out.encode(now, np.concatenate((q, motion.velocity(now)))), reached, now)
             truth_pose = np.concatenate((oMee.translation, quat_xyzw(oMee.rotation)))
-            pub_truth.put_raw(pose_out.encode(now, truth_pose), reached)
+            pub_truth.put_raw(pose_out.encode(now, truth_pose), reached, now)
 
-        t_tick = t_tf = t_description = t_state = started
-        while not stop.is_set():
-            now = clock.now_ns()
-            while inbox:
-                accept(*inbox.popleft())
+        pub_pose_ack = [-1]
+
+        def publish_poses(now: int) -> None:
+            """The measured poses whose sensor latency has passed by `now`."""
+            while poses and poses[0][0] <= now:
+                due, payload, reached = poses.popleft()
+                pub_pose.put_raw(payload, reached, due)
+                pub_pose_ack[0] = reached
+
+        def run_due(now: int) -> int:
+            """Everything due at `now`; the next time something is."""
+            nonlocal t_tick, t_tf, t_description, t_state
             motion.advance(now)
             if state_file is not None and now >= t_state:
                 hold_position(state_file, motion.position(now))
@@ -288,24 +304,60 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
                 sample(now)
                 q = motion.position(now)
                 if tf_period and now >= t_tf:
-                    pub_tf.put(tf_message(now, links, nominal.link_poses(q)))
+                    pub_tf.put_raw(codec(MsgType.TF).encode(tf_message(now, links, nominal.link_poses(q))), -1, now)
                     t_tf = max(t_tf + tf_period, now)
                 if now >= t_description:
-                    pub_description.put_raw(description)
+                    pub_description.put_raw(description, -1, now)
                     t_description = now + description_period
                 t_tick += period
                 if t_tick < now:  # fell behind by more than a period: skip the missed samples
                     t_tick = now + period
             elif on_reach and motion.reached_seq(now) != last_sampled_seq:
                 sample(now)
-            while poses and poses[0][0] <= now:
-                pub_pose.put_raw(poses[0][1], poses.popleft()[2])
+            publish_poses(now)
             wake = min(t_tick, poses[0][0]) if poses else t_tick
             if on_reach:
                 event = motion.next_event_ns(now)
                 wake = min(wake, event) if event is not None else wake
-            clock.sleep_until(wake, arrived if on_reach else stop)
-            arrived.clear()
+            return wake
+
+        def next_acknowledgement(after: int) -> int | None:
+            """In virtual time: when a pose acknowledging a command not yet acknowledged is next published
+            (what a controller waits for), or when the motion next changes; None if neither is coming."""
+            published = pub_pose_ack[0]
+            candidates = [t for t, _, reached in poses if reached != published][:1]
+            event = motion.next_event_ns(after)
+            if event is not None:
+                candidates.append(event)
+            if motion.reached_seq(t_tick) != published:
+                candidates.append(t_tick + sensor_latency_ns)
+            later = [t for t in candidates if t > after]
+            return min(later) if later else None
+
+        if sim is None:
+            while not stop.is_set():
+                now = clock.now_ns()
+                while inbox:
+                    accept(*inbox.popleft())
+                wake = run_due(now)
+                clock.sleep_until(wake, arrived if on_reach else stop)
+                arrived.clear()
+        else:
+            # Virtual time: each round takes the commands published before it, as if they came at the
+            # time of the round they were published in, then runs everything due up to the time granted.
+            round_time = now = started
+            accepted = 0
+            while not stop.is_set():
+                granted = sim.now_ns()
+                while accepted < sim.visible(keys.command):
+                    _, payload, attachment = inbox.popleft()
+                    accept(round_time, payload, attachment)
+                    accepted += 1
+                while (wake := run_due(now)) <= granted:
+                    now = wake
+                round_time = granted
+                if sim.step(next_acknowledgement(granted)) is None:
+                    break
         log.info(
             "stopping after %d samples, %d commands applied, %d faults", pub_joints.seq, motion.applied, faults.count
         )

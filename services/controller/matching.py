@@ -14,6 +14,7 @@ from typing import Final, Protocol
 import numpy as np
 
 from hil.bus import Attachment
+from hil.clock import Clock, RealClock
 from hil.codec import MsgType, codec, header_stamp_ns
 from hil.errors import DecodeError, MessageError
 from hil.messages import joint_positions
@@ -22,6 +23,7 @@ from services.controller.interface import Vector
 __all__ = ["MATCHING", "AckMatcher", "Matcher", "SettleMatcher"]
 
 MATCHING: Final = ("ack", "settle")
+WALL: Final = RealClock()
 
 
 class Matcher(Protocol):
@@ -32,8 +34,9 @@ class Matcher(Protocol):
 
     def on_joints(self, payload: bytes, attachment: bytes | None) -> None: ...
 
-    def wait(self, timeout_s: float) -> bytes | None:
-        """The matching pose payload, or None if it did not come within the timeout."""
+    def wait(self, timeout_s: float, clock: Clock | None = None) -> bytes | None:
+        """The matching pose payload, or None if it did not come within the timeout (of `clock`'s time,
+        the wall clock's by default)."""
 
 
 class AckMatcher:
@@ -58,8 +61,8 @@ class AckMatcher:
     def on_joints(self, payload: bytes, attachment: bytes | None) -> None:
         pass
 
-    def wait(self, timeout_s: float) -> bytes | None:
-        return self.payload if self._event.wait(timeout_s) else None
+    def wait(self, timeout_s: float, clock: Clock | None = None) -> bytes | None:
+        return self.payload if (clock or WALL).wait_for(self._event, timeout_s) else None
 
 
 class SettleMatcher:
@@ -125,5 +128,5 @@ class SettleMatcher:
             self.payload = payload
             self._event.set()
 
-    def wait(self, timeout_s: float) -> bytes | None:
-        return self.payload if self._event.wait(timeout_s) else None
+    def wait(self, timeout_s: float, clock: Clock | None = None) -> bytes | None:
+        return self.payload if (clock or WALL).wait_for(self._event, timeout_s) else None

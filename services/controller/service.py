@@ -8,16 +8,19 @@ arm that gives none, by waiting for its joint state to settle at the target (`--
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import threading
 import time
+from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 import zenoh
 
 from hil.bus import BusConfig, open_session
-from hil.clock import Clock, RealClock
+from hil.clock import Clock
 from hil.codec import MsgType, codec, header_stamp_ns
 from hil.errors import ConfigError, DecodeError, MessageError
 from hil.messages import (
@@ -29,8 +32,9 @@ from hil.messages import (
     pose_position,
 )
 from hil.robot import ArmSpec, read_urdf
-from hil.runtime import FaultReporter, SeqPublisher, payload_of, setup_logging
+from hil.runtime import FaultReporter, SeqPublisher, open_clock, payload_of, setup_logging
 from hil.settings import override, read_settings
+from hil.simtime import SimClock
 from services.controller.interface import Measurement, Vector
 from services.controller.matching import MATCHING, AckMatcher, Matcher, SettleMatcher
 from services.controller.registry import CONTROLLERS, DEFAULT_CONTROLLER, ControllerSettings, make_controller
@@ -139,15 +143,64 @@ def config_from_args(args: argparse.Namespace) -> ControllerConfig:
 
 
 class Newest:
-    """The newest payload on a key, held in a Zenoh ring of one: no Python runs per sample."""
+    """The newest payload on a key, held in a Zenoh ring of one: no Python runs per sample.
 
-    def __init__(self, session: zenoh.Session, key: str) -> None:
-        self._subscriber = session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+    In virtual time a callback keeps the samples instead, each noted for the clock's rounds, and the
+    newest is the newest stamped at or before the time granted (the trajectory publishes ahead);
+    `also` is called with each sample's payload and attachment (the pose matcher).
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        clock: Clock,
+        also: Callable[[bytes, bytes | None], None] | None = None,
+    ) -> None:
         self.payload: bytes | None = None
+        self._clock = clock
+        self._key = key
+        if isinstance(clock, SimClock):
+            sim = clock
+            self._held: deque[tuple[int, int, bytes, bytes | None]] = deque(maxlen=HELD)  # index, stamp, sample
+            self._count = self._fed = self._fresh_from = 0
+
+            self._lock = threading.Lock()
+
+            def on_sample(sample: zenoh.Sample) -> None:
+                payload, attachment = payload_of(sample)
+                with self._lock:
+                    self._held.append((self._count, header_stamp_ns(payload) or 0, payload, attachment))
+                    self._count += 1
+                sim.received(key)
+
+            def feed() -> None:  # what this round may see, to the matcher, in order
+                visible = sim.visible(key)
+                if also is not None and visible > self._fed:
+                    with self._lock:
+                        first = self._held[0][0] if self._held else 0  # indices are consecutive
+                        new = list(itertools.islice(self._held, max(self._fed - first, 0), max(visible - first, 0)))
+                    for _, _, payload, attachment in new:
+                        also(payload, attachment)
+                self._fed = max(self._fed, visible)
+
+            self._callback = session.declare_subscriber(key, on_sample)
+            sim.on_round(feed)
+        else:
+            self._ring = session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+            self._also = session.declare_subscriber(key, lambda s: also(*payload_of(s))) if also else None
 
     def poll(self) -> bytes | None:
         """The newest payload received so far, or None if none has arrived."""
-        sample = self._subscriber.try_recv()
+        if isinstance(self._clock, SimClock):
+            now, visible = self._clock.now_ns(), self._clock.visible(self._key)
+            with self._lock:
+                for index, stamp, payload, _ in reversed(self._held):
+                    if self._fresh_from <= index < visible and stamp <= now:
+                        self.payload = payload
+                        break
+            return self.payload
+        sample = self._ring.try_recv()
         if sample is not None:
             self.payload = sample.payload.to_bytes()
         return self.payload
@@ -155,15 +208,22 @@ class Newest:
     def wait(self, stop: threading.Event, poll_s: float = 0.005) -> bytes | None:
         """The newest payload, waiting for the first one; None if stopped first."""
         while (payload := self.poll()) is None:
-            if stop.wait(poll_s):
+            if self._clock.idle(stop, poll_s):
                 return None
         return payload
 
     def wait_next(self, stop: threading.Event) -> bytes | None:
         """The first payload to arrive from now on (what is held may come from a publisher that is gone)."""
-        self._subscriber.try_recv()
+        if isinstance(self._clock, SimClock):
+            self._fresh_from = self._clock.visible(self._key)
+        else:
+            self._ring.try_recv()
         self.payload = None
         return self.wait(stop)
+
+
+HELD = 4096
+"""Samples a virtual-time subscription keeps: more than the trajectory publishes ahead."""
 
 
 class ReferenceVelocity:
@@ -192,7 +252,6 @@ def make_matcher(config: ControllerConfig, arm: ArmSpec) -> Matcher:
 
 def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
     log = setup_logging(NAME)
-    clock = clock or RealClock()
     urdf = read_urdf(config.urdf)
     arm = ArmSpec.from_urdf(urdf)
     controller = make_controller(config.controller, config.settings, arm, config.seed, urdf)
@@ -202,22 +261,19 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
     pose_codec = codec(MsgType.POSE_STAMPED)
     joints_codec = codec(MsgType.JOINT_STATE)
 
-    def on_pose(sample: zenoh.Sample) -> None:
-        matcher.on_pose(*payload_of(sample))
-
-    def on_joints(sample: zenoh.Sample) -> None:
-        matcher.on_joints(*payload_of(sample))
-
     with open_session(bus) as session:
-        faults = FaultReporter(session, keys, NAME, log)
-        pub_command = SeqPublisher(session, keys.command, MsgType.JOINT_STATE)
+        clock = clock or open_clock(bus, session, NAME, stop)
+        faults = FaultReporter(session, keys, NAME, log, clock)
+        pub_command = SeqPublisher(session, keys.command, MsgType.JOINT_STATE, clock=clock)
         command_out = joint_state_layout(arm.joint_names, with_velocity=False)
-        pub_status = SeqPublisher(session, keys.status, MsgType.CONTROLLER_STATUS)
-        reference, joints, pose = (Newest(session, k) for k in (keys.reference_pose, keys.joints, keys.ee_pose))
-        _matching = [session.declare_subscriber(keys.ee_pose, on_pose)]
-        if config.match == "settle":
-            _matching.append(session.declare_subscriber(keys.joints, on_joints))
+        pub_status = SeqPublisher(session, keys.status, MsgType.CONTROLLER_STATUS, clock=clock)
+        reference = Newest(session, keys.reference_pose, clock)
+        joints = Newest(session, keys.joints, clock, matcher.on_joints if config.match == "settle" else None)
+        pose = Newest(session, keys.ee_pose, clock, matcher.on_pose)
         _token = session.liveliness().declare_token(keys.alive(NAME))
+        if isinstance(clock, SimClock):
+            clock.listen([keys.reference_pose, keys.joints, keys.ee_pose])
+            clock.join()
         log.info(
             "%s on %s, matching poses by %s, lead %.1f ms", config.controller, bus.ns, config.match, config.lead_s * 1e3
         )
@@ -254,7 +310,7 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
                         controller.reset(theta, m)
                         commanded = controller.theta.copy()
                         return True
-                stop.wait(0.01)
+                clock.idle(stop, 0.01)
 
         def move_and_measure(theta: Vector) -> Measurement | None:
             """Command theta and return the pose measured there; None after every retry timed out."""
@@ -267,7 +323,7 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
                 now = clock.now_ns()
                 matcher.expect(seq, theta, now)
                 pub_command.put_raw(command_out.encode(now, theta), command_seq=seq)
-                payload = matcher.wait(timeout)
+                payload = matcher.wait(timeout, clock)
                 if stop.is_set():
                     return None
                 if payload is not None:
@@ -300,13 +356,13 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
             if raw_reference is not last_reference:  # decoded (and a bad one reported) once per sample
                 last_reference, reference_pose = raw_reference, decode_pose(raw_reference, keys.reference_pose)
             if reference_pose is None:
-                stop.wait(0.01)
+                clock.idle(stop, 0.01)
                 continue
             x_r = reference_pose.position
             if config.lead_s:
                 stamp = header_stamp_ns(raw_reference) or clock.now_ns()
                 x_r = x_r + config.lead_s * velocity.update(stamp, x_r)
-            started = time.perf_counter()
+            started, started_ns = time.perf_counter(), clock.now_ns()
             compute = 0.0
             step = controller.step(x_r)
             try:
@@ -324,11 +380,11 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
             except StopIteration as done:
                 compute += time.perf_counter() - t
                 iteration += 1
-                pub_status.put(
-                    controller_status(
-                        clock.now_ns(), config.controller, iteration, done.value, time.perf_counter() - started, compute
-                    )
-                )
+                duration = time.perf_counter() - started
+                if clock.virtual:  # the step's time is virtual; its compute time has no place in a repeatable run
+                    duration, compute = (clock.now_ns() - started_ns) * 1e-9, 0.0
+                status = controller_status(clock.now_ns(), config.controller, iteration, done.value, duration, compute)
+                pub_status.put(status)
                 continue
             if not stop.is_set() and not resync():
                 break

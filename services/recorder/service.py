@@ -9,7 +9,7 @@ import signal
 import sys
 import threading
 import time
-from collections import deque
+from collections import defaultdict, deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
@@ -17,10 +17,11 @@ from typing import BinaryIO
 import zenoh
 
 from hil.bus import Attachment, BusConfig, open_session
-from hil.clock import Clock, RealClock
+from hil.clock import Clock
 from hil.errors import ConfigError
 from hil.keys import Keys
-from hil.runtime import setup_logging
+from hil.runtime import open_clock, setup_logging
+from hil.simtime import SimClock
 from services.recorder.sink import McapSink
 
 __all__ = ["RecorderConfig", "add_arguments", "config_from_args", "main", "resolve_output"]
@@ -125,49 +126,115 @@ def _create(path: Path, force: bool) -> BinaryIO:
 def main(config: RecorderConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
     log = setup_logging(NAME)
     sys.setswitchinterval(SWITCH_INTERVAL_S)
-    clock = clock or RealClock()
     path = resolve_output(config)
     keys = bus.keys()
     promoted = threading.Event()
     if config.standby:
         signal.signal(signal.SIGUSR1, lambda _signum, _frame: promoted.set())
     with open_session(bus) as session:
+        clock = clock or open_clock(bus, session, NAME, stop, observer=True)
+        sim = clock if isinstance(clock, SimClock) else None
+        if sim is not None and config.standby:
+            raise ConfigError("standby", "a standby takes over in real time: not with --clock sim")
         subscriptions = list(config.filters) or keys.subscriptions
         inbox: deque[tuple[int, str, bytes, bytes | None]] = deque()
+        by_key: dict[str, deque[tuple[int, str, bytes, bytes | None]]] = defaultdict(deque)
 
         def receive(sample: zenoh.Sample) -> None:
             # Zenoh's thread: stamp the receipt and hand the bytes over, nothing more
-            raw = sample.attachment
-            inbox.append(
-                (clock.now_ns(), str(sample.key_expr), sample.payload.to_bytes(), raw.to_bytes() if raw else None)
-            )
+            raw, key = sample.attachment, str(sample.key_expr)
+            if sim is None:
+                inbox.append((clock.now_ns(), key, sample.payload.to_bytes(), raw.to_bytes() if raw else None))
+            else:  # the log time comes with the sample
+                by_key[key].append((0, key, sample.payload.to_bytes(), raw.to_bytes() if raw else None))
+                sim.received(key)
 
         _subscribers = [session.declare_subscriber(k, receive) for k in subscriptions]
         if config.standby:
-            _standby = session.liveliness().declare_token(keys.alive(STANDBY))
-            log.info(
-                "standing by on %s, holding %.1f s, for %s", ", ".join(subscriptions), config.standby_window_s, path
-            )
+            standby = session.liveliness().declare_token(keys.alive(STANDBY))
+            log.info("standing by, holding the last %.1f s, to record into %s", config.standby_window_s, path)
             window_ns = round(config.standby_window_s * 1e9)
             while not promoted.wait(DRAIN_PERIOD_S):
                 if stop.is_set():
                     return 0
                 while inbox and inbox[0][0] < clock.now_ns() - window_ns:
                     inbox.popleft()
-            del _standby
-            log.info(
-                "taking over: recording into %s from %.1f s ago",
-                path,
-                (clock.now_ns() - inbox[0][0]) * 1e-9 if inbox else 0.0,
-            )
+            standby.undeclare()  # type: ignore[no-untyped-call]
+            held_s = (clock.now_ns() - inbox[0][0]) * 1e-9 if inbox else 0.0
+            log.info("taking over, from the %d samples of the last %.1f s", len(inbox), held_s)
         with _create(path, config.force) as stream:
-            sink = record(config, path, keys, session, subscriptions, inbox, stream, stop, log)
+            if sim is None:
+                sink = record(config, path, keys, session, subscriptions, inbox, stream, stop, log)
+            else:
+                sim.listen(subscriptions)
+                sink = record_virtual(config, path, keys, session, subscriptions, by_key, sim, stream, stop, log)
     total = sum(s.count for s in sink.stats.values())
     gaps = {k: s.gaps for k, s in sink.stats.items() if s.gaps}
     log.info(
         "wrote %d messages on %d keys to %s%s", total, len(sink.stats), path, f"; sequence gaps {gaps}" if gaps else ""
     )
     return 0
+
+
+def _sink(config: RecorderConfig, keys: Keys, subscriptions: list[str], stream: BinaryIO) -> McapSink:
+    selected = [zenoh.KeyExpr(k) for k in subscriptions]
+    return McapSink(stream, keys, config.metadata, include=lambda k: any(e.intersects(k) for e in selected))
+
+
+def _sync(stream: BinaryIO, synced: int) -> int:
+    """On disk, if a chunk was written since `synced`, before the next one is filled; the file position."""
+    if stream.tell() != synced:
+        stream.flush()
+        os.fsync(stream.fileno())
+    return stream.tell()
+
+
+def record_virtual(
+    config: RecorderConfig,
+    path: Path,
+    keys: Keys,
+    session: zenoh.Session,
+    subscriptions: list[str],
+    by_key: dict[str, deque[tuple[int, str, bytes, bytes | None]]],
+    clock: SimClock,
+    stream: BinaryIO,
+    stop: threading.Event,
+    log: logging.Logger,
+) -> McapSink:
+    """In virtual time: at each round, what was published before it, in the order of the times it was
+    published at (then key, then number), so the file is the same from run to run. The loop never waits
+    for the recorder; it catches up from what it holds."""
+    sink = _sink(config, keys, subscriptions, stream)
+    _token = session.liveliness().declare_token(keys.alive(NAME))
+    log.info("recording %s into %s, in virtual time", ", ".join(subscriptions), path)
+    written: dict[str, int] = defaultdict(int)
+    synced = stream.tell()
+
+    def take(expected: dict[str, int] | None, round_ns: int) -> None:
+        nonlocal synced
+        batch = []
+        for key, queue in list(by_key.items()):
+            n = len(queue) if expected is None else expected.get(key, 0) - written[key]
+            for _ in range(max(0, min(n, len(queue)))):
+                _, _, payload, raw = queue.popleft()
+                att = Attachment.from_bytes(raw)
+                at = att.time_ns if att is not None and att.time_ns is not None else round_ns
+                batch.append((at, key, att.seq if att else -1, payload))
+                written[key] += 1
+        batch.sort(key=lambda m: (m[0], m[1], m[2]))
+        for at, key, seq, payload in batch:
+            sink.write(key, at, payload, seq if seq >= 0 else None)
+        synced = _sync(stream, synced)
+
+    try:
+        while (grant := clock.step(None)) is not None:
+            take(grant.expected, grant.t_ns)
+        if clock.grant is not None:
+            take(clock.grant.expected, clock.grant.t_ns)  # the last round's
+            take(None, clock.grant.t_ns)  # and anything from outside the rounds
+    finally:
+        sink.close()
+    return sink
 
 
 def record(
@@ -182,8 +249,7 @@ def record(
     log: logging.Logger,
 ) -> McapSink:
     """Write what arrives in `inbox` until stopped; each chunk is on disk before the next one is filled."""
-    selected = [zenoh.KeyExpr(k) for k in subscriptions]
-    sink = McapSink(stream, keys, config.metadata, include=lambda k: any(e.intersects(k) for e in selected))
+    sink = _sink(config, keys, subscriptions, stream)
     _token = session.liveliness().declare_token(keys.alive(NAME))
     log.info("recording %s into %s", ", ".join(subscriptions), path)
     synced = stream.tell()
@@ -194,10 +260,7 @@ def record(
             log_time, key, payload, raw = inbox.popleft()
             att = Attachment.from_bytes(raw)
             sink.write(key, log_time, payload, att.seq if att else None)
-        if stream.tell() != synced:  # a chunk was written: on disk before the next one is filled
-            stream.flush()
-            os.fsync(stream.fileno())
-            synced = stream.tell()
+        synced = _sync(stream, synced)
 
     try:
         while not stop.wait(DRAIN_PERIOD_S):

@@ -10,11 +10,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from hil.bus import BusConfig, open_session
-from hil.clock import Clock, RealClock
+from hil.clock import Clock
 from hil.codec import MsgType
 from hil.errors import ConfigError
 from hil.messages import pose_layout
-from hil.runtime import SeqPublisher, setup_logging
+from hil.runtime import SeqPublisher, open_clock, setup_logging
+from hil.simtime import SimClock
 from services.trajectory.paths import load_scenario
 
 __all__ = ["TrajectoryConfig", "add_arguments", "config_from_args", "main"]
@@ -62,25 +63,46 @@ def config_from_args(args: argparse.Namespace) -> TrajectoryConfig:
     )
 
 
+LOOKAHEAD_NS = 50_000_000
+"""In virtual time the path is published this far ahead of the time granted (each sample stamped and
+timed as when it is due), so a controller taking the newest reference at the time granted has it."""
+
+
 def main(config: TrajectoryConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
     log = setup_logging(NAME)
-    clock = clock or RealClock()
     path = load_scenario(config.scenario, config.period_s, config.radius_m)
     keys = bus.keys()
     period = round(1e9 / config.rate_hz)
     with open_session(bus) as session:
-        pub = SeqPublisher(session, keys.reference_pose, MsgType.POSE_STAMPED)
+        clock = clock or open_clock(bus, session, NAME, stop)
+        pub = SeqPublisher(session, keys.reference_pose, MsgType.POSE_STAMPED, clock=clock)
         reference = pose_layout()
         _token = session.liveliness().declare_token(keys.alive(NAME))
         log.info("publishing %s on %s at %.0f Hz", config.scenario, keys.reference_pose, config.rate_hz)
-        t_next = clock.now_ns()
-        t0 = config.path_start_ns if config.path_start_ns is not None else t_next
-        while not stop.is_set():
-            now = clock.now_ns()
-            pub.put_raw(reference.encode(now, np.concatenate((path.position((now - t0) * 1e-9), IDENTITY))))
-            t_next += period
-            if t_next < now:
-                t_next = now + period
-            clock.sleep_until(t_next, stop)
+
+        def publish(t_ns: int, t0: int) -> None:
+            position = path.position((t_ns - t0) * 1e-9)
+            pub.put_raw(reference.encode(t_ns, np.concatenate((position, IDENTITY))), at_ns=t_ns)
+
+        if isinstance(clock, SimClock):
+            clock.join()
+            t_next = clock.now_ns()
+            t0 = config.path_start_ns if config.path_start_ns is not None else t_next
+            while not stop.is_set():
+                while t_next <= clock.now_ns() + LOOKAHEAD_NS:
+                    publish(t_next, t0)
+                    t_next += period
+                if clock.step(t_next - period) is None:  # wake me when the last sample published is due
+                    break
+        else:
+            t_next = clock.now_ns()
+            t0 = config.path_start_ns if config.path_start_ns is not None else t_next
+            while not stop.is_set():
+                now = clock.now_ns()
+                publish(now, t0)
+                t_next += period
+                if t_next < now:
+                    t_next = now + period
+                clock.sleep_until(t_next, stop)
         log.info("stopping after %d references", pub.seq)
     return 0

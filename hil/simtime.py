@@ -1,0 +1,308 @@
+"""Virtual time across processes: one clock owner grants time, every participant runs up to it, in lockstep.
+
+The owner (`hil clock`) grants a time T in numbered rounds. A participant takes a grant only once it
+has received every sample published in the rounds before (the grant carries the count per key, the
+participants' reports their own), so what any process does in a round depends on nothing but what
+was published before it: the same inputs give the same run, to the byte. It then does what is due by
+T and reports how many samples it has published per key and when it next has something due. Until a
+round publishes nothing, the owner grants the same T again (so a reaction at T is seen at T); then it
+grants the earliest time anyone has something due. Time thus jumps from event to event, as fast as
+the bus allows, and no process ever misses a step for being slow.
+
+`Schedule` is the owner's decision, pure; `SimClock` is a participant's side on the bus.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Final, Protocol
+
+import zenoh
+
+from hil.clock import Clock
+from hil.errors import HilError
+
+__all__ = [
+    "SIM_EPOCH_NS",
+    "Grant",
+    "Ready",
+    "Schedule",
+    "SimClock",
+    "grant_key",
+    "participant_key",
+    "ready_key",
+]
+
+SIM_EPOCH_NS: Final = 1_000_000_000 * 1_000_000_000
+"""Virtual time's start, ns since the epoch (2001-09-09): the same in every run, far from zero."""
+BARRIER_WARN_S: Final = 5.0
+"""A round whose samples have not all come within this much real time is reported, with what is missing."""
+MAX_DELTA_ROUNDS: Final = 10_000
+"""Rounds at one instant before the owner gives up: the participants keep reacting to each other."""
+
+
+def _sync(ns: str) -> str:
+    return f"hil_sim/{ns}"  # outside the arm's namespace: not recorded, not replayed
+
+
+def grant_key(ns: str) -> str:
+    return f"{_sync(ns)}/grant"
+
+
+def ready_key(ns: str, name: str) -> str:
+    return f"{_sync(ns)}/ready/{name}"
+
+
+def participant_key(ns: str, name: str) -> str:
+    """Liveliness token of a participant, declared once it listens to grants and its inputs."""
+    return f"{_sync(ns)}/participant/{name}"
+
+
+@dataclass(frozen=True)
+class Grant:
+    """Round `round`: run up to `t_ns`, once `expected[key]` samples have come on each key listened to."""
+
+    round: int
+    t_ns: int
+    expected: dict[str, int]
+    end: bool = False
+    """No more time: stop."""
+
+    def encode(self) -> bytes:
+        return json.dumps({"round": self.round, "t": self.t_ns, "expected": self.expected, "end": self.end}).encode()
+
+    @classmethod
+    def decode(cls, data: bytes) -> Grant:
+        d = json.loads(data)
+        return cls(int(d["round"]), int(d["t"]), {str(k): int(v) for k, v in d["expected"].items()}, bool(d["end"]))
+
+
+@dataclass(frozen=True)
+class Ready:
+    """A participant done with round `round`: its samples so far per key, and when it next has work."""
+
+    round: int
+    name: str
+    published: dict[str, int]
+    next_ns: int | None
+
+    def encode(self) -> bytes:
+        d = {"round": self.round, "name": self.name, "published": self.published, "next": self.next_ns}
+        return json.dumps(d).encode()
+
+    @classmethod
+    def decode(cls, data: bytes) -> Ready:
+        d = json.loads(data)
+        published = {str(k): int(v) for k, v in d["published"].items()}
+        return cls(int(d["round"]), str(d["name"]), published, None if d["next"] is None else int(d["next"]))
+
+
+@dataclass
+class Schedule:
+    """The owner's decisions: the next grant once every participant is ready with the current round."""
+
+    participants: frozenset[str]
+    start_ns: int = SIM_EPOCH_NS
+    until_ns: int | None = None
+    idle_step_ns: int = 10_000_000
+    """How far time moves when no one has anything due (so a run without events still reaches its end)."""
+    round: int = 0
+    t_ns: int = field(init=False)
+    _ready: dict[str, Ready] = field(default_factory=dict)
+    _published: dict[str, int] = field(default_factory=dict)
+    _deltas: int = 0
+
+    def __post_init__(self) -> None:
+        self.t_ns = self.start_ns
+
+    def first(self, own: dict[str, int]) -> Grant:
+        return Grant(0, self.t_ns, dict(own))
+
+    def on_ready(self, ready: Ready, own: dict[str, int]) -> Grant | None:
+        """The next grant once the round is complete (`own`: the owner's samples per key); else None."""
+        if ready.round != self.round or ready.name not in self.participants:
+            return None
+        self._ready[ready.name] = ready
+        if set(self._ready) != self.participants:
+            return None
+        published: dict[str, int] = dict(own)
+        for r in self._ready.values():
+            for key, n in r.published.items():
+                published[key] = published.get(key, 0) + n
+        changed = published != self._published
+        self._published = published
+        dues = [r.next_ns for r in self._ready.values() if r.next_ns is not None]
+        self._ready = {}
+        self.round += 1
+        if changed:  # someone may react to it at this same instant
+            self._deltas += 1
+            if self._deltas > MAX_DELTA_ROUNDS:
+                raise HilError(f"virtual time is stuck at {self.t_ns} ns: {MAX_DELTA_ROUNDS} rounds without an end")
+        else:
+            self._deltas = 0
+            if not dues:
+                self.t_ns += self.idle_step_ns
+            else:  # a time already granted, with nothing new, is the next instant
+                self.t_ns = max(self.t_ns + 1, min(dues))
+        if self.until_ns is not None and self.t_ns > self.until_ns:
+            return Grant(self.round, self.until_ns, published, end=True)
+        return Grant(self.round, self.t_ns, published)
+
+
+class Counted(Protocol):
+    """A publisher whose `seq` counts the samples it has put on `key`."""
+
+    key: str
+    seq: int
+
+
+class SimClock(Clock):
+    """A participant's virtual clock: `now_ns` is the time granted, waiting is waiting for grants.
+
+    Its subscriptions note each sample with `received(key)`; its publishers are counted through
+    `track`. With `observer`, it takes grants but reports nothing (the recorder: the loop never waits
+    for it).
+    """
+
+    virtual = True
+
+    def __init__(
+        self, session: zenoh.Session, ns: str, name: str, stop: threading.Event, observer: bool = False
+    ) -> None:
+        self.name = name
+        self._stop = stop
+        self._observer = observer
+        self._log = logging.getLogger(name)
+        self._lock = threading.Condition()
+        self._grants: list[Grant] = []
+        self._received: dict[str, int] = {}
+        self._listens: list[zenoh.KeyExpr] = []
+        self._tracked: list[Counted] = []
+        self.grant: Grant | None = None
+        """The grant being run; None before the first."""
+        self.ended = False
+        self._ready_pub = session.declare_publisher(
+            ready_key(ns, name), congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        self._subscriber = session.declare_subscriber(grant_key(ns), self._on_grant)
+        self._session = session
+        self._ns = ns
+        self._token: zenoh.LivelinessToken | None = None
+        self._reported = -1
+        self._next_ns: int | None = None
+        self._on_round: list[Callable[[], None]] = []
+
+    def join(self) -> None:
+        """Declare this participant to the owner: call once every subscription is declared."""
+        self._token = self._session.liveliness().declare_token(participant_key(self._ns, self.name))
+
+    def listen(self, key_exprs: Iterable[str]) -> None:
+        """Key expressions whose samples this participant must have before it takes a grant."""
+        self._listens += [zenoh.KeyExpr(k) for k in key_exprs]
+
+    def track(self, publisher: Counted) -> None:
+        self._tracked.append(publisher)
+
+    def on_round(self, callback: Callable[[], None]) -> None:
+        """Called in the participant's thread each time it takes a grant, before it runs the round."""
+        self._on_round.append(callback)
+
+    def visible(self, key: str) -> int:
+        """Samples on `key` that this round may see: those published before it. Later ones may have come
+        already, but using them would make the run depend on how fast the bus was."""
+        return self.grant.expected.get(key, 0) if self.grant is not None else 0
+
+    def received(self, key: str) -> None:
+        with self._lock:
+            self._received[key] = self._received.get(key, 0) + 1
+            self._lock.notify_all()
+
+    def _on_grant(self, sample: zenoh.Sample) -> None:
+        grant = Grant.decode(sample.payload.to_bytes())
+        with self._lock:
+            if self.grant is not None and grant.round <= self.grant.round:
+                if grant.round == self.grant.round and self._reported == grant.round:
+                    self._send_ready()  # the owner asks again: the report was lost
+                return
+            if any(g.round >= grant.round for g in self._grants):
+                return  # asked again before this participant got to it
+            self._grants.append(grant)
+            self._lock.notify_all()
+
+    def _send_ready(self) -> None:
+        assert self.grant is not None
+        published: dict[str, int] = {}
+        for pub in self._tracked:
+            published[pub.key] = published.get(pub.key, 0) + pub.seq
+        self._ready_pub.put(Ready(self.grant.round, self.name, published, self._next_ns).encode())
+
+    def _complete(self, grant: Grant) -> bool:
+        for key, n in grant.expected.items():
+            if self._received.get(key, 0) < n and any(e.intersects(zenoh.KeyExpr(key)) for e in self._listens):
+                return False
+        return True
+
+    def _missing(self, grant: Grant) -> dict[str, int]:
+        return {
+            k: n - self._received.get(k, 0)
+            for k, n in grant.expected.items()
+            if self._received.get(k, 0) < n and any(e.intersects(zenoh.KeyExpr(k)) for e in self._listens)
+        }
+
+    def step(self, next_ns: int | None) -> Grant | None:
+        """Report this round done, with work next due at `next_ns` (None: only on input), and take the
+        next grant once its samples are all here; None when stopped or time has ended."""
+        with self._lock:
+            if self.grant is not None and not self._observer:
+                self._next_ns = next_ns
+                self._reported = self.grant.round
+                self._send_ready()
+            warned = time.monotonic() + BARRIER_WARN_S
+            while True:
+                if self._stop.is_set():
+                    return None
+                if self._grants and self._complete(self._grants[0]):
+                    break
+                self._lock.wait(0.05)
+                if time.monotonic() > warned and self._grants:
+                    waiting = self._grants[0]
+                    self._log.warning("round %d waits for samples: %s", waiting.round, self._missing(waiting))
+                    warned = time.monotonic() + BARRIER_WARN_S
+            self.grant = self._grants.pop(0)
+            if self.grant.end:
+                self.ended = True
+                self._stop.set()
+                return None
+        for callback in self._on_round:
+            callback()
+        return self.grant
+
+    # Clock
+
+    def now_ns(self) -> int:
+        if self.grant is None:
+            self.step(None)
+        return self.grant.t_ns if self.grant is not None else 0
+
+    def sleep_until(self, t_ns: int, stop: threading.Event) -> bool:
+        if self.grant is None:
+            self.step(None)
+        while self.grant is not None and self.grant.t_ns < t_ns:
+            if self.step(t_ns) is None:
+                return True
+        return stop.is_set() or self.grant is None
+
+    def wait_for(self, event: threading.Event, timeout_s: float) -> bool:
+        deadline = self.now_ns() + round(timeout_s * 1e9)
+        while not event.is_set():
+            if self.now_ns() >= deadline or self.step(deadline) is None:
+                return event.is_set()
+        return True
+
+    def idle(self, stop: threading.Event, poll_s: float) -> bool:
+        return self.step(None) is None or stop.is_set()

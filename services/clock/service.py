@@ -1,0 +1,151 @@
+"""The clock owner: grants virtual time to the participants of one namespace, round by round (`hil.simtime`)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import threading
+import time
+from dataclasses import dataclass
+
+import zenoh
+
+from hil.bus import BusConfig, open_session
+from hil.clock import Clock
+from hil.codec import MsgType, codec
+from hil.errors import ConfigError, HilError
+from hil.runtime import setup_logging
+from hil.simtime import SIM_EPOCH_NS, Grant, Ready, Schedule, grant_key, participant_key, ready_key
+
+__all__ = ["ClockConfig", "add_arguments", "config_from_args", "main"]
+
+NAME = "clock"
+RESEND_S = 1.0
+"""A round that no one answers within this much real time is granted again (a sample lost at start-up)."""
+SETTLE_S = 0.3
+"""Wait after the last participant joins, so the bus knows every subscription before the first sample."""
+
+
+@dataclass(frozen=True)
+class ClockConfig:
+    participants: tuple[str, ...] = ("trajectory", "emulator", "controller")
+    duration_s: float | None = None
+    """Virtual seconds to grant; None: until stopped."""
+    start_ns: int = SIM_EPOCH_NS
+    join_timeout_s: float = 30.0
+
+    def __post_init__(self) -> None:
+        if not self.participants or any(not p or "/" in p or "*" in p for p in self.participants):
+            raise ConfigError("participants", f"must be plain names, got {self.participants!r}")
+        if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise ConfigError("duration", f"must be positive, got {self.duration_s}")
+        if self.start_ns <= 0:
+            raise ConfigError("start", f"must be a positive time in ns since the epoch, got {self.start_ns}")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    d = ClockConfig()
+    parser.add_argument(
+        "--participants",
+        default=",".join(d.participants),
+        help="services that take part in every round, comma-separated (default %(default)s)",
+    )
+    parser.add_argument("--duration", type=float, help="virtual seconds to grant, then stop (default: until stopped)")
+    parser.add_argument("--start", type=int, default=d.start_ns, metavar="NS", help="virtual time's start, ns")
+
+
+def config_from_args(args: argparse.Namespace) -> ClockConfig:
+    participants = tuple(p.strip() for p in args.participants.split(",") if p.strip())
+    return ClockConfig(participants=participants, duration_s=args.duration, start_ns=args.start)
+
+
+def main(config: ClockConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
+    log = setup_logging(NAME)
+    keys = bus.keys()
+    until = None if config.duration_s is None else config.start_ns + round(config.duration_s * 1e9)
+    schedule = Schedule(frozenset(config.participants), config.start_ns, until)
+    lock = threading.Lock()
+    ended = threading.Event()
+    state: dict[str, object] = {}
+
+    with open_session(bus) as session:
+        block = zenoh.CongestionControl.BLOCK
+        pub_grant = session.declare_publisher(grant_key(bus.ns), congestion_control=block)
+        pub_clock = session.declare_publisher(keys.clock, congestion_control=block)
+        published = [0]
+        last_time = [-1]
+
+        def send(grant: Grant) -> None:
+            if grant.t_ns != last_time[0] and not grant.end:  # /clock, as ROS 2 has it, once per instant
+                sec, nanosec = divmod(grant.t_ns, 1_000_000_000)
+                pub_clock.put(_clock_payload(sec, nanosec))
+                published[0] += 1
+                last_time[0] = grant.t_ns
+            grant = Grant(grant.round, grant.t_ns, {**grant.expected, keys.clock: published[0]}, grant.end)
+            state["grant"], state["sent"] = grant, time.monotonic()
+            pub_grant.put(grant.encode())
+            if grant.end:
+                ended.set()
+
+        def on_ready(sample: zenoh.Sample) -> None:
+            try:
+                ready = Ready.decode(sample.payload.to_bytes())
+            except (ValueError, KeyError, TypeError):
+                log.warning("ignored a malformed report on %s", sample.key_expr)
+                return
+            with lock:
+                if ended.is_set():
+                    return
+                try:
+                    grant = schedule.on_ready(ready, {keys.clock: published[0]})
+                except HilError as exc:
+                    log.error("%s", exc)
+                    stop.set()
+                    return
+                if grant is not None:
+                    send(grant)
+
+        _ready = session.declare_subscriber(ready_key(bus.ns, "*"), on_ready)
+        log.info("waiting for %s on %s", ", ".join(config.participants), bus.ns)
+        deadline = time.monotonic() + config.join_timeout_s
+        wanted = {participant_key(bus.ns, p) for p in config.participants}
+        while not stop.is_set():
+            joined = {
+                str(r.ok.key_expr) for r in session.liveliness().get(participant_key(bus.ns, "*"), timeout=0.5) if r.ok
+            }
+            if wanted <= joined:
+                break
+            if time.monotonic() > deadline:
+                missing = sorted(p for p in config.participants if participant_key(bus.ns, p) not in joined)
+                raise HilError(f"participants did not join within {config.join_timeout_s:.0f} s: {', '.join(missing)}")
+            stop.wait(0.05)
+        if stop.wait(SETTLE_S):
+            return 0
+        started = time.monotonic()
+        with lock:
+            send(schedule.first({keys.clock: published[0]}))
+        log.info(
+            "granting virtual time from %d ns%s", config.start_ns, f" for {config.duration_s:g} s" if until else ""
+        )
+        while not stop.is_set() and not ended.is_set():
+            stop.wait(0.1)
+            with lock:
+                grant = state["grant"]
+                assert isinstance(grant, Grant)
+                if time.monotonic() - float(state["sent"]) > RESEND_S:  # type: ignore[arg-type]
+                    pub_grant.put(grant.encode())
+                    state["sent"] = time.monotonic()
+        elapsed = time.monotonic() - started
+        virtual = (schedule.t_ns - config.start_ns) * 1e-9
+        log.info(
+            "granted %.3f s of virtual time in %.3f s (%.1f x real time), %d rounds",
+            virtual, elapsed, virtual / elapsed if elapsed > 0 else math.inf, schedule.round,
+        )  # fmt: skip
+        stop.wait(0.3)  # the last grant reaches everyone before the session closes
+    return 0
+
+
+def _clock_payload(sec: int, nanosec: int) -> bytes:
+    c = codec(MsgType.CLOCK)
+    time_type = codec("builtin_interfaces/msg/Time").cls
+    return c.encode(c.cls(clock=time_type(sec=sec, nanosec=nanosec)))

@@ -1,0 +1,98 @@
+"""Virtual time: the clock owner's schedule (pure), and whole runs in lockstep over Zenoh: as fast as the
+bus allows, and the same messages, to the byte, for the same seed."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from collections import defaultdict
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from hil.errors import HilError
+from hil.simtime import SIM_EPOCH_NS, Grant, Ready, Schedule
+from tests.conftest import free_port, hil_command
+
+T0 = SIM_EPOCH_NS
+
+
+def ready(round_: int, name: str, published: dict[str, int], next_ns: int | None) -> Ready:
+    return Ready(round_, name, published, next_ns)
+
+
+def test_time_jumps_to_the_earliest_due_once_a_round_publishes_nothing() -> None:
+    s = Schedule(frozenset({"a", "b"}), T0)
+    assert s.first({}) == Grant(0, T0, {})
+    assert s.on_ready(ready(0, "a", {"k": 1}, None), {}) is None  # b not ready yet
+    g = s.on_ready(ready(0, "b", {}, T0 + 500), {})
+    assert g == Grant(1, T0, {"k": 1})  # a published: the same instant again, so b can react to it
+    s.on_ready(ready(1, "a", {"k": 1}, T0 + 900), {})
+    g = s.on_ready(ready(1, "b", {}, T0 + 500), {})
+    assert g == Grant(2, T0 + 500, {"k": 1})  # nothing new: the earliest due
+    s.on_ready(ready(2, "a", {"k": 1}, None), {})
+    g = s.on_ready(ready(2, "b", {}, None), {})
+    assert g is not None and g.t_ns == T0 + 500 + s.idle_step_ns  # no one has work: time still passes
+
+
+def test_reports_of_another_round_or_a_stranger_are_ignored_and_time_ends() -> None:
+    s = Schedule(frozenset({"a"}), T0, until_ns=T0 + 1000)
+    assert s.on_ready(ready(3, "a", {}, T0 + 10), {}) is None
+    assert s.on_ready(ready(0, "z", {}, T0 + 10), {}) is None
+    assert s.on_ready(ready(0, "a", {}, T0 + 10), {}) == Grant(1, T0 + 10, {})
+    assert s.on_ready(ready(1, "a", {}, T0 + 5), {}) == Grant(2, T0 + 11, {})  # a time already granted: next ns
+    g = s.on_ready(ready(2, "a", {}, T0 + 5000), {})
+    assert g is not None and g.end and g.t_ns == T0 + 1000
+
+
+def test_participants_that_keep_reacting_at_one_instant_are_stopped() -> None:
+    s = Schedule(frozenset({"a"}), T0)
+    with pytest.raises(HilError, match="stuck"):
+        for n in range(20_000):
+            s.on_ready(ready(n, "a", {"k": n + 1}, None), {})
+
+
+def test_grants_and_reports_round_trip_their_encoding() -> None:
+    g = Grant(7, T0 + 3, {"hil/iiwa14/state/joints": 12}, end=True)
+    assert Grant.decode(g.encode()) == g
+    r = Ready(7, "emulator", {"k": 1}, None)
+    assert Ready.decode(r.encode()) == r
+
+
+def sim_run(tmp_path: Path, name: str, seed: int, duration_s: float, *args: str) -> tuple[dict[str, object], Path]:
+    record, summary = tmp_path / f"{name}.mcap", tmp_path / f"{name}.json"
+    result = subprocess.run(
+        hil_command(
+            "up", "--clock", "sim", "--seed", str(seed), "--duration", f"{duration_s:g}", "--record", str(record),
+            "--summary-json", str(summary), "--router", f"tcp/127.0.0.1:{free_port()}", *args,
+        ),
+        capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stdout + result.stderr
+    print(result.stdout.splitlines()[-1] if result.stdout else "")
+    return json.loads(summary.read_text()), record
+
+
+def payloads(record: Path) -> dict[str, list[bytes]]:
+    by_topic: dict[str, list[bytes]] = defaultdict(list)
+    with open(record, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            by_topic[channel.topic].append(message.data)
+    return dict(by_topic)
+
+
+def test_two_runs_with_one_seed_give_the_same_messages_and_another_seed_does_not(tmp_path: Path) -> None:
+    a, rec_a = sim_run(tmp_path, "a", 7, 4.0)
+    b, rec_b = sim_run(tmp_path, "b", 7, 4.0)
+    c, rec_c = sim_run(tmp_path, "c", 8, 4.0)
+    pa, pb, pc = payloads(rec_a), payloads(rec_b), payloads(rec_c)
+    assert pa.keys() == pb.keys()
+    for topic in pa:
+        assert pa[topic] == pb[topic], f"{topic}: {len(pa[topic])} and {len(pb[topic])} messages, not the same"
+    assert {k: v for k, v in a.items() if k not in ("recording",)} == {
+        k: v for k, v in b.items() if k not in ("recording",)
+    }
+    assert sum(len(v) for v in pa.values()) > 10_000
+    assert pa["/hil/iiwa14/state/ee_pose"] != pc["/hil/iiwa14/state/ee_pose"]  # another seed, other noise
+    assert c["rms_error_m"] != a["rms_error_m"]
