@@ -26,8 +26,12 @@ class Clock:
         raise NotImplementedError
 
     def idle(self, stop: threading.Event, poll_s: float) -> bool:
-        """Let time pass while waiting for input (`poll_s` of it on the wall clock); True if stopped."""
+        """Let time pass while waiting for input (`poll_s` of it); True if stopped."""
         raise NotImplementedError
+
+    def urge(self) -> None:
+        """What was just published may be reacted to at once: in virtual time, another round at this
+        instant before time moves on. Nothing on the wall clock."""
 
 
 class RealClock(Clock):

@@ -139,16 +139,14 @@ class Schedule:
         dues = [r.next_ns for r in self._ready.values() if r.next_ns is not None]
         self._ready = {}
         self.round += 1
-        if changed:  # someone may react to it at this same instant
+        due = min(dues) if dues else self.t_ns + self.idle_step_ns
+        if due <= self.t_ns and changed:  # asked for: someone may react to it at this same instant
             self._deltas += 1
             if self._deltas > MAX_DELTA_ROUNDS:
                 raise HilError(f"virtual time is stuck at {self.t_ns} ns: {MAX_DELTA_ROUNDS} rounds without an end")
-        else:
+        else:  # a time already granted, with nothing new, is the next instant
             self._deltas = 0
-            if not dues:
-                self.t_ns += self.idle_step_ns
-            else:  # a time already granted, with nothing new, is the next instant
-                self.t_ns = max(self.t_ns + 1, min(dues))
+            self.t_ns = max(self.t_ns + 1, due)
         if self.until_ns is not None and self.t_ns > self.until_ns:
             return Grant(self.round, self.until_ns, published, end=True)
         return Grant(self.round, self.t_ns, published)
@@ -196,6 +194,8 @@ class SimClock(Clock):
         self._reported = -1
         self._next_ns: int | None = None
         self._on_round: list[Callable[[], None]] = []
+        self._urged = False
+        self._waiting_for: dict[str, int] | None = None
 
     def join(self) -> None:
         """Declare this participant to the owner: call once every subscription is declared."""
@@ -218,9 +218,11 @@ class SimClock(Clock):
         return self.grant.expected.get(key, 0) if self.grant is not None else 0
 
     def received(self, key: str) -> None:
-        with self._lock:
-            self._received[key] = self._received.get(key, 0) + 1
-            self._lock.notify_all()
+        n = self._received[key] = self._received.get(key, 0) + 1  # one subscription (one thread) per key
+        waiting = self._waiting_for
+        if waiting is not None and n >= waiting.get(key, n + 1):
+            with self._lock:
+                self._lock.notify_all()
 
     def _on_grant(self, sample: zenoh.Sample) -> None:
         grant = Grant.decode(sample.payload.to_bytes())
@@ -259,15 +261,19 @@ class SimClock(Clock):
         next grant once its samples are all here; None when stopped or time has ended."""
         with self._lock:
             if self.grant is not None and not self._observer:
-                self._next_ns = next_ns
+                self._next_ns = self.grant.t_ns if self._urged else next_ns
+                self._urged = False
                 self._reported = self.grant.round
                 self._send_ready()
             warned = time.monotonic() + BARRIER_WARN_S
             while True:
                 if self._stop.is_set():
                     return None
-                if self._grants and self._complete(self._grants[0]):
-                    break
+                if self._grants:
+                    self._waiting_for = self._grants[0].expected  # before the check: no wake-up is lost
+                    if self._complete(self._grants[0]):
+                        self._waiting_for = None
+                        break
                 self._lock.wait(0.05)
                 if time.monotonic() > warned and self._grants:
                     waiting = self._grants[0]
@@ -305,4 +311,7 @@ class SimClock(Clock):
         return True
 
     def idle(self, stop: threading.Event, poll_s: float) -> bool:
-        return self.step(None) is None or stop.is_set()
+        return self.step(self.now_ns() + round(poll_s * 1e9)) is None or stop.is_set()
+
+    def urge(self) -> None:
+        self._urged = True

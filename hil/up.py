@@ -465,11 +465,15 @@ class FirstStamp:
     def __init__(self) -> None:
         self.stamp_ns: int | None = None
         self._seen = threading.Event()
+        self.subscriber: zenoh.Subscriber[None] | None = None
 
     def __call__(self, sample: zenoh.Sample) -> None:
         if self.stamp_ns is None:
             self.stamp_ns = header_stamp_ns(sample.payload.to_bytes())
             self._seen.set()
+        if self.subscriber is not None:  # one is all it needs: no Python for the samples after it
+            self.subscriber.undeclare()  # type: ignore[no-untyped-call]
+            self.subscriber = None
 
     def wait(self, timeout_s: float, stop: threading.Event) -> int | None:
         deadline = time.monotonic() + timeout_s
@@ -680,7 +684,7 @@ def run(args: argparse.Namespace) -> int:
             progress = Progress()
             _status = session.declare_subscriber(keys.status, progress)
             first_reference = FirstStamp()
-            _reference = session.declare_subscriber(keys.reference_pose, first_reference)
+            first_reference.subscriber = session.declare_subscriber(keys.reference_pose, first_reference)
             processes.start("trajectory")
             wait_alive(session, keys, ["trajectory"], processes, stop)
             if virtual:

@@ -22,18 +22,21 @@ def ready(round_: int, name: str, published: dict[str, int], next_ns: int | None
     return Ready(round_, name, published, next_ns)
 
 
-def test_time_jumps_to_the_earliest_due_once_a_round_publishes_nothing() -> None:
+def test_time_jumps_to_the_earliest_due_and_stays_for_a_reaction_asked_for() -> None:
     s = Schedule(frozenset({"a", "b"}), T0)
     assert s.first({}) == Grant(0, T0, {})
     assert s.on_ready(ready(0, "a", {"k": 1}, None), {}) is None  # b not ready yet
     g = s.on_ready(ready(0, "b", {}, T0 + 500), {})
-    assert g == Grant(1, T0, {"k": 1})  # a published: the same instant again, so b can react to it
-    s.on_ready(ready(1, "a", {"k": 1}, T0 + 900), {})
-    g = s.on_ready(ready(1, "b", {}, T0 + 500), {})
-    assert g == Grant(2, T0 + 500, {"k": 1})  # nothing new: the earliest due
-    s.on_ready(ready(2, "a", {"k": 1}, None), {})
-    g = s.on_ready(ready(2, "b", {}, None), {})
-    assert g is not None and g.t_ns == T0 + 500 + s.idle_step_ns  # no one has work: time still passes
+    assert g == Grant(1, T0 + 500, {"k": 1})  # the earliest due; what a published travels with it
+    s.on_ready(ready(1, "a", {"k": 2}, T0 + 500), {})  # a published and asks to be reacted to at once
+    g = s.on_ready(ready(1, "b", {}, T0 + 900), {})
+    assert g == Grant(2, T0 + 500, {"k": 2})  # the same instant again
+    s.on_ready(ready(2, "a", {"k": 2}, T0 + 500), {})  # asks again, but published nothing new
+    g = s.on_ready(ready(2, "b", {}, T0 + 900), {})
+    assert g == Grant(3, T0 + 501, {"k": 2})  # a time already granted, with nothing new: the next instant
+    s.on_ready(ready(3, "a", {"k": 2}, None), {})
+    g = s.on_ready(ready(3, "b", {}, None), {})
+    assert g is not None and g.t_ns == T0 + 501 + s.idle_step_ns  # no one has work: time still passes
 
 
 def test_reports_of_another_round_or_a_stranger_are_ignored_and_time_ends() -> None:
@@ -50,7 +53,7 @@ def test_participants_that_keep_reacting_at_one_instant_are_stopped() -> None:
     s = Schedule(frozenset({"a"}), T0)
     with pytest.raises(HilError, match="stuck"):
         for n in range(20_000):
-            s.on_ready(ready(n, "a", {"k": n + 1}, None), {})
+            s.on_ready(ready(n, "a", {"k": n + 1}, T0), {})
 
 
 def test_grants_and_reports_round_trip_their_encoding() -> None:

@@ -82,6 +82,11 @@ class Motion:
         self._last_due = due
         self._pending.append((due, seq, self.arm.saturate(q_cmd)))
 
+    def _duration_ns(self, start: Vector, target: Vector) -> int:
+        if not self.actuation.velocity_limits:
+            return 0
+        return math.ceil(float(np.max(np.abs(target - start) / self._velocity)) * 1e9)
+
     def advance(self, t_ns: int) -> None:
         """Start every motion due by `t_ns`, each from where the arm was at its start time."""
         while self._pending and self._pending[0][0] <= t_ns:
@@ -90,12 +95,17 @@ class Motion:
             if due >= previous.t0 + previous.duration_ns:
                 self._reached_before = previous.seq
             start = previous.at(due)
-            if self.actuation.velocity_limits:
-                duration = math.ceil(float(np.max(np.abs(target - start) / self._velocity)) * 1e9)
-            else:
-                duration = 0
-            self._segment = _Segment(due, start, target, duration, seq)
+            self._segment = _Segment(due, start, target, self._duration_ns(start, target), seq)
             self.applied += 1
+
+    def reached_at(self) -> tuple[int, int]:
+        """(sequence, time) of the latest command accepted and when the arm will have reached it, if no
+        other command comes: what a controller waiting for it waits for."""
+        segment = self._segment
+        for due, seq, target in self._pending:
+            start = segment.at(due)
+            segment = _Segment(due, start, target, self._duration_ns(start, target), seq)
+        return segment.seq, segment.t0 + segment.duration_ns
 
     def position(self, t_ns: int) -> Vector:
         return self._segment.at(t_ns)

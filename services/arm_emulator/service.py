@@ -291,7 +291,9 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
             while poses and poses[0][0] <= now:
                 due, payload, reached = poses.popleft()
                 pub_pose.put_raw(payload, reached, due)
-                pub_pose_ack[0] = reached
+                if reached != pub_pose_ack[0]:
+                    pub_pose_ack[0] = reached
+                    clock.urge()  # a controller waits for it: let it see it at this same instant
 
         def run_due(now: int) -> int:
             """Everything due at `now`; the next time something is."""
@@ -322,17 +324,16 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
             return wake
 
         def next_acknowledgement(after: int) -> int | None:
-            """In virtual time: when a pose acknowledging a command not yet acknowledged is next published
-            (what a controller waits for), or when the motion next changes; None if neither is coming."""
-            published = pub_pose_ack[0]
-            candidates = [t for t, _, reached in poses if reached != published][:1]
-            event = motion.next_event_ns(after)
-            if event is not None:
-                candidates.append(event)
-            if motion.reached_seq(t_tick) != published:
-                candidates.append(t_tick + sensor_latency_ns)
-            later = [t for t in candidates if t > after]
-            return min(later) if later else None
+            """In virtual time: when the pose acknowledging the latest command is published, if it has not
+            been (what a controller waits for); None if it has. The times between (the command taking
+            effect, the arm arriving) need no round of their own: no one waits for them."""
+            seq, reached = motion.reached_at()
+            if seq == pub_pose_ack[0] or seq < 0:
+                return None
+            sampled = max(reached, after + 1)
+            if not on_reach:  # the first sensor tick at or after it
+                sampled = t_tick + max(0, -(-(sampled - t_tick) // period)) * period
+            return sampled + sensor_latency_ns
 
         if sim is None:
             while not stop.is_set():

@@ -323,6 +323,7 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
                 now = clock.now_ns()
                 matcher.expect(seq, theta, now)
                 pub_command.put_raw(command_out.encode(now, theta), command_seq=seq)
+                clock.urge()  # the arm takes it at this instant
                 payload = matcher.wait(timeout, clock)
                 if stop.is_set():
                     return None

@@ -63,7 +63,7 @@ def config_from_args(args: argparse.Namespace) -> TrajectoryConfig:
     )
 
 
-LOOKAHEAD_NS = 50_000_000
+LOOKAHEAD_NS = 200_000_000
 """In virtual time the path is published this far ahead of the time granted (each sample stamped and
 timed as when it is due), so a controller taking the newest reference at the time granted has it."""
 
