@@ -88,6 +88,9 @@ def test_attachment_is_the_zenoh_ext_serialization_of_two_int64() -> None:
     assert z_deserialize(tuple[Int64, Int64], ZBytes(att.to_bytes())) == (41, -1)
     assert Attachment.from_bytes(att.to_bytes()) == att
     assert Attachment.from_bytes(b"short") is None and Attachment.from_bytes(None) is None
+    timed = Attachment(seq=41, command_seq=3, time_ns=10**18 + 5)  # in virtual time: when it was published
+    assert timed.to_bytes() == z_serialize((Int64(41), Int64(3), Int64(10**18 + 5))).to_bytes()
+    assert Attachment.from_bytes(timed.to_bytes()) == timed
 
 
 @pytest.mark.parametrize("kind", ["pose", "joint_state", "joint_command"])

@@ -71,6 +71,16 @@ def test_a_new_command_starts_from_where_the_arm_is() -> None:
     assert m.reached_seq(100 * MS + 1) == -1  # command 0 was never reached
 
 
+def test_the_motion_says_when_the_latest_command_will_have_been_reached() -> None:
+    m = motion(Actuation(latency_s=1e-3))
+    assert m.reached_at() == (-1, 0)
+    m.submit(0, 0, np.full(7, 0.1))
+    m.submit(MS, 1, np.full(7, 0.3))
+    seq, t = m.reached_at()
+    m.advance(t)
+    assert seq == 1 and m.reached_seq(t) == 1 and m.reached_seq(t - 1) != 1  # exactly then, not before
+
+
 @pytest.mark.parametrize("distribution", ["uniform", "normal"])
 def test_latency_jitter_has_the_configured_spread_and_keeps_order(distribution: str) -> None:
     actuation = Actuation(
