@@ -99,3 +99,11 @@ def test_two_runs_with_one_seed_give_the_same_messages_and_another_seed_does_not
     assert sum(len(v) for v in pa.values()) > 10_000
     assert pa["/hil/iiwa14/state/ee_pose"] != pc["/hil/iiwa14/state/ee_pose"]  # another seed, other noise
     assert c["rms_error_m"] != a["rms_error_m"]
+    # a virtual-time recording analyses like any other: the same summary from the file alone
+    analysed = subprocess.run(
+        hil_command("analyze", str(rec_a), "--out", str(tmp_path / "analysis"), "--no-figures"),
+        capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    assert analysed.returncode == 0, analysed.stderr
+    report = json.loads((tmp_path / "analysis" / "a.json").read_text())
+    assert report["rms_error_m"] == a["rms_error_m"] and report["recorded_messages"] == a["recorded_messages"]
