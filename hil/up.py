@@ -641,8 +641,12 @@ def run(args: argparse.Namespace) -> int:
         duration_s=args.duration,
     )
     virtual = plan.clock == "sim"
-    if virtual and (args.recorder_standby or inject_state.active or inject_commands.active or plan.arm != "emulator"):
-        raise ConfigError("clock", "virtual time runs the emulator, without a standby recorder or bus faults")
+    if virtual and (
+        args.recorder_standby or inject_state.active or inject_commands.active or plan.arm != "emulator" or plan.replay
+    ):
+        raise ConfigError(
+            "clock", "virtual time runs the emulator and the trajectory, without a standby recorder or bus faults"
+        )
     bus = BusConfig(  # validates namespace, key map and certificates
         ns=plan.ns,
         connect=(plan.connect,),

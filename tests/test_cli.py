@@ -51,6 +51,9 @@ def assert_one_error_line(result: subprocess.CompletedProcess[str], *fragments: 
         (["up", "--tls", "/nonexistent", "--router", "tls/127.0.0.1:7447"], ["tls"]),
         (["certs", "/tmp/x", "--days", "0"], ["days"]),
         (["recorder", "--out", "x.mcap", "--standby", "--standby-window", "0"], ["standby_window"]),
+        (["up", "--clock", "sim", "--recorder-standby"], ["clock"]),
+        (["clock", "--participants", ",", "--duration", "1"], ["participants"]),
+        (["emulator", "--clock", "sundial"], ["--clock"]),
     ],
 )
 def test_bad_arguments_give_one_error_line(args: list[str], fragments: list[str]) -> None:

@@ -59,6 +59,16 @@ def config_from_args(args: argparse.Namespace) -> ClockConfig:
     return ClockConfig(participants=participants, duration_s=args.duration, start_ns=args.start)
 
 
+@dataclass
+class _Granted:
+    """The owner's last grant, when it went out, and the /clock samples published so far."""
+
+    grant: Grant | None = None
+    sent_at: float = 0.0
+    clock_samples: int = 0
+    clock_time: int = -1
+
+
 def main(config: ClockConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
     log = setup_logging(NAME)
     keys = bus.keys()
@@ -66,24 +76,21 @@ def main(config: ClockConfig, bus: BusConfig, stop: threading.Event, clock: Cloc
     schedule = Schedule(frozenset(config.participants), config.start_ns, until)
     lock = threading.Lock()
     ended = threading.Event()
-    state: dict[str, object] = {}
+    last = _Granted()
 
     with open_session(bus) as session:
         block = zenoh.CongestionControl.BLOCK
         pub_grant = session.declare_publisher(grant_key(bus.ns), congestion_control=block)
         pub_clock = session.declare_publisher(keys.clock, congestion_control=block)
-        published = [0]
-        last_time = [-1]
 
         def send(grant: Grant) -> None:
-            if grant.t_ns != last_time[0] and not grant.end:  # /clock, as ROS 2 has it, once per instant
-                sec, nanosec = divmod(grant.t_ns, 1_000_000_000)
-                pub_clock.put(_clock_payload(sec, nanosec))
-                published[0] += 1
-                last_time[0] = grant.t_ns
-            grant = Grant(grant.round, grant.t_ns, {**grant.expected, keys.clock: published[0]}, grant.end)
-            state["grant"], state["sent"] = grant, time.monotonic()
-            pub_grant.put(grant.encode())
+            if grant.t_ns != last.clock_time and not grant.end:  # /clock, as ROS 2 has it, once per instant
+                pub_clock.put(_clock_payload(*divmod(grant.t_ns, 1_000_000_000)))
+                last.clock_samples += 1
+                last.clock_time = grant.t_ns
+            last.grant = Grant(grant.round, grant.t_ns, {**grant.expected, keys.clock: last.clock_samples}, grant.end)
+            last.sent_at = time.monotonic()
+            pub_grant.put(last.grant.encode())
             if grant.end:
                 ended.set()
 
@@ -97,7 +104,7 @@ def main(config: ClockConfig, bus: BusConfig, stop: threading.Event, clock: Cloc
                 if ended.is_set():
                     return
                 try:
-                    grant = schedule.on_ready(ready, {keys.clock: published[0]})
+                    grant = schedule.on_ready(ready, {keys.clock: last.clock_samples})
                 except HilError as exc:
                     log.error("%s", exc)
                     stop.set()
@@ -107,42 +114,43 @@ def main(config: ClockConfig, bus: BusConfig, stop: threading.Event, clock: Cloc
 
         _ready = session.declare_subscriber(ready_key(bus.ns, "*"), on_ready)
         log.info("waiting for %s on %s", ", ".join(config.participants), bus.ns)
-        deadline = time.monotonic() + config.join_timeout_s
-        wanted = {participant_key(bus.ns, p) for p in config.participants}
-        while not stop.is_set():
-            joined = {
-                str(r.ok.key_expr) for r in session.liveliness().get(participant_key(bus.ns, "*"), timeout=0.5) if r.ok
-            }
-            if wanted <= joined:
-                break
-            if time.monotonic() > deadline:
-                missing = sorted(p for p in config.participants if participant_key(bus.ns, p) not in joined)
-                raise HilError(f"participants did not join within {config.join_timeout_s:.0f} s: {', '.join(missing)}")
-            stop.wait(0.05)
+        _wait_for_participants(session, bus.ns, config, stop)
         if stop.wait(SETTLE_S):
             return 0
         started = time.monotonic()
         with lock:
-            send(schedule.first({keys.clock: published[0]}))
-        log.info(
-            "granting virtual time from %d ns%s", config.start_ns, f" for {config.duration_s:g} s" if until else ""
-        )
+            send(schedule.first({keys.clock: last.clock_samples}))
+        log.info("granting virtual time%s", f" for {config.duration_s:g} s" if until else "")
         while not stop.is_set() and not ended.is_set():
             stop.wait(0.1)
-            with lock:
-                grant = state["grant"]
-                assert isinstance(grant, Grant)
-                if time.monotonic() - float(state["sent"]) > RESEND_S:  # type: ignore[arg-type]
-                    pub_grant.put(grant.encode())
-                    state["sent"] = time.monotonic()
+            with lock:  # a round no one answers is asked again (a sample lost while the bus settled)
+                if last.grant is not None and time.monotonic() - last.sent_at > RESEND_S:
+                    pub_grant.put(last.grant.encode())
+                    last.sent_at = time.monotonic()
         elapsed = time.monotonic() - started
-        virtual = (schedule.t_ns - config.start_ns) * 1e-9
+        reached = min(schedule.t_ns, until) if until is not None else schedule.t_ns
+        virtual = (reached - config.start_ns) * 1e-9
         log.info(
-            "granted %.3f s of virtual time in %.3f s (%.1f x real time), %d rounds",
+            "granted %.3f s of virtual time in %.3f s (%.2f x real time), %d rounds",
             virtual, elapsed, virtual / elapsed if elapsed > 0 else math.inf, schedule.round,
         )  # fmt: skip
         stop.wait(0.3)  # the last grant reaches everyone before the session closes
     return 0
+
+
+def _wait_for_participants(session: zenoh.Session, ns: str, config: ClockConfig, stop: threading.Event) -> None:
+    """Until every participant's token is on the bus; HilError naming those missing after the timeout."""
+    deadline = time.monotonic() + config.join_timeout_s
+    wanted = {participant_key(ns, p) for p in config.participants}
+    while not stop.is_set():
+        replies = session.liveliness().get(participant_key(ns, "*"), timeout=0.5)
+        joined = {str(r.ok.key_expr) for r in replies if r.ok}
+        if wanted <= joined:
+            return
+        if time.monotonic() > deadline:
+            missing = sorted(p for p in config.participants if participant_key(ns, p) not in joined)
+            raise HilError(f"participants did not join within {config.join_timeout_s:.0f} s: {', '.join(missing)}")
+        stop.wait(0.05)
 
 
 def _clock_payload(sec: int, nanosec: int) -> bytes:
