@@ -121,8 +121,9 @@ def test_a_recorder_killed_mid_run_keeps_every_complete_chunk(processes: Process
     # the two recorders start moments apart, and the emulator learns of each subscription on its own
     first = next(i for i, d in enumerate(joints) if d in position)
     assert first < 300  # 0.3 s at 1 kHz
-    start = position[joints[first]]
-    survived = joints[first:]
+    settled = first + 300  # and both have every sample from 0.3 s later on (before, one may still miss some)
+    start = position[joints[settled]]
+    survived = joints[settled:]
     assert everything[start : start + len(survived)] == survived  # what survived is exactly what was recorded
     lost_s = (killed_at - max(t for _, t, _ in recovered)) * 1e-9
     assert len(joints) > 3000 and lost_s < 1.0  # at most the chunk in memory: 256 KiB, under a second here
