@@ -77,8 +77,8 @@ class SeqPublisher:
     def _put(self, sample: tuple[bytes, bytes]) -> None:
         self._pub.put(sample[0], attachment=sample[1])
 
-    def put(self, msg: object, command_seq: int = -1) -> None:
-        self.put_raw(self._codec.encode(msg), command_seq)
+    def put(self, msg: object, command_seq: int = -1, at_ns: int | None = None) -> None:
+        self.put_raw(self._codec.encode(msg), command_seq, at_ns)
 
     def put_raw(self, payload: bytes, command_seq: int = -1, at_ns: int | None = None) -> None:
         """Publish `payload`; in virtual time stamped as published at `at_ns` (default: now)."""

@@ -180,10 +180,10 @@ class SimClock(Clock):
         self._grants: list[Grant] = []
         self._received: dict[str, int] = {}
         self._listens: list[zenoh.KeyExpr] = []
+        self._listened_keys: dict[str, bool] = {}
         self._tracked: list[Counted] = []
         self.grant: Grant | None = None
         """The grant being run; None before the first."""
-        self.ended = False
         self._ready_pub = session.declare_publisher(
             ready_key(ns, name), congestion_control=zenoh.CongestionControl.BLOCK
         )
@@ -204,6 +204,7 @@ class SimClock(Clock):
     def listen(self, key_exprs: Iterable[str]) -> None:
         """Key expressions whose samples this participant must have before it takes a grant."""
         self._listens += [zenoh.KeyExpr(k) for k in key_exprs]
+        self._listened_keys.clear()
 
     def track(self, publisher: Counted) -> None:
         self._tracked.append(publisher)
@@ -243,17 +244,17 @@ class SimClock(Clock):
             published[pub.key] = published.get(pub.key, 0) + pub.seq
         self._ready_pub.put(Ready(self.grant.round, self.name, published, self._next_ns).encode())
 
-    def _complete(self, grant: Grant) -> bool:
-        for key, n in grant.expected.items():
-            if self._received.get(key, 0) < n and any(e.intersects(zenoh.KeyExpr(key)) for e in self._listens):
-                return False
-        return True
+    def _listened(self, key: str) -> bool:
+        if key not in self._listened_keys:
+            self._listened_keys[key] = any(e.intersects(zenoh.KeyExpr(key)) for e in self._listens)
+        return self._listened_keys[key]
 
     def _missing(self, grant: Grant) -> dict[str, int]:
+        """Samples of the grant's rounds not here yet, on the keys listened to."""
         return {
             k: n - self._received.get(k, 0)
             for k, n in grant.expected.items()
-            if self._received.get(k, 0) < n and any(e.intersects(zenoh.KeyExpr(k)) for e in self._listens)
+            if self._received.get(k, 0) < n and self._listened(k)
         }
 
     def step(self, next_ns: int | None) -> Grant | None:
@@ -271,7 +272,7 @@ class SimClock(Clock):
                     return None
                 if self._grants:
                     self._waiting_for = self._grants[0].expected  # before the check: no wake-up is lost
-                    if self._complete(self._grants[0]):
+                    if not self._missing(self._grants[0]):
                         self._waiting_for = None
                         break
                 self._lock.wait(0.05)
@@ -281,7 +282,6 @@ class SimClock(Clock):
                     warned = time.monotonic() + BARRIER_WARN_S
             self.grant = self._grants.pop(0)
             if self.grant.end:
-                self.ended = True
                 self._stop.set()
                 return None
         for callback in self._on_round:

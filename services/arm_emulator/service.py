@@ -141,28 +141,29 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
 
     arrived = threading.Event()  # wakes a sampling-on-reach loop as soon as a command comes
 
-    def receive(command: tuple[bytes, bytes | None]) -> None:
-        inbox.append((wall.now_ns() if sim is None else 0, *command))
-        arrived.set()
-        if sim is not None:
-            sim.received(keys.command)
-
-    injected = Deliverer(config.inject_commands, receive) if config.inject_commands.active else None
-
-    def on_command(sample: zenoh.Sample) -> None:
-        if injected is None:
-            receive(payload_of(sample))
-        else:
-            injected.push(payload_of(sample))
-
     def on_description_query(query: zenoh.Query) -> None:
         query.reply(keys.robot_description, description)
 
     with open_session(bus) as session:
-        wall = clock = clock or open_clock(bus, session, NAME, stop)
+        clock = clock or open_clock(bus, session, NAME, stop)
         sim = clock if isinstance(clock, SimClock) else None
         if sim is not None and (config.inject_state.active or config.inject_commands.active):
             raise ConfigError("inject", "bus faults run on the wall clock: not with --clock sim")
+
+        def receive(command: tuple[bytes, bytes | None]) -> None:
+            inbox.append((clock.now_ns() if sim is None else 0, *command))  # in virtual time, the round says when
+            arrived.set()
+            if sim is not None:
+                sim.received(keys.command)
+
+        injected = Deliverer(config.inject_commands, receive) if config.inject_commands.active else None
+
+        def on_command(sample: zenoh.Sample) -> None:
+            if injected is None:
+                receive(payload_of(sample))
+            else:
+                injected.push(payload_of(sample))
+
         faults = FaultReporter(session, keys, NAME, log, clock)
         pub_joints = SeqPublisher(session, keys.joints, MsgType.JOINT_STATE, config.inject_state, clock)
         pub_pose = SeqPublisher(session, keys.ee_pose, MsgType.POSE_STAMPED, config.inject_state, clock)
@@ -306,7 +307,7 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
                 sample(now)
                 q = motion.position(now)
                 if tf_period and now >= t_tf:
-                    pub_tf.put_raw(codec(MsgType.TF).encode(tf_message(now, links, nominal.link_poses(q))), -1, now)
+                    pub_tf.put(tf_message(now, links, nominal.link_poses(q)), -1, now)
                     t_tf = max(t_tf + tf_period, now)
                 if now >= t_description:
                     pub_description.put_raw(description, -1, now)

@@ -143,67 +143,18 @@ def config_from_args(args: argparse.Namespace) -> ControllerConfig:
 
 
 class Newest:
-    """The newest payload on a key, held in a Zenoh ring of one: no Python runs per sample.
+    """The newest payload on one key, as the control loop takes it: `poll` and `forget` per kind."""
 
-    In virtual time a callback keeps the samples instead, each noted for the clock's rounds, and the
-    newest is the newest stamped at or before the time granted (the trajectory publishes ahead);
-    `also` is called with each sample's payload and attachment (the pose matcher).
-    """
-
-    def __init__(
-        self,
-        session: zenoh.Session,
-        key: str,
-        clock: Clock,
-        also: Callable[[bytes, bytes | None], None] | None = None,
-    ) -> None:
-        self.payload: bytes | None = None
-        self._clock = clock
-        self._key = key
-        if isinstance(clock, SimClock):
-            sim = clock
-            self._held: deque[tuple[int, int, bytes, bytes | None]] = deque(maxlen=HELD)  # index, stamp, sample
-            self._count = self._fed = self._fresh_from = 0
-
-            self._lock = threading.Lock()
-
-            def on_sample(sample: zenoh.Sample) -> None:
-                payload, attachment = payload_of(sample)
-                with self._lock:
-                    self._held.append((self._count, header_stamp_ns(payload) or 0, payload, attachment))
-                    self._count += 1
-                sim.received(key)
-
-            def feed() -> None:  # what this round may see, to the matcher, in order
-                visible = sim.visible(key)
-                if also is not None and visible > self._fed:
-                    with self._lock:
-                        first = self._held[0][0] if self._held else 0  # indices are consecutive
-                        new = list(itertools.islice(self._held, max(self._fed - first, 0), max(visible - first, 0)))
-                    for _, _, payload, attachment in new:
-                        also(payload, attachment)
-                self._fed = max(self._fed, visible)
-
-            self._callback = session.declare_subscriber(key, on_sample)
-            sim.on_round(feed)
-        else:
-            self._ring = session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
-            self._also = session.declare_subscriber(key, lambda s: also(*payload_of(s))) if also else None
+    payload: bytes | None = None
+    _clock: Clock
 
     def poll(self) -> bytes | None:
         """The newest payload received so far, or None if none has arrived."""
-        if isinstance(self._clock, SimClock):
-            now, visible = self._clock.now_ns(), self._clock.visible(self._key)
-            with self._lock:
-                for index, stamp, payload, _ in reversed(self._held):
-                    if self._fresh_from <= index < visible and stamp <= now:
-                        self.payload = payload
-                        break
-            return self.payload
-        sample = self._ring.try_recv()
-        if sample is not None:
-            self.payload = sample.payload.to_bytes()
-        return self.payload
+        raise NotImplementedError
+
+    def forget(self) -> None:
+        """Drop what is held, so that only what arrives from now on counts."""
+        raise NotImplementedError
 
     def wait(self, stop: threading.Event, poll_s: float = 0.005) -> bytes | None:
         """The newest payload, waiting for the first one; None if stopped first."""
@@ -214,12 +165,95 @@ class Newest:
 
     def wait_next(self, stop: threading.Event) -> bytes | None:
         """The first payload to arrive from now on (what is held may come from a publisher that is gone)."""
-        if isinstance(self._clock, SimClock):
-            self._fresh_from = self._clock.visible(self._key)
-        else:
-            self._ring.try_recv()
-        self.payload = None
+        self.forget()
         return self.wait(stop)
+
+
+class RingNewest(Newest):
+    """Held in a Zenoh ring of one: no Python runs per sample. `also` is called with each sample's
+    payload and attachment (the pose matcher)."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        clock: Clock,
+        also: Callable[[bytes, bytes | None], None] | None = None,
+    ) -> None:
+        self._clock = clock
+        self._ring = session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+        self._also = session.declare_subscriber(key, lambda s: also(*payload_of(s))) if also else None
+
+    def poll(self) -> bytes | None:
+        sample = self._ring.try_recv()
+        if sample is not None:
+            self.payload = sample.payload.to_bytes()
+        return self.payload
+
+    def forget(self) -> None:
+        self._ring.try_recv()
+        self.payload = None
+
+
+class VirtualNewest(Newest):
+    """In virtual time: a callback keeps the samples, each noted for the clock's rounds; the
+    newest is the newest published before this round and stamped at or before the time granted (the
+    trajectory publishes ahead); `also` gets the samples a round may see, at its start, in order."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        clock: SimClock,
+        also: Callable[[bytes, bytes | None], None] | None = None,
+    ) -> None:
+        self._clock = self._sim = clock
+        self._key = key
+        self._also_fn = also
+        self._held: deque[tuple[int, int, bytes, bytes | None]] = deque(maxlen=HELD)  # index, stamp, sample
+        self._count = self._fed = self._fresh_from = 0
+        self._lock = threading.Lock()
+        self._callback = session.declare_subscriber(key, self._on_sample)
+        clock.on_round(self._feed)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        payload, attachment = payload_of(sample)
+        with self._lock:
+            self._held.append((self._count, header_stamp_ns(payload) or 0, payload, attachment))
+            self._count += 1
+        self._sim.received(self._key)
+
+    def _feed(self) -> None:
+        visible = self._sim.visible(self._key)
+        if self._also_fn is not None and visible > self._fed:
+            with self._lock:
+                first = self._held[0][0] if self._held else 0  # indices are consecutive
+                new = list(itertools.islice(self._held, max(self._fed - first, 0), max(visible - first, 0)))
+            for _, _, payload, attachment in new:
+                self._also_fn(payload, attachment)
+        self._fed = max(self._fed, visible)
+
+    def poll(self) -> bytes | None:
+        now, visible = self._sim.now_ns(), self._sim.visible(self._key)
+        with self._lock:
+            for index, stamp, payload, _ in reversed(self._held):
+                if self._fresh_from <= index < visible and stamp <= now:
+                    self.payload = payload
+                    break
+        return self.payload
+
+    def forget(self) -> None:
+        self._fresh_from = self._sim.visible(self._key)
+        self.payload = None
+
+
+def newest(
+    session: zenoh.Session, key: str, clock: Clock, also: Callable[[bytes, bytes | None], None] | None = None
+) -> Newest:
+    """The newest payload on `key`, on the clock's terms."""
+    if isinstance(clock, SimClock):
+        return VirtualNewest(session, key, clock, also)
+    return RingNewest(session, key, clock, also)
 
 
 HELD = 4096
@@ -267,9 +301,9 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
         pub_command = SeqPublisher(session, keys.command, MsgType.JOINT_STATE, clock=clock)
         command_out = joint_state_layout(arm.joint_names, with_velocity=False)
         pub_status = SeqPublisher(session, keys.status, MsgType.CONTROLLER_STATUS, clock=clock)
-        reference = Newest(session, keys.reference_pose, clock)
-        joints = Newest(session, keys.joints, clock, matcher.on_joints if config.match == "settle" else None)
-        pose = Newest(session, keys.ee_pose, clock, matcher.on_pose)
+        reference = newest(session, keys.reference_pose, clock)
+        joints = newest(session, keys.joints, clock, matcher.on_joints if config.match == "settle" else None)
+        pose = newest(session, keys.ee_pose, clock, matcher.on_pose)
         _token = session.liveliness().declare_token(keys.alive(NAME))
         if isinstance(clock, SimClock):
             clock.listen([keys.reference_pose, keys.joints, keys.ee_pose])
