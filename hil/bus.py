@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import json
 import logging
+import math
 import re
 import struct
 import threading
@@ -55,10 +56,15 @@ class BusConfig:
     """With `tls`: the certificate presented, whose Common Name the router's access control knows."""
     clock: str = "real"
     """`real` (the wall clock) or `sim` (virtual time granted by `hil clock`, see `hil.simtime`)."""
+    sim_delay_s: float = 0.0
+    """With the `sim` clock: the virtual time a sample takes from one end of the control loop to the
+    other (controller to arm, arm to controller), s. The wall clock has the real one."""
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
             raise ConfigError("clock", f"must be one of {', '.join(CLOCKS)}, got {self.clock!r}")
+        if not (math.isfinite(self.sim_delay_s) and 0.0 <= self.sim_delay_s <= 0.1):
+            raise ConfigError("sim_delay", f"must be within [0, 0.1] s, got {self.sim_delay_s}")
         if self.mode not in MODES:
             raise ConfigError("mode", f"must be one of {', '.join(MODES)}, got {self.mode!r}")
         if not _NS.fullmatch(self.ns):
@@ -194,6 +200,13 @@ def add_bus_arguments(parser: argparse.ArgumentParser, mode: str = "peer") -> No
         help="the wall clock, or virtual time granted by `hil clock` on this namespace (default %(default)s)",
     )
     group.add_argument(
+        "--sim-delay",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="with --clock sim: virtual time a sample takes between the controller and the arm, s (default 0)",
+    )
+    group.add_argument(
         "--tls",
         metavar="DIR",
         help="mutual TLS with the certificates in DIR (`hil certs`); a router also enforces access control",
@@ -224,6 +237,7 @@ def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
         tls=args.tls,
         identity=args.identity or default_identity(args.command),
         clock=args.clock,
+        sim_delay_s=args.sim_delay,
     )
 
 

@@ -18,7 +18,7 @@ from hil.codec import MsgType, codec
 from hil.injection import Deliverer, Injection
 from hil.keys import Keys
 from hil.messages import fault
-from hil.simtime import SimClock
+from hil.simtime import PairClock, SimClock
 
 __all__ = ["FaultReporter", "SeqPublisher", "open_clock", "payload_of", "setup_logging", "stop_on_signals"]
 
@@ -106,7 +106,7 @@ class FaultReporter:
 
     def report(self, t_ns: int, key: str, code: str, reason: str, command_seq: int = -1) -> None:
         self.count += 1
-        self._pub.put(fault(t_ns, self.source, key, code, reason, command_seq))
+        self._pub.put(fault(t_ns, self.source, key, code, reason, command_seq), at_ns=t_ns)
         now = time.monotonic()
         if now - self._last_logged.get(code, -1.0) >= 1.0:
             more = self._suppressed.pop(code, 0)
@@ -124,9 +124,18 @@ def payload_of(sample: Any) -> tuple[bytes, bytes | None]:
 
 
 def open_clock(
-    bus: BusConfig, session: zenoh.Session, name: str, stop: threading.Event, observer: bool = False
+    bus: BusConfig,
+    session: zenoh.Session,
+    name: str,
+    stop: threading.Event,
+    observer: bool = False,
+    peer: str | None = None,
+    leads: bool = False,
 ) -> Clock:
-    """The clock `bus.clock` names: the wall clock, or this process's side of the virtual one."""
+    """The clock `bus.clock` names: the wall clock, or this process's side of the virtual one (with
+    `peer`: one end of the control loop, handing the turn to the other end; see `PairClock`)."""
     if bus.clock == "sim":
+        if peer is not None:
+            return PairClock(session, bus.ns, name, peer, leads, stop, round(bus.sim_delay_s * 1e9))
         return SimClock(session, bus.ns, name, stop, observer)
     return RealClock()

@@ -28,14 +28,18 @@ from hil.clock import Clock
 from hil.errors import HilError
 
 __all__ = [
+    "PAIR_WINDOW_NS",
     "SIM_EPOCH_NS",
     "Grant",
+    "PairClock",
     "Ready",
     "Schedule",
     "SimClock",
+    "Turn",
     "grant_key",
     "participant_key",
     "ready_key",
+    "turn_key",
 ]
 
 SIM_EPOCH_NS: Final = 1_000_000_000 * 1_000_000_000
@@ -44,6 +48,10 @@ BARRIER_WARN_S: Final = 5.0
 """A round whose samples have not all come within this much real time is reported, with what is missing."""
 MAX_DELTA_ROUNDS: Final = 10_000
 """Rounds at one instant before the owner gives up: the participants keep reacting to each other."""
+PAIR_WINDOW_NS: Final = 250_000_000
+"""Virtual time the controller and the arm run per round of the owner, handing the turn to each other
+within it. Shorter than the trajectory's lookahead, so every reference due in a round was published
+in a round before it."""
 
 
 def _sync(ns: str) -> str:
@@ -56,6 +64,11 @@ def grant_key(ns: str) -> str:
 
 def ready_key(ns: str, name: str) -> str:
     return f"{_sync(ns)}/ready/{name}"
+
+
+def turn_key(ns: str, name: str) -> str:
+    """Where one end of the control loop is handed the turn by the other (`PairClock`)."""
+    return f"{_sync(ns)}/turn/{name}"
 
 
 def participant_key(ns: str, name: str) -> str:
@@ -139,6 +152,7 @@ class Schedule:
         dues = [r.next_ns for r in self._ready.values() if r.next_ns is not None]
         self._ready = {}
         self.round += 1
+        previous = self.t_ns
         due = min(dues) if dues else self.t_ns + self.idle_step_ns
         if due <= self.t_ns and changed:  # asked for: someone may react to it at this same instant
             self._deltas += 1
@@ -148,6 +162,9 @@ class Schedule:
             self._deltas = 0
             self.t_ns = max(self.t_ns + 1, due)
         if self.until_ns is not None and self.t_ns > self.until_ns:
+            if previous < self.until_ns:  # the time up to the end is still run
+                self.t_ns = self.until_ns
+                return Grant(self.round, self.t_ns, published)
             return Grant(self.round, self.until_ns, published, end=True)
         return Grant(self.round, self.t_ns, published)
 
@@ -168,6 +185,8 @@ class SimClock(Clock):
     """
 
     virtual = True
+    delay_ns = 0
+    """Virtual time a sample takes to reach this participant (`PairClock`: from the other end)."""
 
     def __init__(
         self, session: zenoh.Session, ns: str, name: str, stop: threading.Event, observer: bool = False
@@ -249,11 +268,11 @@ class SimClock(Clock):
             self._listened_keys[key] = any(e.intersects(zenoh.KeyExpr(key)) for e in self._listens)
         return self._listened_keys[key]
 
-    def _missing(self, grant: Grant) -> dict[str, int]:
-        """Samples of the grant's rounds not here yet, on the keys listened to."""
+    def _missing(self, expected: dict[str, int]) -> dict[str, int]:
+        """Samples of those `expected` (per key) not here yet, on the keys listened to."""
         return {
             k: n - self._received.get(k, 0)
-            for k, n in grant.expected.items()
+            for k, n in expected.items()
             if self._received.get(k, 0) < n and self._listened(k)
         }
 
@@ -272,13 +291,13 @@ class SimClock(Clock):
                     return None
                 if self._grants:
                     self._waiting_for = self._grants[0].expected  # before the check: no wake-up is lost
-                    if not self._missing(self._grants[0]):
+                    if not self._missing(self._grants[0].expected):
                         self._waiting_for = None
                         break
                 self._lock.wait(0.05)
                 if time.monotonic() > warned and self._grants:
                     waiting = self._grants[0]
-                    self._log.warning("round %d waits for samples: %s", waiting.round, self._missing(waiting))
+                    self._log.warning("round %d waits for samples: %s", waiting.round, self._missing(waiting.expected))
                     warned = time.monotonic() + BARRIER_WARN_S
             self.grant = self._grants.pop(0)
             if self.grant.end:
@@ -315,3 +334,163 @@ class SimClock(Clock):
 
     def urge(self) -> None:
         self._urged = True
+
+
+@dataclass(frozen=True)
+class Turn:
+    """The control loop's turn, handed from one end to the other within round `round`: the sender has
+    run up to `t_ns` and published `published` samples per key by then. From the controller, also
+    how far the arm may run (`until_ns`, when the controller wakes up anyway) and whether it waits for
+    an acknowledgement (else for any state sample)."""
+
+    round: int
+    t_ns: int
+    published: dict[str, int]
+    until_ns: int = 0
+    on_ack: bool = True
+
+    def encode(self) -> bytes:
+        d = {"round": self.round, "t": self.t_ns, "published": self.published, "until": self.until_ns}
+        return json.dumps({**d, "ack": self.on_ack}).encode()
+
+    @classmethod
+    def decode(cls, data: bytes) -> Turn:
+        d = json.loads(data)
+        published = {str(k): int(v) for k, v in d["published"].items()}
+        return cls(int(d["round"]), int(d["t"]), published, int(d["until"]), bool(d["ack"]))
+
+
+class PairClock(SimClock):
+    """Virtual time for the two ends of the control loop, the controller (`leads`) and the arm.
+
+    A probe is a command and the pose that answers it; a round through the owner for each would cost
+    two more trips over the bus. So within each round of the owner (`PAIR_WINDOW_NS` of virtual time)
+    the two hand a turn to each other directly: only one of them runs at a time, and it hands over
+    with the count of samples it published, so the other sees exactly those, however fast the bus is.
+    The controller runs until it waits (for a pose, a reference, a period); the arm then runs up to
+    the controller's wake-up, or until it has published the pose the controller waits for, and
+    hands back. Neither publishes anything the other could see late, so the run is still the same to
+    the byte; the owner's rounds keep the trajectory and the recorder in step.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        ns: str,
+        name: str,
+        peer: str,
+        leads: bool,
+        stop: threading.Event,
+        delay_ns: int = 0,
+    ) -> None:
+        super().__init__(session, ns, name, stop)
+        self.leads = leads
+        self.local_ns = 0
+        """Where this end has run to (within the round granted)."""
+        self.delay_ns = delay_ns
+        self.acknowledged = True
+        """The controller's waits end with the arm's acknowledgement (False: with any state sample)."""
+        self._turns: list[Turn] = []
+        self._seen: dict[str, int] = {}
+        self._turn_pub = session.declare_publisher(turn_key(ns, peer), congestion_control=zenoh.CongestionControl.BLOCK)
+        self._turn_sub = session.declare_subscriber(turn_key(ns, name), self._on_turn)
+
+    def _on_turn(self, sample: zenoh.Sample) -> None:
+        turn = Turn.decode(sample.payload.to_bytes())
+        with self._lock:
+            self._turns.append(turn)
+            self._lock.notify_all()
+
+    def _begin(self) -> Grant | None:
+        if self.grant is None and self.step(None) is not None:
+            assert self.grant is not None
+            self.local_ns = self.grant.t_ns
+        return self.grant
+
+    def _end_round(self) -> bool:
+        """Report the round done once this end has run all of it; False when time has ended."""
+        assert self.grant is not None
+        return self.step(self.grant.t_ns + PAIR_WINDOW_NS) is not None
+
+    def _hand_over(self, until_ns: int = 0) -> None:
+        assert self.grant is not None
+        published: dict[str, int] = {}
+        for pub in self._tracked:
+            published[pub.key] = published.get(pub.key, 0) + pub.seq
+        self._turn_pub.put(Turn(self.grant.round, self.local_ns, published, until_ns, self.acknowledged).encode())
+
+    def _take_over(self) -> Turn | None:
+        """The other end's turn, once every sample it counts has come; None when stopped."""
+        with self._lock:
+            while not self._stop.is_set():
+                if self._turns:
+                    self._waiting_for = self._turns[0].published
+                    if not self._missing(self._turns[0].published):
+                        self._waiting_for = None
+                        turn = self._turns.pop(0)
+                        break
+                self._lock.wait(0.05)
+            else:
+                return None
+        self.local_ns = turn.t_ns
+        self._seen.update(turn.published)
+        for callback in self._on_round:
+            callback()
+        return turn
+
+    def visible(self, key: str) -> int:
+        return max(super().visible(key), self._seen.get(key, 0))
+
+    # The controller's side
+
+    def _run_until(self, deadline_ns: int, event: threading.Event | None) -> bool:
+        """Let the arm run until `event` is set or `deadline_ns`; True if stopped or time has ended."""
+        if self._begin() is None:
+            return True
+        while event is None or not event.is_set():
+            if self.local_ns >= deadline_ns:
+                return False
+            assert self.grant is not None
+            if self.local_ns >= self.grant.t_ns:
+                if not self._end_round():
+                    return True
+                continue
+            self._hand_over(min(deadline_ns, self.grant.t_ns))
+            if self._take_over() is None:
+                return True
+        return False
+
+    def now_ns(self) -> int:
+        self._begin()
+        return self.local_ns
+
+    def sleep_until(self, t_ns: int, stop: threading.Event) -> bool:
+        return self._run_until(t_ns, None) or stop.is_set()
+
+    def wait_for(self, event: threading.Event, timeout_s: float) -> bool:
+        self._run_until(self.now_ns() + round(timeout_s * 1e9), event)
+        return event.is_set()
+
+    def idle(self, stop: threading.Event, poll_s: float) -> bool:
+        return self._run_until(self.now_ns() + round(poll_s * 1e9), None) or stop.is_set()
+
+    def urge(self) -> None:
+        pass  # the turn goes to the other end whenever this one waits
+
+    # The arm's side
+
+    def take_turn(self) -> Turn | None:
+        """The controller's turn: the commands it counts are here; run up to its `until_ns` at most,
+        then `give_turn`. None when time has ended or on stop."""
+        if self._begin() is None:
+            return None
+        assert self.grant is not None
+        while self.local_ns >= self.grant.t_ns:
+            if not self._end_round():
+                return None
+        return self._take_over()
+
+    def give_turn(self, t_ns: int) -> None:
+        """Hand the turn back, having run up to `t_ns`."""
+        self.local_ns = t_ns
+        self._hand_over()

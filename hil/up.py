@@ -98,6 +98,8 @@ class Plan:
     """`real`, or `sim`: every service in virtual time granted by `hil clock` (`hil.simtime`)."""
     duration_s: float | None = None
     """With the `sim` clock: the virtual seconds the clock grants."""
+    sim_delay_s: float = 0.0
+    """With the `sim` clock: the virtual time a sample takes between the controller and the arm."""
     emulator_state: str | None = None
     """The emulator's state file, so a restarted emulator holds the arm where it was."""
     tls: str | None = None
@@ -137,7 +139,7 @@ def service_argv(name: str, plan: Plan) -> list[str]:
         bus += ["--listen", plan.peer_listen]
     bus += keys
     if plan.clock != "real":
-        bus += ["--clock", plan.clock]
+        bus += ["--clock", plan.clock, "--sim-delay", f"{plan.sim_delay_s:g}"]
     if name == "clock":
         duration = ["--duration", f"{plan.duration_s:g}"] if plan.duration_s else []
         return ["clock", *bus, "--participants", ",".join(SIM_PARTICIPANTS), *duration]
@@ -222,6 +224,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="real",
         help="the wall clock, or virtual time in lockstep: as fast as the bus allows, the same run for the "
         "same seed (default %(default)s)",
+    )
+    parser.add_argument(
+        "--sim-delay",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="with --clock sim: virtual time a sample takes between the controller and the arm, s (default 0)",
     )
     parser.add_argument(
         "--recorder-standby",
@@ -639,6 +648,7 @@ def run(args: argparse.Namespace) -> int:
         tls=str(Path(args.tls).resolve()) if args.tls else None,
         clock=args.clock,
         duration_s=args.duration,
+        sim_delay_s=args.sim_delay,
     )
     virtual = plan.clock == "sim"
     if virtual and (
@@ -660,7 +670,7 @@ def run(args: argparse.Namespace) -> int:
             tls_files(plan.tls, service)
     log_dir = record.with_name(record.stem + "-logs")
     log_dir.mkdir(parents=True, exist_ok=True)
-    if plan.arm == "emulator":  # where a restarted emulator finds the arm; none from an earlier run
+    if plan.arm == "emulator" and not virtual:  # where a restarted emulator finds the arm; none from before
         state = log_dir / "emulator-state.json"
         state.unlink(missing_ok=True)
         plan = dataclasses.replace(plan, emulator_state=str(state))

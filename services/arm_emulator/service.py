@@ -34,7 +34,7 @@ from hil.messages import (
 )
 from hil.robot import ArmSpec, read_urdf
 from hil.runtime import FaultReporter, SeqPublisher, open_clock, payload_of, setup_logging
-from hil.simtime import SimClock
+from hil.simtime import PairClock, Turn
 from services.arm_emulator.model import Motion, PoseSensor, Vector, limit_step, true_kinematics
 from services.arm_emulator.profile import PROFILES, EmulatorProfile, load_profile
 
@@ -145,8 +145,8 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
         query.reply(keys.robot_description, description)
 
     with open_session(bus) as session:
-        clock = clock or open_clock(bus, session, NAME, stop)
-        sim = clock if isinstance(clock, SimClock) else None
+        clock = clock or open_clock(bus, session, NAME, stop, peer="controller")
+        sim = clock if isinstance(clock, PairClock) else None
         if sim is not None and (config.inject_state.active or config.inject_commands.active):
             raise ConfigError("inject", "bus faults run on the wall clock: not with --clock sim")
 
@@ -282,19 +282,20 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
                 poses.append((now + sensor_latency_ns, pose_out.encode(now, np.concatenate(measured)), reached))
             publish_poses(now)
             pub_joints.put_raw(joints_out.encode(now, np.concatenate((q, motion.velocity(now)))), reached, now)
+            state_times.append(now)
             truth_pose = np.concatenate((oMee.translation, quat_xyzw(oMee.rotation)))
             pub_truth.put_raw(pose_out.encode(now, truth_pose), reached, now)
 
-        pub_pose_ack = [-1]
+        acked = [-1, 0]  # the newest command a pose has acknowledged, and when that pose was published
+        state_times: deque[int] = deque(maxlen=1024)  # when the latest joint states were published
 
         def publish_poses(now: int) -> None:
             """The measured poses whose sensor latency has passed by `now`."""
             while poses and poses[0][0] <= now:
                 due, payload, reached = poses.popleft()
                 pub_pose.put_raw(payload, reached, due)
-                if reached != pub_pose_ack[0]:
-                    pub_pose_ack[0] = reached
-                    clock.urge()  # a controller waits for it: let it see it at this same instant
+                if reached != acked[0]:
+                    acked[:] = [reached, due]
 
         def run_due(now: int) -> int:
             """Everything due at `now`; the next time something is."""
@@ -324,18 +325,6 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
                 wake = min(wake, event) if event is not None else wake
             return wake
 
-        def next_acknowledgement(after: int) -> int | None:
-            """In virtual time: when the pose acknowledging the latest command is published, if it has not
-            been (what a controller waits for); None if it has. The times between (the command taking
-            effect, the arm arriving) need no round of their own: no one waits for them."""
-            seq, reached = motion.reached_at()
-            if seq == pub_pose_ack[0] or seq < 0:
-                return None
-            sampled = max(reached, after + 1)
-            if not on_reach:  # the first sensor tick at or after it
-                sampled = t_tick + max(0, -(-(sampled - t_tick) // period)) * period
-            return sampled + sensor_latency_ns
-
         if sim is None:
             while not stop.is_set():
                 now = clock.now_ns()
@@ -345,21 +334,40 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
                 clock.sleep_until(wake, arrived if on_reach else stop)
                 arrived.clear()
         else:
-            # Virtual time: each round takes the commands published before it, as if they came at the
-            # time of the round they were published in, then runs everything due up to the time granted.
-            round_time = now = started
+            # Virtual time: the controller hands over the turn with the commands it sent at the time it
+            # hands over; the arm runs until the controller wakes up, or until what the controller waits
+            # for has been published and has had the bus delay to reach it, and hands the turn back.
+            d = sim.delay_ns
+
+            def waited_for(turn: Turn, latest: int) -> int | None:
+                """When the first sample the controller waits for was published after what it has seen, if
+                one was: the pose acknowledging the latest command, or (not `turn.on_ack`) a joint state."""
+                seen = turn.t_ns - d
+                if turn.on_ack:
+                    return acked[1] if latest >= 0 and acked[0] == latest and acked[1] > seen else None
+                return next((t for t in state_times if t > seen), None)
+
+            now = started
             accepted = 0
-            while not stop.is_set():
-                granted = sim.now_ns()
+            while (turn := sim.take_turn()) is not None:
+                arrival = turn.t_ns + d  # every command was sent at the turn's time
+                if accepted < sim.visible(keys.command):
+                    while (wake := run_due(now)) <= arrival:
+                        now = wake
                 while accepted < sim.visible(keys.command):
                     _, payload, attachment = inbox.popleft()
-                    accept(round_time, payload, attachment)
+                    accept(arrival, payload, attachment)
                     accepted += 1
-                while (wake := run_due(now)) <= granted:
+                latest = motion.reached_at()[0]
+                until = turn.until_ns
+                while True:
+                    wake = run_due(now)
+                    if (published := waited_for(turn, latest)) is not None:
+                        until = min(until, published + d)
+                    if wake > until:
+                        break
                     now = wake
-                round_time = granted
-                if sim.step(next_acknowledgement(granted)) is None:
-                    break
+                sim.give_turn(until)
         log.info(
             "stopping after %d samples, %d commands applied, %d faults", pub_joints.seq, motion.applied, faults.count
         )

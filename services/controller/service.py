@@ -8,7 +8,6 @@ arm that gives none, by waiting for its joint state to settle at the target (`--
 from __future__ import annotations
 
 import argparse
-import itertools
 import math
 import threading
 import time
@@ -19,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
-from hil.bus import BusConfig, open_session
+from hil.bus import Attachment, BusConfig, open_session
 from hil.clock import Clock
 from hil.codec import MsgType, codec, header_stamp_ns
 from hil.errors import ConfigError, DecodeError, MessageError
@@ -34,7 +33,7 @@ from hil.messages import (
 from hil.robot import ArmSpec, read_urdf
 from hil.runtime import FaultReporter, SeqPublisher, open_clock, payload_of, setup_logging
 from hil.settings import override, read_settings
-from hil.simtime import SimClock
+from hil.simtime import PairClock, SimClock
 from services.controller.interface import Measurement, Vector
 from services.controller.matching import MATCHING, AckMatcher, Matcher, SettleMatcher
 from services.controller.registry import CONTROLLERS, DEFAULT_CONTROLLER, ControllerSettings, make_controller
@@ -196,9 +195,10 @@ class RingNewest(Newest):
 
 
 class VirtualNewest(Newest):
-    """In virtual time: a callback keeps the samples, each noted for the clock's rounds; the
-    newest is the newest published before this round and stamped at or before the time granted (the
-    trajectory publishes ahead); `also` gets the samples a round may see, at its start, in order."""
+    """In virtual time: a callback keeps the samples, each noted for the clock's rounds. A sample is due
+    once it has been handed over (`visible`), its stamp has come (the trajectory publishes ahead) and
+    the bus delay since it was published has passed; the newest is the newest due, and `also` gets
+    each sample once it is due, in order."""
 
     def __init__(
         self,
@@ -210,40 +210,55 @@ class VirtualNewest(Newest):
         self._clock = self._sim = clock
         self._key = key
         self._also_fn = also
-        self._held: deque[tuple[int, int, bytes, bytes | None]] = deque(maxlen=HELD)  # index, stamp, sample
-        self._count = self._fed = self._fresh_from = 0
+        self._held: deque[tuple[int, int, bytes, bytes | None]] = deque(maxlen=HELD)  # index, due, sample
+        self._count = self._fed = self._next = 0
         self._lock = threading.Lock()
         self._callback = session.declare_subscriber(key, self._on_sample)
         clock.on_round(self._feed)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         payload, attachment = payload_of(sample)
+        att = Attachment.from_bytes(attachment)
+        published = att.time_ns if att is not None and att.time_ns is not None else 0
+        due = max(header_stamp_ns(payload) or 0, published + self._sim.delay_ns)
         with self._lock:
-            self._held.append((self._count, header_stamp_ns(payload) or 0, payload, attachment))
+            self._held.append((self._count, due, payload, attachment))
             self._count += 1
         self._sim.received(self._key)
 
     def _feed(self) -> None:
-        visible = self._sim.visible(self._key)
-        if self._also_fn is not None and visible > self._fed:
-            with self._lock:
-                first = self._held[0][0] if self._held else 0  # indices are consecutive
-                new = list(itertools.islice(self._held, max(self._fed - first, 0), max(visible - first, 0)))
-            for _, _, payload, attachment in new:
-                self._also_fn(payload, attachment)
-        self._fed = max(self._fed, visible)
+        if self._also_fn is None:
+            return
+        now, visible = self._sim.now_ns(), self._sim.visible(self._key)
+        new = []
+        with self._lock:
+            first = self._held[0][0] if self._held else 0  # indices are consecutive
+            for i in range(max(self._fed, first), min(visible, first + len(self._held))):
+                if self._held[i - first][1] > now:
+                    break
+                new.append(self._held[i - first])
+                self._fed = i + 1
+        for _, _, payload, attachment in new:
+            self._also_fn(payload, attachment)
 
     def poll(self) -> bytes | None:
+        """Samples are taken in the order they were published, up to the first one not yet due."""
         now, visible = self._sim.now_ns(), self._sim.visible(self._key)
         with self._lock:
-            for index, stamp, payload, _ in reversed(self._held):
-                if self._fresh_from <= index < visible and stamp <= now:
+            if self._held:
+                first = self._held[0][0]
+                i = max(self._next, first) - first
+                while i < len(self._held):
+                    index, due, payload, _ = self._held[i]
+                    if index >= visible or due > now:
+                        break
                     self.payload = payload
-                    break
+                    i += 1
+                self._next = first + i
         return self.payload
 
     def forget(self) -> None:
-        self._fresh_from = self._sim.visible(self._key)
+        self._next = max(self._next, self._sim.visible(self._key))
         self.payload = None
 
 
@@ -296,7 +311,9 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
     joints_codec = codec(MsgType.JOINT_STATE)
 
     with open_session(bus) as session:
-        clock = clock or open_clock(bus, session, NAME, stop)
+        clock = clock or open_clock(bus, session, NAME, stop, peer="emulator", leads=True)
+        if isinstance(clock, PairClock):
+            clock.acknowledged = config.match == "ack"
         faults = FaultReporter(session, keys, NAME, log, clock)
         pub_command = SeqPublisher(session, keys.command, MsgType.JOINT_STATE, clock=clock)
         command_out = joint_state_layout(arm.joint_names, with_velocity=False)

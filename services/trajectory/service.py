@@ -15,7 +15,7 @@ from hil.codec import MsgType
 from hil.errors import ConfigError
 from hil.messages import pose_layout
 from hil.runtime import SeqPublisher, open_clock, setup_logging
-from hil.simtime import SimClock
+from hil.simtime import PAIR_WINDOW_NS, SimClock
 from services.trajectory.paths import load_scenario
 
 __all__ = ["TrajectoryConfig", "add_arguments", "config_from_args", "main"]
@@ -63,9 +63,10 @@ def config_from_args(args: argparse.Namespace) -> TrajectoryConfig:
     )
 
 
-LOOKAHEAD_NS = 200_000_000
+LOOKAHEAD_NS = 2 * PAIR_WINDOW_NS
 """In virtual time the path is published this far ahead of the time granted (each sample stamped and
-timed as when it is due), so a controller taking the newest reference at the time granted has it."""
+timed as when it is due), so a controller taking the newest reference at any time of the next round
+has it."""
 
 
 def main(config: TrajectoryConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
