@@ -35,6 +35,9 @@ __all__ = [
 DEFAULT_ROUTER: Final = "tcp/127.0.0.1:7447"
 MODES: Final = ("peer", "client", "router")
 CLOCKS: Final = ("real", "sim")
+SIM_DELAY_S: Final = 1e-3
+"""Virtual time a sample takes between the controller and the arm, by default: one cycle of KUKA FRI's
+fastest interface, and about what a hop through the Python services takes on the wall clock."""
 _RUST_LOCATION = re.compile(r"\s+at /\S+\.rs:\d+\.?")
 _NS = re.compile(r"[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*")
 
@@ -56,7 +59,7 @@ class BusConfig:
     """With `tls`: the certificate presented, whose Common Name the router's access control knows."""
     clock: str = "real"
     """`real` (the wall clock) or `sim` (virtual time granted by `hil clock`, see `hil.simtime`)."""
-    sim_delay_s: float = 0.0
+    sim_delay_s: float = SIM_DELAY_S
     """With the `sim` clock: the virtual time a sample takes from one end of the control loop to the
     other (controller to arm, arm to controller), s. The wall clock has the real one."""
 
@@ -202,9 +205,10 @@ def add_bus_arguments(parser: argparse.ArgumentParser, mode: str = "peer") -> No
     group.add_argument(
         "--sim-delay",
         type=float,
-        default=0.0,
+        default=SIM_DELAY_S,
         metavar="S",
-        help="with --clock sim: virtual time a sample takes between the controller and the arm, s (default 0)",
+        help="with --clock sim: virtual time a sample takes between the controller and the arm, s "
+        "(default %(default)s)",
     )
     group.add_argument(
         "--tls",

@@ -24,7 +24,7 @@ from typing import IO, Final
 import zenoh
 
 from hil import __version__, injection
-from hil.bus import DEFAULT_ROUTER, BusConfig, open_session
+from hil.bus import DEFAULT_ROUTER, SIM_DELAY_S, BusConfig, open_session
 from hil.codec import MsgType, codec, header_stamp_ns
 from hil.errors import ConfigError, DecodeError, HilError
 from hil.keys import DEFAULT_NS, Keys
@@ -98,7 +98,7 @@ class Plan:
     """`real`, or `sim`: every service in virtual time granted by `hil clock` (`hil.simtime`)."""
     duration_s: float | None = None
     """With the `sim` clock: the virtual seconds the clock grants."""
-    sim_delay_s: float = 0.0
+    sim_delay_s: float = SIM_DELAY_S
     """With the `sim` clock: the virtual time a sample takes between the controller and the arm."""
     emulator_state: str | None = None
     """The emulator's state file, so a restarted emulator holds the arm where it was."""
@@ -228,9 +228,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--sim-delay",
         type=float,
-        default=0.0,
+        default=SIM_DELAY_S,
         metavar="S",
-        help="with --clock sim: virtual time a sample takes between the controller and the arm, s (default 0)",
+        help="with --clock sim: virtual time a sample takes between the controller and the arm, s "
+        "(default %(default)s)",
     )
     parser.add_argument(
         "--recorder-standby",

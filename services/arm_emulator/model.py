@@ -72,6 +72,13 @@ class Motion:
             latency = max(0.0, self.rng.normal(a.latency_s, a.latency_jitter_s))
         return round(latency * 1e9)
 
+    def min_latency_ns(self) -> int:
+        """The shortest latency `latency_ns` can give: until then, a command arriving now moves nothing."""
+        a = self.actuation
+        if a.latency_jitter_s == 0.0:
+            return round(a.latency_s * 1e9)
+        return round((a.latency_s - a.latency_jitter_s) * 1e9) if a.latency_distribution == "uniform" else 0
+
     @property
     def last_target(self) -> Vector:
         """Where the latest command accepted so far sends the arm."""

@@ -349,6 +349,7 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
 
             now = started
             accepted = 0
+            min_latency = motion.min_latency_ns()
             while (turn := sim.take_turn()) is not None:
                 arrival = turn.t_ns + d  # every command was sent at the turn's time
                 if accepted < sim.visible(keys.command):
@@ -368,6 +369,11 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
                         break
                     now = wake
                 sim.give_turn(until)
+                # Until the earliest a command sent from now on could move the arm, its state does not
+                # depend on what the controller does next: run it while the controller computes.
+                horizon = until + d + min_latency
+                while (wake := run_due(now)) < horizon:
+                    now = wake
         log.info(
             "stopping after %d samples, %d commands applied, %d faults", pub_joints.seq, motion.applied, faults.count
         )
