@@ -29,10 +29,6 @@ class Clock:
         """Let time pass while waiting for input (`poll_s` of it); True if stopped."""
         raise NotImplementedError
 
-    def urge(self) -> None:
-        """What was just published may be reacted to at once: in virtual time, another round at this
-        instant before time moves on. Nothing on the wall clock."""
-
 
 class RealClock(Clock):
     def now_ns(self) -> int:

@@ -213,7 +213,7 @@ class SimClock(Clock):
         self._reported = -1
         self._next_ns: int | None = None
         self._on_round: list[Callable[[], None]] = []
-        self._urged = False
+        self._drains: list[Callable[[], None]] = []
         self._waiting_for: dict[str, int] | None = None
 
     def join(self) -> None:
@@ -227,6 +227,15 @@ class SimClock(Clock):
 
     def track(self, publisher: Counted) -> None:
         self._tracked.append(publisher)
+
+    def drained_by(self, drain: Callable[[], None]) -> None:
+        """A subscription whose samples wait in a channel until `drain`, called in the participant's
+        thread, takes them in (noting each with `received`): no Python runs on the bus's threads for
+        them, and no lock is handed over between threads per sample."""
+        self._drains.append(drain)
+
+    def _poll_s(self) -> float:
+        return 0.0005 if self._drains else 0.05  # a channel does not wake a waiter: look again soon
 
     def on_round(self, callback: Callable[[], None]) -> None:
         """Called in the participant's thread each time it takes a grant, before it runs the round."""
@@ -270,6 +279,8 @@ class SimClock(Clock):
 
     def _missing(self, expected: dict[str, int]) -> dict[str, int]:
         """Samples of those `expected` (per key) not here yet, on the keys listened to."""
+        for drain in self._drains:
+            drain()
         return {
             k: n - self._received.get(k, 0)
             for k, n in expected.items()
@@ -281,8 +292,7 @@ class SimClock(Clock):
         next grant once its samples are all here; None when stopped or time has ended."""
         with self._lock:
             if self.grant is not None and not self._observer:
-                self._next_ns = self.grant.t_ns if self._urged else next_ns
-                self._urged = False
+                self._next_ns = next_ns
                 self._reported = self.grant.round
                 self._send_ready()
             warned = time.monotonic() + BARRIER_WARN_S
@@ -294,7 +304,7 @@ class SimClock(Clock):
                     if not self._missing(self._grants[0].expected):
                         self._waiting_for = None
                         break
-                self._lock.wait(0.05)
+                self._lock.wait(self._poll_s())
                 if time.monotonic() > warned and self._grants:
                     waiting = self._grants[0]
                     self._log.warning("round %d waits for samples: %s", waiting.round, self._missing(waiting.expected))
@@ -331,9 +341,6 @@ class SimClock(Clock):
 
     def idle(self, stop: threading.Event, poll_s: float) -> bool:
         return self.step(self.now_ns() + round(poll_s * 1e9)) is None or stop.is_set()
-
-    def urge(self) -> None:
-        self._urged = True
 
 
 @dataclass(frozen=True)
@@ -392,7 +399,9 @@ class PairClock(SimClock):
         """The controller's waits end with the arm's acknowledgement (False: with any state sample)."""
         self._turns: list[Turn] = []
         self._seen: dict[str, int] = {}
-        self._turn_pub = session.declare_publisher(turn_key(ns, peer), congestion_control=zenoh.CongestionControl.BLOCK)
+        self._turn_pub = session.declare_publisher(
+            turn_key(ns, peer), congestion_control=zenoh.CongestionControl.BLOCK, express=True
+        )  # sent at once, not held for a batch: the other end waits for it
         self._turn_sub = session.declare_subscriber(turn_key(ns, name), self._on_turn)
 
     def _on_turn(self, sample: zenoh.Sample) -> None:
@@ -429,7 +438,7 @@ class PairClock(SimClock):
                         self._waiting_for = None
                         turn = self._turns.pop(0)
                         break
-                self._lock.wait(0.05)
+                self._lock.wait(self._poll_s())
             else:
                 return None
         self.local_ns = turn.t_ns
@@ -473,9 +482,6 @@ class PairClock(SimClock):
 
     def idle(self, stop: threading.Event, poll_s: float) -> bool:
         return self._run_until(self.now_ns() + round(poll_s * 1e9), None) or stop.is_set()
-
-    def urge(self) -> None:
-        pass  # the turn goes to the other end whenever this one waits
 
     # The arm's side
 

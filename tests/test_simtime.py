@@ -3,6 +3,7 @@ bus allows, and the same messages, to the byte, for the same seed."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import subprocess
 from collections import defaultdict
@@ -12,7 +13,7 @@ import pytest
 from mcap.reader import make_reader
 
 from hil.errors import HilError
-from hil.simtime import SIM_EPOCH_NS, Grant, Ready, Schedule
+from hil.simtime import SIM_EPOCH_NS, Grant, Ready, Schedule, Turn
 from tests.conftest import free_port, hil_command
 
 T0 = SIM_EPOCH_NS
@@ -46,6 +47,8 @@ def test_reports_of_another_round_or_a_stranger_are_ignored_and_time_ends() -> N
     assert s.on_ready(ready(0, "a", {}, T0 + 10), {}) == Grant(1, T0 + 10, {})
     assert s.on_ready(ready(1, "a", {}, T0 + 5), {}) == Grant(2, T0 + 11, {})  # a time already granted: next ns
     g = s.on_ready(ready(2, "a", {}, T0 + 5000), {})
+    assert g == Grant(3, T0 + 1000, {})  # past the end: the time up to it is still run
+    g = s.on_ready(ready(3, "a", {}, T0 + 5000), {})
     assert g is not None and g.end and g.t_ns == T0 + 1000
 
 
@@ -61,6 +64,8 @@ def test_grants_and_reports_round_trip_their_encoding() -> None:
     assert Grant.decode(g.encode()) == g
     r = Ready(7, "emulator", {"k": 1}, None)
     assert Ready.decode(r.encode()) == r
+    t = Turn(7, T0 + 5, {"k": 3}, until_ns=T0 + 9, on_ack=False)
+    assert Turn.decode(t.encode()) == t
 
 
 def sim_run(tmp_path: Path, name: str, seed: int, duration_s: float, *args: str) -> tuple[dict[str, object], Path]:
@@ -85,6 +90,13 @@ def payloads(record: Path) -> dict[str, list[bytes]]:
     return dict(by_topic)
 
 
+def command_gaps_ms(record: Path) -> list[float]:
+    """Virtual time between consecutive commands, from their log times (when they were published)."""
+    with open(record, "rb") as f:
+        times = [m.log_time for _, _, m in make_reader(f).iter_messages(topics=["/hil/iiwa14/command/joint_position"])]
+    return [(b - a) * 1e-6 for a, b in itertools.pairwise(times)]
+
+
 def test_two_runs_with_one_seed_give_the_same_messages_and_another_seed_does_not(tmp_path: Path) -> None:
     a, rec_a = sim_run(tmp_path, "a", 7, 4.0)
     b, rec_b = sim_run(tmp_path, "b", 7, 4.0)
@@ -107,3 +119,16 @@ def test_two_runs_with_one_seed_give_the_same_messages_and_another_seed_does_not
     assert analysed.returncode == 0, analysed.stderr
     report = json.loads((tmp_path / "analysis" / "a.json").read_text())
     assert report["rms_error_m"] == a["rms_error_m"] and report["recorded_messages"] == a["recorded_messages"]
+
+
+def test_the_bus_delay_separates_a_command_from_the_next_by_two_trips_and_the_latency(tmp_path: Path) -> None:
+    """A command reaches the arm `--sim-delay` after it is sent, moves it no sooner than the latency
+    (default profile: 1 ms, jitter 0.2 ms) after that, and its pose takes the delay again to come back:
+    no command follows another sooner than 2 d + 0.8 ms."""
+    fast, rec_fast = sim_run(tmp_path, "fast", 3, 3.0, "--sim-delay", "0")
+    slow, rec_slow = sim_run(tmp_path, "slow", 3, 3.0, "--sim-delay", "0.004")
+    gaps_fast, gaps_slow = command_gaps_ms(rec_fast), command_gaps_ms(rec_slow)
+    assert min(gaps_fast) >= 0.8 and min(gaps_slow) >= 8.8
+    assert sorted(gaps_fast)[len(gaps_fast) // 2] < 8.8  # without the delay, probes come faster than that
+    assert len(gaps_fast) > len(gaps_slow) > 30
+    assert fast["recorded_messages"]["hil/iiwa14/faults"] == slow["recorded_messages"]["hil/iiwa14/faults"] == 0

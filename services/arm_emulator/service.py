@@ -361,11 +361,11 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
                     accepted += 1
                 latest = motion.reached_at()[0]
                 until = turn.until_ns
-                while True:
+                while True:  # what the controller can see when it wakes up: published `d` before
                     wake = run_due(now)
                     if (published := waited_for(turn, latest)) is not None:
                         until = min(until, published + d)
-                    if wake > until:
+                    if wake > until - d:
                         break
                     now = wake
                 sim.give_turn(until)

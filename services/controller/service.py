@@ -195,7 +195,7 @@ class RingNewest(Newest):
 
 
 class VirtualNewest(Newest):
-    """In virtual time: a callback keeps the samples, each noted for the clock's rounds. A sample is due
+    """In virtual time: a channel keeps the samples until the clock's barrier takes them in. A sample is due
     once it has been handed over (`visible`), its stamp has come (the trajectory publishes ahead) and
     the bus delay since it was published has passed; the newest is the newest due, and `also` gets
     each sample once it is due, in order."""
@@ -213,8 +213,13 @@ class VirtualNewest(Newest):
         self._held: deque[tuple[int, int, bytes, bytes | None]] = deque(maxlen=HELD)  # index, due, sample
         self._count = self._fed = self._next = 0
         self._lock = threading.Lock()
-        self._callback = session.declare_subscriber(key, self._on_sample)
+        self._channel = session.declare_subscriber(key, zenoh.handlers.FifoChannel(CHANNEL_CAPACITY))
+        clock.drained_by(self._drain)
         clock.on_round(self._feed)
+
+    def _drain(self) -> None:
+        while (sample := self._channel.try_recv()) is not None:
+            self._on_sample(sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         payload, attachment = payload_of(sample)
@@ -273,6 +278,9 @@ def newest(
 
 HELD = 4096
 """Samples a virtual-time subscription keeps: more than the trajectory publishes ahead."""
+CHANNEL_CAPACITY = 65_536
+"""Samples a virtual-time subscription's channel holds until taken in: far more than one round brings
+(a full channel would hold up the bus's receiving thread)."""
 
 
 class ReferenceVelocity:
@@ -374,7 +382,6 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
                 now = clock.now_ns()
                 matcher.expect(seq, theta, now)
                 pub_command.put_raw(command_out.encode(now, theta), command_seq=seq)
-                clock.urge()  # the arm takes it at this instant
                 payload = matcher.wait(timeout, clock)
                 if stop.is_set():
                     return None

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import bisect
 import logging
 import os
 import signal
@@ -201,18 +202,23 @@ def record_virtual(
     stop: threading.Event,
     log: logging.Logger,
 ) -> McapSink:
-    """In virtual time: at each round, what was published before it, in the order of the times it was
-    published at (then key, then number), so the file is the same from run to run. The loop never waits
-    for the recorder; it catches up from what it holds."""
+    """In virtual time: at each round, what was published before it for times up to it, in the order of
+    the times it was published at (then key, then number), so the file is the same from run to run and
+    in log-time order. The loop never waits for the recorder; it catches up from what it holds."""
     sink = _sink(config, keys, subscriptions, stream)
     _token = session.liveliness().declare_token(keys.alive(NAME))
     log.info("recording %s into %s, in virtual time", ", ".join(subscriptions), path)
     written: dict[str, int] = defaultdict(int)
     synced = stream.tell()
 
-    def take(expected: dict[str, int] | None, round_ns: int) -> None:
-        nonlocal synced
-        batch = []
+    pending: list[tuple[int, str, int, bytes]] = []  # published for a time still to come
+
+    def take(expected: dict[str, int] | None, round_ns: int, until_ns: int) -> None:
+        """The samples `expected` (all held: None) by the round at `round_ns`, each timed as published (the
+        round's time if it does not say); and of what is held, write what was published for `until_ns` or
+        before."""
+        nonlocal synced, pending
+        batch = pending
         for key, queue in list(by_key.items()):
             n = len(queue) if expected is None else expected.get(key, 0) - written[key]
             for _ in range(max(0, min(n, len(queue)))):
@@ -222,16 +228,23 @@ def record_virtual(
                 batch.append((at, key, att.seq if att else -1, payload))
                 written[key] += 1
         batch.sort(key=lambda m: (m[0], m[1], m[2]))
-        for at, key, seq, payload in batch:
+        due = bisect.bisect_right(batch, until_ns, key=lambda m: m[0])
+        for at, key, seq, payload in batch[:due]:
             sink.write(key, at, payload, seq if seq >= 0 else None)
+        pending = batch[due:]
         synced = _sync(stream, synced)
 
     try:
+        before = clock.now_ns()  # every later round publishes only for times after the one before it
         while (grant := clock.step(None)) is not None:
-            take(grant.expected, grant.t_ns)
+            take(grant.expected, grant.t_ns, before)
+            before = grant.t_ns
         if clock.grant is not None:
-            take(clock.grant.expected, clock.grant.t_ns)  # the last round's
-            take(None, clock.grant.t_ns)  # and anything from outside the rounds
+            end = clock.grant.t_ns
+            take(clock.grant.expected, end, end)  # the last round's
+            take(None, end, end)  # and anything from outside the rounds
+            if pending:  # the trajectory publishes ahead: what it published for after the end never came
+                log.info("left out %d samples published for after the end of virtual time", len(pending))
     finally:
         sink.close()
     return sink
