@@ -68,7 +68,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated (default: all)")
     parser.add_argument("--scenarios", default="rectangle,circle", help="comma-separated rectangle, circle, FILE.csv")
     parser.add_argument("--profiles", default=",".join(PROFILES), help="comma-separated (default: all)")
-    parser.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 per cell (default %(default)s)")
+    parser.add_argument("--seeds", type=int, default=3, help="seeds per cell (default %(default)s)")
+    parser.add_argument(
+        "--first-seed", type=int, default=0, help="the seeds are K..K+N-1, to share a matrix out (default 0)"
+    )
     parser.add_argument("--duration", type=float, default=30.0, help="seconds per run (default %(default)s)")
     parser.add_argument("--out", required=True, help="folder for recordings, summaries, results and figures")
     parser.add_argument(
@@ -155,6 +158,8 @@ def run(args: argparse.Namespace) -> int:
     profiles = [p for p in args.profiles.split(",") if p]
     if args.seeds < 1:
         raise ConfigError("seeds", f"must be at least 1, got {args.seeds}")
+    if args.first_seed < 0:
+        raise ConfigError("first_seed", f"must not be negative, got {args.first_seed}")
     from services.arm_emulator.profile import load_profile
     from services.controller.registry import CONTROLLERS
     from services.trajectory.paths import load_scenario
@@ -170,7 +175,11 @@ def run(args: argparse.Namespace) -> int:
     runs = out / "runs"
     runs.mkdir(parents=True, exist_ok=True)
     cells = [
-        Cell(c, s, p, seed) for s in scenarios for p in profiles for c in controllers for seed in range(args.seeds)
+        Cell(c, s, p, seed)
+        for s in scenarios
+        for p in profiles
+        for c in controllers
+        for seed in range(args.first_seed, args.first_seed + args.seeds)
     ]
     rows, failures = [], []
     for i, cell in enumerate(cells, start=1):
@@ -196,7 +205,7 @@ def run(args: argparse.Namespace) -> int:
         writer.writeheader()
         writer.writerows(rows)
     write_tables(rows, out, controllers, scenarios, profiles)
-    write_figures(rows, out, runs, controllers, scenarios, profiles)
+    write_figures(rows, out, runs, controllers, scenarios, profiles, args.first_seed)
     with open(out / "results.md", "a") as f:
         f.write("\n" + "\n".join(compute_table(controllers)) + "\n")
     if failures:
@@ -284,9 +293,16 @@ def compute_table(controllers: list[str], duration_s: float = 10.0) -> list[str]
 
 
 def write_figures(
-    rows: list[dict[str, Any]], out: Path, runs: Path, controllers: list[str], scenarios: list[str], profiles: list[str]
+    rows: list[dict[str, Any]],
+    out: Path,
+    runs: Path,
+    controllers: list[str],
+    scenarios: list[str],
+    profiles: list[str],
+    seed: int = 0,
 ) -> None:
-    """rms-SCENARIO.png (RMS per controller and profile) and error-SCENARIO-PROFILE.png (seed 0 over time)."""
+    """rms-SCENARIO.png (RMS per controller and profile) and error-SCENARIO-PROFILE.png (`seed`, the first
+    seed, over time)."""
     import matplotlib.pyplot as plt
 
     from hil.figures import error_figure, error_series, paper_figure
@@ -316,20 +332,20 @@ def write_figures(
         fig.savefig(out / f"rms-{name}.png", dpi=90)
         plt.close(fig)
         for controller, profile in PAPER_FIGURES:
-            recording = runs / f"{Cell(controller, scenario, profile, 0).stem}.mcap"
+            recording = runs / f"{Cell(controller, scenario, profile, seed).stem}.mcap"
             if recording.exists():
                 paper_figure(
                     recording,
                     Keys(),
                     out / f"paper-{name}-{controller}-{profile}.png",
-                    f"{name}: {controller}, {profile} profile, seed 0",
+                    f"{name}: {controller}, {profile} profile, seed {seed}",
                 )
         for profile in profiles:
-            recordings = [(c, runs / f"{Cell(c, scenario, profile, 0).stem}.mcap") for c in controllers]
+            recordings = [(c, runs / f"{Cell(c, scenario, profile, seed).stem}.mcap") for c in controllers]
             recordings = [(c, p) for c, p in recordings if p.exists()]
             if recordings:
                 error_figure(
                     [(c, error_series(p, Keys())) for c, p in recordings],
                     out / f"error-{name}-{profile}.png",
-                    f"{name}, {profile} profile, seed 0",
+                    f"{name}, {profile} profile, seed {seed}",
                 )

@@ -1,4 +1,4 @@
-"""`hil experiment`: real runs into a CSV, a markdown table and figures; and the paper's figure panels."""
+"""`hil experiment`: runs (in virtual time) into a CSV, a markdown table and figures; and the paper's figure panels."""
 
 from __future__ import annotations
 
@@ -16,7 +16,8 @@ def test_a_one_cell_experiment_runs_the_default_controller_within_its_target(tmp
     out = tmp_path / "matrix"
     one_cell = hil_command(
         "experiment", "--controllers", "baornn-secant", "--scenarios", "rectangle", "--profiles", "default",
-        "--seeds", "1", "--duration", "30", "--out", str(out),  # the paper's 30 s, as the target
+        "--seeds", "1", "--first-seed", "1", "--duration", "30", "--out", str(out),  # the paper's 30 s
+        "--clock", "sim",  # in virtual time: faster, and the same run every time
     )  # fmt: skip
     result = subprocess.run(
         one_cell,
@@ -34,7 +35,7 @@ def test_a_one_cell_experiment_runs_the_default_controller_within_its_target(tmp
     assert "| default | baornn-secant |" in table and "Compute time per step" in table
     assert (out / "rms-rectangle.png").stat().st_size > 10_000
     assert (out / "error-rectangle-default.png").stat().st_size > 10_000
-    recording = out / "runs" / "baornn-secant-rectangle-default-s0.mcap"
+    recording = out / "runs" / "baornn-secant-rectangle-default-s1.mcap"
     paper_figure(recording, Keys(), tmp_path / "fig.png", "rectangle")
     assert (tmp_path / "fig.png").stat().st_size > 50_000
     # a second call finds the cell's summary and does not run it again
