@@ -22,6 +22,7 @@ from hil.security import access_control, default_identity, tls_files
 
 __all__ = [
     "DEFAULT_ROUTER",
+    "SIM_DELAY_S",
     "Attachment",
     "BusConfig",
     "add_bus_arguments",
@@ -29,6 +30,7 @@ __all__ = [
     "close_session",
     "open_session",
     "sessions_left_open",
+    "sim_delay_from_args",
     "zenoh_config",
 ]
 
@@ -205,10 +207,9 @@ def add_bus_arguments(parser: argparse.ArgumentParser, mode: str = "peer") -> No
     group.add_argument(
         "--sim-delay",
         type=float,
-        default=SIM_DELAY_S,
         metavar="S",
         help="with --clock sim: virtual time a sample takes between the controller and the arm, s "
-        "(default %(default)s)",
+        f"(default {SIM_DELAY_S:g})",
     )
     group.add_argument(
         "--tls",
@@ -229,6 +230,15 @@ def add_bus_arguments(parser: argparse.ArgumentParser, mode: str = "peer") -> No
     )
 
 
+def sim_delay_from_args(args: argparse.Namespace) -> float:
+    """`--sim-delay`, or its default; ConfigError if it is given without virtual time."""
+    if args.sim_delay is None:
+        return SIM_DELAY_S
+    if args.clock != "sim":
+        raise ConfigError("sim_delay", "is a delay in virtual time: give it with --clock sim")
+    return float(args.sim_delay)
+
+
 def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
     connect = args.connect if args.connect is not None else ([] if args.mode == "router" else [DEFAULT_ROUTER])
     return BusConfig(
@@ -241,7 +251,7 @@ def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
         tls=args.tls,
         identity=args.identity or default_identity(args.command),
         clock=args.clock,
-        sim_delay_s=args.sim_delay,
+        sim_delay_s=sim_delay_from_args(args),
     )
 
 

@@ -24,7 +24,7 @@ from typing import IO, Final
 import zenoh
 
 from hil import __version__, injection
-from hil.bus import DEFAULT_ROUTER, SIM_DELAY_S, BusConfig, open_session
+from hil.bus import DEFAULT_ROUTER, SIM_DELAY_S, BusConfig, open_session, sim_delay_from_args
 from hil.codec import MsgType, codec, header_stamp_ns
 from hil.errors import ConfigError, DecodeError, HilError
 from hil.keys import DEFAULT_NS, Keys
@@ -228,10 +228,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--sim-delay",
         type=float,
-        default=SIM_DELAY_S,
         metavar="S",
         help="with --clock sim: virtual time a sample takes between the controller and the arm, s "
-        "(default %(default)s)",
+        f"(default {SIM_DELAY_S:g})",
     )
     parser.add_argument(
         "--recorder-standby",
@@ -649,7 +648,7 @@ def run(args: argparse.Namespace) -> int:
         tls=str(Path(args.tls).resolve()) if args.tls else None,
         clock=args.clock,
         duration_s=args.duration,
-        sim_delay_s=args.sim_delay,
+        sim_delay_s=sim_delay_from_args(args),
     )
     virtual = plan.clock == "sim"
     if virtual and (
@@ -658,13 +657,14 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(
             "clock", "virtual time runs the emulator and the trajectory, without a standby recorder or bus faults"
         )
-    bus = BusConfig(  # validates namespace, key map and certificates
+    bus = BusConfig(  # validates namespace, key map, certificates and the virtual bus delay
         ns=plan.ns,
         connect=(plan.connect,),
         key_map=plan.key_map,
         mode="client" if plan.tls else "peer",
         tls=plan.tls,
         identity=default_identity("up"),
+        sim_delay_s=plan.sim_delay_s,
     )
     if plan.tls is not None:
         for service in ("router", "controller", "emulator", "trajectory", "recorder"):
