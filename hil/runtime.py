@@ -130,12 +130,11 @@ def open_clock(
     stop: threading.Event,
     observer: bool = False,
     peer: str | None = None,
-    leads: bool = False,
 ) -> Clock:
     """The clock `bus.clock` names: the wall clock, or this process's side of the virtual one (with
     `peer`: one end of the control loop, handing the turn to the other end; see `PairClock`)."""
     if bus.clock == "sim":
         if peer is not None:
-            return PairClock(session, bus.ns, name, peer, leads, stop, round(bus.sim_delay_s * 1e9))
+            return PairClock(session, bus.ns, name, peer, stop, round(bus.sim_delay_s * 1e9))
         return SimClock(session, bus.ns, name, stop, observer)
     return RealClock()

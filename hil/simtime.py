@@ -9,6 +9,9 @@ round publishes nothing, the owner grants the same T again (so a reaction at T i
 grants the earliest time anyone has something due. Time thus jumps from event to event, as fast as
 the bus allows, and no process ever misses a step for being slow.
 
+The controller and the arm do not wait for a round per command: within each round they hand a turn
+to each other directly (`PairClock`), with a modelled bus delay between them.
+
 `Schedule` is the owner's decision, pure; `SimClock` is a participant's side on the bus.
 """
 
@@ -265,12 +268,16 @@ class SimClock(Clock):
             self._grants.append(grant)
             self._lock.notify_all()
 
-    def _send_ready(self) -> None:
-        assert self.grant is not None
+    def _published(self) -> dict[str, int]:
+        """Samples this participant has published so far, per key."""
         published: dict[str, int] = {}
         for pub in self._tracked:
             published[pub.key] = published.get(pub.key, 0) + pub.seq
-        self._ready_pub.put(Ready(self.grant.round, self.name, published, self._next_ns).encode())
+        return published
+
+    def _send_ready(self) -> None:
+        assert self.grant is not None
+        self._ready_pub.put(Ready(self.grant.round, self.name, self._published(), self._next_ns).encode())
 
     def _listened(self, key: str) -> bool:
         if key not in self._listened_keys:
@@ -368,30 +375,24 @@ class Turn:
 
 
 class PairClock(SimClock):
-    """Virtual time for the two ends of the control loop, the controller (`leads`) and the arm.
+    """Virtual time for the two ends of the control loop: the controller (the Clock methods) and the
+    arm (`take_turn`, `give_turn`).
 
     A probe is a command and the pose that answers it; a round through the owner for each would cost
     two more trips over the bus. So within each round of the owner (`PAIR_WINDOW_NS` of virtual time)
     the two hand a turn to each other directly: only one of them runs at a time, and it hands over
-    with the count of samples it published, so the other sees exactly those, however fast the bus is.
-    The controller runs until it waits (for a pose, a reference, a period); the arm then runs up to
-    the controller's wake-up, or until it has published the pose the controller waits for, and
-    hands back. Neither publishes anything the other could see late, so the run is still the same to
-    the byte; the owner's rounds keep the trajectory and the recorder in step.
+    with the count of samples it has published, so the other sees exactly those, however fast the bus
+    is. The controller runs until it waits (for a pose, a reference, a period); the arm then runs up
+    to the controller's wake-up, or until what the controller waits for has been published and had
+    `delay_ns` to reach it, and hands back. A sample is seen `delay_ns` after it was published, so
+    neither end can see anything the other publishes later: the run is the same to the byte. The
+    owner's rounds keep the trajectory and the recorder in step.
     """
 
     def __init__(
-        self,
-        session: zenoh.Session,
-        ns: str,
-        name: str,
-        peer: str,
-        leads: bool,
-        stop: threading.Event,
-        delay_ns: int = 0,
+        self, session: zenoh.Session, ns: str, name: str, peer: str, stop: threading.Event, delay_ns: int = 0
     ) -> None:
         super().__init__(session, ns, name, stop)
-        self.leads = leads
         self.local_ns = 0
         """Where this end has run to (within the round granted)."""
         self.delay_ns = delay_ns
@@ -423,10 +424,8 @@ class PairClock(SimClock):
 
     def _hand_over(self, until_ns: int = 0) -> None:
         assert self.grant is not None
-        published: dict[str, int] = {}
-        for pub in self._tracked:
-            published[pub.key] = published.get(pub.key, 0) + pub.seq
-        self._turn_pub.put(Turn(self.grant.round, self.local_ns, published, until_ns, self.acknowledged).encode())
+        turn = Turn(self.grant.round, self.local_ns, self._published(), until_ns, self.acknowledged)
+        self._turn_pub.put(turn.encode())
 
     def _take_over(self) -> Turn | None:
         """The other end's turn, once every sample it counts has come; None when stopped."""

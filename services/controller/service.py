@@ -319,7 +319,7 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
     joints_codec = codec(MsgType.JOINT_STATE)
 
     with open_session(bus) as session:
-        clock = clock or open_clock(bus, session, NAME, stop, peer="emulator", leads=True)
+        clock = clock or open_clock(bus, session, NAME, stop, peer="emulator")
         if isinstance(clock, PairClock):
             clock.acknowledged = config.match == "ack"
         faults = FaultReporter(session, keys, NAME, log, clock)
