@@ -17,6 +17,7 @@ to each other directly (`PairClock`), with a modelled bus delay between them.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import threading
@@ -49,6 +50,8 @@ SIM_EPOCH_NS: Final = 1_000_000_000 * 1_000_000_000
 """Virtual time's start, ns since the epoch (2001-09-09): the same in every run, far from zero."""
 BARRIER_WARN_S: Final = 5.0
 """A round whose samples have not all come within this much real time is reported, with what is missing."""
+TURNS_HELD: Final = 64
+"""Turns a pair clock's channel holds: one at a time is ever outstanding."""
 MAX_DELTA_ROUNDS: Final = 10_000
 """Rounds at one instant before the owner gives up: the participants keep reacting to each other."""
 PAIR_WINDOW_NS: Final = 250_000_000
@@ -398,18 +401,20 @@ class PairClock(SimClock):
         self.delay_ns = delay_ns
         self.acknowledged = True
         """The controller's waits end with the arm's acknowledgement (False: with any state sample)."""
-        self._turns: list[Turn] = []
         self._seen: dict[str, int] = {}
         self._turn_pub = session.declare_publisher(
             turn_key(ns, peer), congestion_control=zenoh.CongestionControl.BLOCK, express=True
         )  # sent at once, not held for a batch: the other end waits for it
-        self._turn_sub = session.declare_subscriber(turn_key(ns, name), self._on_turn)
+        # The thread that waits for a turn takes it from the channel itself: no callback to hand it over.
+        self._turn_sub = session.declare_subscriber(turn_key(ns, name), zenoh.handlers.FifoChannel(TURNS_HELD))
+        self._own_key = turn_key(ns, name)
+        threading.Thread(target=self._wake_when_stopped, name=f"{name}-stop", daemon=True).start()
 
-    def _on_turn(self, sample: zenoh.Sample) -> None:
-        turn = Turn.decode(sample.payload.to_bytes())
-        with self._lock:
-            self._turns.append(turn)
-            self._lock.notify_all()
+    def _wake_when_stopped(self) -> None:
+        """A wait for a turn blocks in the channel: once stopped, an empty sample ends it."""
+        self._stop.wait()
+        with contextlib.suppress(zenoh.ZError):  # the session is closed already: no one waits
+            self._session.put(self._own_key, b"")
 
     def _begin(self) -> Grant | None:
         if self.grant is None and self.step(None) is not None:
@@ -429,17 +434,19 @@ class PairClock(SimClock):
 
     def _take_over(self) -> Turn | None:
         """The other end's turn, once every sample it counts has come; None when stopped."""
+        if self._stop.is_set():
+            return None
+        payload = self._turn_sub.recv().payload.to_bytes()
+        if not payload:
+            return None
+        turn = Turn.decode(payload)
         with self._lock:
-            while not self._stop.is_set():
-                if self._turns:
-                    self._waiting_for = self._turns[0].published
-                    if not self._missing(self._turns[0].published):
-                        self._waiting_for = None
-                        turn = self._turns.pop(0)
-                        break
+            while self._missing(turn.published):  # they came before it on the same link: rarely waits
+                if self._stop.is_set():
+                    return None
+                self._waiting_for = turn.published
                 self._lock.wait(self._poll_s())
-            else:
-                return None
+            self._waiting_for = None
         self.local_ns = turn.t_ns
         self._seen.update(turn.published)
         for callback in self._on_round:

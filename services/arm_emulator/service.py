@@ -81,6 +81,8 @@ def config_from_args(args: argparse.Namespace) -> EmulatorConfig:
     )
 
 
+COMMANDS_HELD = 65_536
+"""Commands a virtual-time channel holds until taken in: far more than a controller sends per turn."""
 STATE_PERIOD_NS = 20_000_000
 """How often the state file is rewritten: what a restart can lose of the arm's last motion."""
 
@@ -170,7 +172,16 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
         pub_truth = SeqPublisher(session, keys.truth_ee_pose, MsgType.POSE_STAMPED, clock=clock)
         pub_tf = SeqPublisher(session, keys.tf, MsgType.TF, clock=clock)
         pub_description = SeqPublisher(session, keys.robot_description, MsgType.STRING, clock=clock)
-        _subscriber = session.declare_subscriber(keys.command, on_command)
+        if sim is None:
+            _subscriber = session.declare_subscriber(keys.command, on_command)
+        else:  # taken in from a channel at the clock's barrier, by the thread that runs the arm
+            channel = session.declare_subscriber(keys.command, zenoh.handlers.FifoChannel(COMMANDS_HELD))
+
+            def drain() -> None:
+                while (sample := channel.try_recv()) is not None:
+                    receive(payload_of(sample))
+
+            sim.drained_by(drain)
         _queryable = session.declare_queryable(keys.robot_description, on_description_query)
         _token = session.liveliness().declare_token(keys.alive(NAME))
         a, s, c = profile.actuation, profile.sensor, profile.calibration
