@@ -211,8 +211,7 @@ class VirtualNewest(Newest):
         self._key = key
         self._also_fn = also
         self._held: deque[tuple[int, int, bytes, bytes | None]] = deque(maxlen=HELD)  # index, due, sample
-        self._count = self._fed = self._next = 0
-        self._lock = threading.Lock()
+        self._count = self._fed = self._next = 0  # all taken in and read by the control loop's thread
         self._channel = session.declare_subscriber(key, zenoh.handlers.FifoChannel(CHANNEL_CAPACITY))
         clock.drained_by(self._drain)
         clock.on_round(self._feed)
@@ -226,40 +225,35 @@ class VirtualNewest(Newest):
         att = Attachment.from_bytes(attachment)
         published = att.time_ns if att is not None and att.time_ns is not None else 0
         due = max(header_stamp_ns(payload) or 0, published + self._sim.delay_ns)
-        with self._lock:
-            self._held.append((self._count, due, payload, attachment))
-            self._count += 1
+        self._held.append((self._count, due, payload, attachment))
+        self._count += 1
         self._sim.received(self._key)
 
     def _feed(self) -> None:
         if self._also_fn is None:
             return
         now, visible = self._sim.now_ns(), self._sim.visible(self._key)
-        new = []
-        with self._lock:
-            first = self._held[0][0] if self._held else 0  # indices are consecutive
-            for i in range(max(self._fed, first), min(visible, first + len(self._held))):
-                if self._held[i - first][1] > now:
-                    break
-                new.append(self._held[i - first])
-                self._fed = i + 1
-        for _, _, payload, attachment in new:
+        first = self._held[0][0] if self._held else 0  # indices are consecutive
+        for i in range(max(self._fed, first), min(visible, first + len(self._held))):
+            _, due, payload, attachment = self._held[i - first]
+            if due > now:
+                break
             self._also_fn(payload, attachment)
+            self._fed = i + 1
 
     def poll(self) -> bytes | None:
         """Samples are taken in the order they were published, up to the first one not yet due."""
         now, visible = self._sim.now_ns(), self._sim.visible(self._key)
-        with self._lock:
-            if self._held:
-                first = self._held[0][0]
-                i = max(self._next, first) - first
-                while i < len(self._held):
-                    index, due, payload, _ = self._held[i]
-                    if index >= visible or due > now:
-                        break
-                    self.payload = payload
-                    i += 1
-                self._next = first + i
+        if self._held:
+            first = self._held[0][0]
+            i = max(self._next, first) - first
+            while i < len(self._held):
+                index, due, payload, _ = self._held[i]
+                if index >= visible or due > now:
+                    break
+                self.payload = payload
+                i += 1
+            self._next = first + i
         return self.payload
 
     def forget(self) -> None:
