@@ -572,6 +572,44 @@ def _format(summary: RunSummary, record: Path) -> str:
     return "\n".join(lines)
 
 
+def _run_real(
+    args: argparse.Namespace,
+    plan: Plan,
+    processes: Run,
+    progress: Progress,
+    session: zenoh.Session,
+    keys: Keys,
+    stop: threading.Event,
+) -> bool:
+    """Start the arm's side, the controller and the trajectory in order, each once the one before is
+    up, and supervise them for the run's duration; whether the run was interrupted."""
+    if args.recorder_standby:
+        processes.start_standby()
+        wait_alive(session, keys, [STANDBY], processes, stop)
+    if plan.arm == "emulator":
+        processes.start("emulator")
+        wait_alive(session, keys, ["emulator"], processes, stop)
+    else:
+        _wait_for_samples(session, keys.joints, processes, stop)
+    processes.start("controller")
+    wait_alive(session, keys, ["controller"], processes, stop)
+    first_reference = FirstStamp()
+    first_reference.subscriber = session.declare_subscriber(keys.reference_pose, first_reference)
+    processes.start("trajectory")
+    wait_alive(session, keys, ["trajectory"], processes, stop)
+    if plan.replay is None and first_reference.wait(START_TIMEOUT_S, stop) is not None:
+        # the path's t = 0: a restarted trajectory resumes from there, not from the beginning
+        processes.plan = dataclasses.replace(processes.plan, path_start_ns=first_reference.stamp_ns)
+    started = time.monotonic()
+    while not stop.is_set() and (elapsed := time.monotonic() - started) < args.duration:
+        for event in processes.supervise():
+            print(f"hil up: {event}", flush=True)
+        progress.show(elapsed, args.duration)
+        stop.wait(0.1)
+    progress.show(min(time.monotonic() - started, args.duration), args.duration, final=True)
+    return stop.is_set()
+
+
 def _run_virtual(processes: Run, progress: Progress, duration_s: float, stop: threading.Event) -> int:
     """Start the clock and wait for it to grant the whole run; its exit code."""
     clock = processes.start("clock")
@@ -686,37 +724,15 @@ def run(args: argparse.Namespace) -> int:
         with open_session(bus) as session:
             processes.start("recorder")
             wait_alive(session, keys, ["recorder"], processes, stop)
-            if args.recorder_standby:
-                processes.start_standby()
-                wait_alive(session, keys, [STANDBY], processes, stop)
-            if plan.arm == "emulator":
-                processes.start("emulator")
-                wait_alive(session, keys, ["emulator"], processes, stop)
-            else:
-                _wait_for_samples(session, keys.joints, processes, stop)
-            processes.start("controller")
-            wait_alive(session, keys, ["controller"], processes, stop)
             progress = Progress()
             _status = session.declare_subscriber(keys.status, progress)
-            first_reference = FirstStamp()
-            first_reference.subscriber = session.declare_subscriber(keys.reference_pose, first_reference)
-            processes.start("trajectory")
-            wait_alive(session, keys, ["trajectory"], processes, stop)
-            if virtual:
+            if virtual:  # the clock waits for every participant to join: they can start together
+                for name in SIM_PARTICIPANTS:
+                    processes.start(name)
                 code = _run_virtual(processes, progress, args.duration, stop)
                 interrupted = stop.is_set() and code != 0
-            elif plan.replay is None and first_reference.wait(START_TIMEOUT_S, stop) is not None:
-                # the path's t = 0: a restarted trajectory resumes from there, not from the beginning
-                processes.plan = dataclasses.replace(processes.plan, path_start_ns=first_reference.stamp_ns)
-            if not virtual:
-                started = time.monotonic()
-                while not stop.is_set() and (elapsed := time.monotonic() - started) < args.duration:
-                    for event in processes.supervise():
-                        print(f"hil up: {event}", flush=True)
-                    progress.show(elapsed, args.duration)
-                    stop.wait(0.1)
-                interrupted = stop.is_set()
-                progress.show(min(time.monotonic() - started, args.duration), args.duration, final=True)
+            else:
+                interrupted = _run_real(args, plan, processes, progress, session, keys, stop)
     finally:
         codes = processes.stop()
     failed = {name: code for name, code in codes.items() if code not in (0, -signal.SIGINT)}
