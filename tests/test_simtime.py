@@ -132,3 +132,23 @@ def test_the_bus_delay_separates_a_command_from_the_next_by_two_trips_and_the_la
     assert sorted(gaps_fast)[len(gaps_fast) // 2] < 8.8  # without the delay, probes come faster than that
     assert len(gaps_fast) > len(gaps_slow) > 30
     assert fast["recorded_messages"]["hil/iiwa14/faults"] == slow["recorded_messages"]["hil/iiwa14/faults"] == 0
+
+
+def test_a_bus_delay_is_refused_without_virtual_time_and_none_for_an_arm_without_latency(tmp_path: Path) -> None:
+    for argv in (
+        ["up", "--sim-delay", "0.002", "--duration", "1"],  # on the wall clock the bus has its own delay
+        ["up", "--clock", "sim", "--sim-delay", "0.5", "--duration", "1"],
+        ["controller", "--sim-delay", "0.002"],
+    ):
+        refused = subprocess.run(hil_command(*argv), capture_output=True, text=True, timeout=30)
+        assert refused.returncode == 2 and refused.stderr.startswith("ERROR: sim_delay"), refused.stderr
+        assert len(refused.stderr.strip().splitlines()) == 1
+    # no delay and an arm that moves at once (ideal): a probe would take no time, so the arm refuses
+    run = subprocess.run(
+        hil_command(
+            "up", "--clock", "sim", "--profile", "ideal", "--sim-delay", "0", "--duration", "1",
+            "--record", str(tmp_path / "r.mcap"), "--router", f"tcp/127.0.0.1:{free_port()}",
+        ),
+        capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    assert run.returncode == 1 and "sim_delay" in run.stderr and "no actuation latency" in run.stderr, run.stderr

@@ -151,6 +151,11 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
         sim = clock if isinstance(clock, PairClock) else None
         if sim is not None and (config.inject_state.active or config.inject_commands.active):
             raise ConfigError("inject", "bus faults run on the wall clock: not with --clock sim")
+        if sim is not None and sim.delay_ns == 0 and motion.min_latency_ns() == 0:
+            raise ConfigError(
+                "sim_delay", f"the {profile.name} profile has no actuation latency: with no bus delay either, "
+                "a probe would take no virtual time (give --sim-delay above 0)"
+            )  # fmt: skip
 
         def receive(command: tuple[bytes, bytes | None]) -> None:
             inbox.append((clock.now_ns() if sim is None else 0, *command))  # in virtual time, the round says when
