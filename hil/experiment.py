@@ -21,6 +21,7 @@ from typing import Any, Final
 import numpy as np
 import numpy.typing as npt
 
+from hil.bus import SIM_DELAY_S, BusConfig, sim_delay_from_args
 from hil.errors import ConfigError, HilError
 from hil.keys import Keys
 from hil.summary import summarize
@@ -80,6 +81,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="real",
         help="each run on the wall clock or in virtual time (faster, and the same run for the same seed)",
     )
+    parser.add_argument(
+        "--sim-delay",
+        type=float,
+        metavar="S",
+        help=f"with --clock sim: virtual time a sample takes between the controller and the arm, s "
+        f"(default {SIM_DELAY_S:g})",
+    )
 
 
 def _free_port() -> int:
@@ -88,7 +96,9 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _run_cell(cell: Cell, duration: float, runs: Path, clock: str = "real") -> dict[str, Any]:
+def _run_cell(
+    cell: Cell, duration: float, runs: Path, clock: str = "real", sim_delay_s: float = SIM_DELAY_S
+) -> dict[str, Any]:
     summary = runs / f"{cell.stem}.json"
     record = runs / f"{cell.stem}.mcap"
     if summary.exists():  # a finished cell; one summarised by an older version is summarised again
@@ -121,6 +131,7 @@ def _run_cell(cell: Cell, duration: float, runs: Path, clock: str = "real") -> d
         f"tcp/127.0.0.1:{_free_port()}",
         "--clock",
         clock,
+        *(["--sim-delay", f"{sim_delay_s:g}"] if clock == "sim" else []),
     ]
     for _attempt in range(2):  # a run that fails is tried once more, then reported
         result = subprocess.run(argv, capture_output=True, text=True, stdin=subprocess.DEVNULL)
@@ -160,6 +171,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("seeds", f"must be at least 1, got {args.seeds}")
     if args.first_seed < 0:
         raise ConfigError("first_seed", f"must not be negative, got {args.first_seed}")
+    sim_delay = sim_delay_from_args(args)
+    BusConfig(clock=args.clock, sim_delay_s=sim_delay)  # refuses a delay out of range before any run
     from services.arm_emulator.profile import load_profile
     from services.controller.registry import CONTROLLERS
     from services.trajectory.paths import load_scenario
@@ -185,7 +198,7 @@ def run(args: argparse.Namespace) -> int:
     for i, cell in enumerate(cells, start=1):
         print(f"[{i}/{len(cells)}] {cell.stem}", flush=True)
         try:
-            summary = _run_cell(cell, args.duration, runs, args.clock)
+            summary = _run_cell(cell, args.duration, runs, args.clock, sim_delay)
         except HilError as exc:
             failures.append(str(exc))
             continue
