@@ -9,10 +9,12 @@ import logging
 import os
 import threading
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pinocchio as pin
 import zenoh
 
 from hil import injection
@@ -299,6 +301,14 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
             publish_poses(now)
             pub_joints.put_raw(joints_out.encode(now, np.concatenate((q, motion.velocity(now)))), reached, now)
             state_times.append(now)
+            if sim is None:
+                publish_truth(now, oMee, reached)
+            else:  # no one in the loop reads the truth: published once the controller has the turn
+                later.append(lambda: publish_truth(now, oMee, reached))
+
+        later: list[Callable[[], None]] = []
+
+        def publish_truth(now: int, oMee: pin.SE3, reached: int) -> None:
             truth_pose = np.concatenate((oMee.translation, quat_xyzw(oMee.rotation)))
             pub_truth.put_raw(pose_out.encode(now, truth_pose), reached, now)
 
@@ -313,6 +323,9 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
                 if reached != acked[0]:
                     acked[:] = [reached, due]
 
+        def publish_tf(now: int, q: Vector) -> None:
+            pub_tf.put(tf_message(now, links, nominal.link_poses(q)), -1, now)
+
         def run_due(now: int) -> int:
             """Everything due at `now`; the next time something is."""
             nonlocal t_tick, t_tf, t_description, t_state
@@ -324,7 +337,10 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
                 sample(now)
                 q = motion.position(now)
                 if tf_period and now >= t_tf:
-                    pub_tf.put(tf_message(now, links, nominal.link_poses(q)), -1, now)
+                    if sim is None:
+                        publish_tf(now, q)
+                    else:
+                        later.append(lambda: publish_tf(now, q))
                     t_tf = max(t_tf + tf_period, now)
                 if now >= t_description:
                     pub_description.put_raw(description, -1, now)
@@ -385,11 +401,17 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
                         break
                     now = wake
                 sim.give_turn(until)
+                for publish in later:
+                    publish()
+                later.clear()
                 # Until the earliest a command sent from now on could move the arm, its state does not
                 # depend on what the controller does next: run it while the controller computes.
                 horizon = until + d + min_latency
                 while (wake := run_due(now)) < horizon:
                     now = wake
+                for publish in later:
+                    publish()
+                later.clear()
         log.info(
             "stopping after %d samples, %d commands applied, %d faults", pub_joints.seq, motion.applied, faults.count
         )
