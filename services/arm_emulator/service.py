@@ -377,7 +377,12 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
                 seen = turn.t_ns - d
                 if turn.on_ack:
                     return acked[1] if latest >= 0 and acked[0] == latest and acked[1] > seen else None
-                return next((t for t in state_times if t > seen), None)
+                unseen = None
+                for t in reversed(state_times):  # from the newest: only the few not seen yet are looked at
+                    if t <= seen:
+                        break
+                    unseen = t
+                return unseen
 
             now = started
             accepted = 0
