@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import faulthandler
 import logging
+import os
 import signal
 import sys
 import threading
@@ -20,7 +22,24 @@ from hil.keys import Keys
 from hil.messages import fault
 from hil.simtime import PairClock, SimClock
 
-__all__ = ["FaultReporter", "SeqPublisher", "open_clock", "payload_of", "setup_logging", "stop_on_signals"]
+__all__ = [
+    "DUMP_SIGNAL",
+    "FaultReporter",
+    "SeqPublisher",
+    "open_clock",
+    "payload_of",
+    "set_on_signal",
+    "setup_logging",
+    "stop_on_signals",
+]
+
+
+DUMP_SIGNAL = signal.SIGUSR2
+"""Makes a service write the Python stack of each of its threads to its log, even while it is blocked
+in Zenoh; `hil up` sends it to a service that does not stop in time, before killing it."""
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+_on_signal: dict[int, threading.Event] = {}
 
 
 def setup_logging(service: str, level: int = logging.INFO) -> logging.Logger:
@@ -31,18 +50,44 @@ def setup_logging(service: str, level: int = logging.INFO) -> logging.Logger:
         datefmt="%H:%M:%S",
     )
     zenoh.init_log_from_env_or("error")
+    faulthandler.register(DUMP_SIGNAL, all_threads=True)
     return logging.getLogger(service)
+
+
+def set_on_signal(signum: int, event: threading.Event) -> None:
+    """Have signal `signum` set `event`; from the main thread.
+
+    The event is set by a thread that the signal wakes through the wakeup fd, never by the handler: a
+    Python handler runs on the main thread between two bytecodes, possibly inside `Event.wait` while it
+    holds the event's lock, and `Event.set` there deadlocks (about one stop in a hundred did, for a loop
+    sleeping in 1 ms waits). The fd is written even while the main thread is blocked in Zenoh.
+    """
+    if not _on_signal:
+        read_fd, write_fd = os.pipe()
+        os.set_blocking(write_fd, False)
+        signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
+        threading.Thread(target=_watch_signals, args=(read_fd,), name="signals", daemon=True).start()
+    _on_signal[signum] = event
+    signal.signal(signum, _wake_only)
+
+
+def _wake_only(_signum: int, _frame: object) -> None:
+    """The Python handler: nothing to do, the wakeup fd has carried the signal to `_watch_signals`."""
+
+
+def _watch_signals(read_fd: int) -> None:
+    while True:
+        for signum in os.read(read_fd, 64):
+            event = _on_signal.get(signum)
+            if event is not None:
+                event.set()
 
 
 def stop_on_signals() -> threading.Event:
     """An event set by SIGINT or SIGTERM, so loops end and sessions close in an orderly way."""
     stop = threading.Event()
-
-    def handler(signum: int, _frame: object) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
+    for signum in STOP_SIGNALS:
+        set_on_signal(signum, stop)
     return stop
 
 

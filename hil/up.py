@@ -31,7 +31,7 @@ from hil.keys import DEFAULT_NS, Keys
 from hil.messages import stamp_ns
 from hil.recording import metadata
 from hil.recover import join, segment_path
-from hil.runtime import stop_on_signals
+from hil.runtime import DUMP_SIGNAL, stop_on_signals
 from hil.security import default_identity, tls_files
 from hil.settings import override, read_settings
 from hil.simtime import SIM_EPOCH_NS
@@ -260,12 +260,15 @@ class Child:
         return lines[-1] if lines else ""
 
     def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> int:
-        """SIGINT the child's process group, then SIGKILL if it has not exited within the timeout."""
+        """SIGINT the child's process group; if it has not exited within the timeout, have it write its stacks
+        to its log (`DUMP_SIGNAL`), then SIGKILL it."""
         if self.process.poll() is None:
             _signal_group(self.process, signal.SIGINT)
             try:
                 self.process.wait(timeout_s)
             except subprocess.TimeoutExpired:
+                _signal_group(self.process, DUMP_SIGNAL)  # where it hangs, into its log
+                time.sleep(0.2)
                 _signal_group(self.process, signal.SIGKILL)
                 self.process.wait()
         return self.process.returncode

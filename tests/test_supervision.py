@@ -8,6 +8,7 @@ import json
 import os
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -17,6 +18,7 @@ import pytest
 from hil.errors import HilError
 from hil.keys import Keys
 from hil.recording import metadata, read_by_key
+from hil.runtime import DUMP_SIGNAL
 from hil.summary import tracked_path
 from hil.up import Plan, RestartPolicy, Run
 from services.recorder.sink import RECORDED_METADATA, KeyStats
@@ -173,6 +175,11 @@ def test_every_service_exits_within_a_second_of_sigterm(tmp_path: Path) -> None:
             time.sleep(0.5)
             run.start(name, argv)
         time.sleep(4.0)  # every loop running: the controller steps, the recorder writes
+        for child in run.children.values():  # asked where it is, each writes its threads' stacks and goes on
+            os.killpg(child.process.pid, DUMP_SIGNAL)
+        time.sleep(0.5)
+        for child in run.children.values():
+            assert "(most recent call first)" in child.log_path.read_text(errors="replace"), child.name
         for name in ("trajectory", "controller", "emulator", "recorder", "router"):
             process = run.children[name].process
             assert process.poll() is None, f"{name} died: {run.children[name].last_log_line()}"
@@ -185,3 +192,21 @@ def test_every_service_exits_within_a_second_of_sigterm(tmp_path: Path) -> None:
     finally:
         run.stop()
     assert metadata(tmp_path / "run.mcap")[RECORDED_METADATA]  # finalized on SIGTERM
+
+
+def test_a_stop_signal_arriving_while_the_stop_event_is_locked_still_stops() -> None:
+    """A signal handler runs on the main thread between two bytecodes, possibly inside `Event.wait` while
+    that holds the event's lock: setting the event there would deadlock the process forever."""
+    script = (
+        "import os, signal\n"
+        "from hil.runtime import stop_on_signals\n"
+        "stop = stop_on_signals()\n"
+        "with stop._cond:  # what Event.wait holds between its bytecodes\n"
+        "    os.kill(os.getpid(), signal.SIGTERM)\n"
+        "    sum(range(100_000))  # the Python handler runs in here\n"
+        "print('stopped' if stop.wait(5.0) else 'not stopped')\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=10, stdin=subprocess.DEVNULL
+    )
+    assert result.returncode == 0 and result.stdout.strip() == "stopped", result.stdout + result.stderr

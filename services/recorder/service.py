@@ -21,7 +21,7 @@ from hil.bus import Attachment, BusConfig, open_session
 from hil.clock import Clock
 from hil.errors import ConfigError
 from hil.keys import Keys
-from hil.runtime import open_clock, setup_logging
+from hil.runtime import open_clock, set_on_signal, setup_logging
 from hil.simtime import SimClock
 from services.recorder.sink import McapSink
 
@@ -131,7 +131,7 @@ def main(config: RecorderConfig, bus: BusConfig, stop: threading.Event, clock: C
     keys = bus.keys()
     promoted = threading.Event()
     if config.standby:
-        signal.signal(signal.SIGUSR1, lambda _signum, _frame: promoted.set())
+        set_on_signal(signal.SIGUSR1, promoted)
     with open_session(bus) as session:
         clock = clock or open_clock(bus, session, NAME, stop, observer=True)
         sim = clock if isinstance(clock, SimClock) else None
