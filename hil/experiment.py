@@ -2,7 +2,8 @@
 with its own router and processes over Zenoh, summarised into a CSV, a markdown table and figures.
 
 A cell whose summary already exists in the output folder is not run again, so an interrupted matrix
-resumes where it stopped.
+resumes where it stopped. In virtual time, `--jobs N` runs N cells at a time: each gives the same
+result however busy the CPUs are.
 """
 
 from __future__ import annotations
@@ -11,9 +12,12 @@ import argparse
 import csv
 import json
 import math
+import signal
 import socket
 import subprocess
 import sys
+import threading
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
@@ -88,16 +92,69 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"with --clock sim: virtual time a sample takes between the controller and the arm, s "
         f"(default {SIM_DELAY_S:g})",
     )
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        metavar="N",
+        help="with --clock sim: runs at a time (default 1); a virtual-time run is the same however busy the CPUs",
+    )
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+MAX_JOBS: Final = 16
+
+
+class _Runs:
+    """The `hil up` processes running, so that an interrupted matrix stops them all; and the router ports
+    handed out, so that runs started together never share one."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._ports: set[int] = set()
+        self.live: set[subprocess.Popen[str]] = set()
+        self.interrupted = False
+
+    def free_port(self) -> int:
+        with self._lock:
+            while True:
+                with socket.socket() as s:
+                    s.bind(("127.0.0.1", 0))
+                    port = int(s.getsockname()[1])
+                if port not in self._ports:
+                    self._ports.add(port)
+                    return port
+
+    def run(self, argv: list[str]) -> tuple[int, str]:
+        """Exit code and stderr of `argv`, a child of its own that `interrupt` reaches."""
+        with subprocess.Popen(
+            argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True
+        ) as process:
+            with self._lock:
+                self.live.add(process)
+                if self.interrupted:  # started as the matrix was interrupted
+                    process.send_signal(signal.SIGINT)
+            try:
+                _, stderr = process.communicate()
+            finally:
+                with self._lock:
+                    self.live.discard(process)
+        return process.returncode, stderr
+
+    def interrupt(self) -> None:
+        """SIGINT every run still going: each `hil up` stops its services and keeps its recording."""
+        with self._lock:
+            self.interrupted = True
+            for process in self.live:
+                process.send_signal(signal.SIGINT)
 
 
 def _run_cell(
-    cell: Cell, duration: float, runs: Path, clock: str = "real", sim_delay_s: float = SIM_DELAY_S
+    cell: Cell,
+    duration: float,
+    runs: Path,
+    clock: str = "real",
+    sim_delay_s: float = SIM_DELAY_S,
+    children: _Runs | None = None,
 ) -> dict[str, Any]:
     summary = runs / f"{cell.stem}.json"
     record = runs / f"{cell.stem}.mcap"
@@ -127,19 +184,30 @@ def _run_cell(
         "--force",
         "--summary-json",
         str(summary),
-        "--router",
-        f"tcp/127.0.0.1:{_free_port()}",
         "--clock",
         clock,
         *(["--sim-delay", f"{sim_delay_s:g}"] if clock == "sim" else []),
     ]
-    for _attempt in range(2):  # a run that fails is tried once more, then reported
-        result = subprocess.run(argv, capture_output=True, text=True, stdin=subprocess.DEVNULL)
-        if result.returncode == 0 and summary.exists():
+    children = children or _Runs()
+    for _attempt in range(2):  # a run that fails is tried once more, on another port, then reported
+        if children.interrupted:
+            raise HilError(f"run {cell.stem} interrupted")
+        code, stderr = children.run([*argv, "--router", f"tcp/127.0.0.1:{children.free_port()}"])
+        if code == 0 and summary.exists():
             return dict(json.loads(summary.read_text()))
-        last = (result.stderr.strip().splitlines() or ["no output"])[-1]
-        print(f"  failed: {last}", flush=True)
+        summary.unlink(missing_ok=True)  # an interrupted run summarises what it did: not a finished cell
+        if children.interrupted:
+            raise HilError(f"run {cell.stem} interrupted")
+        last = (stderr.strip().splitlines() or ["no output"])[-1]
+        print(f"  {cell.stem} failed: {last}", flush=True)
     raise HilError(f"run {cell.stem} failed twice: {last}")
+
+
+def _outcome(future: Future[dict[str, Any]]) -> dict[str, Any] | HilError:
+    try:
+        return future.result()
+    except HilError as exc:
+        return exc
 
 
 def _stats(values: list[float | None]) -> tuple[float, float, float, int]:
@@ -173,6 +241,13 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("first_seed", f"must not be negative, got {args.first_seed}")
     sim_delay = sim_delay_from_args(args)
     BusConfig(clock=args.clock, sim_delay_s=sim_delay)  # refuses a delay out of range before any run
+    if not 1 <= args.jobs <= MAX_JOBS:
+        raise ConfigError("jobs", f"must be within [1, {MAX_JOBS}], got {args.jobs}")
+    if args.jobs > 1 and args.clock != "sim":
+        raise ConfigError(
+            "jobs", "runs share the CPUs only in virtual time (--clock sim): on the wall clock each would "
+            "slow the others' loops and change their results"
+        )  # fmt: skip
     from services.arm_emulator.profile import load_profile
     from services.controller.registry import CONTROLLERS
     from services.trajectory.paths import load_scenario
@@ -194,13 +269,25 @@ def run(args: argparse.Namespace) -> int:
         for c in controllers
         for seed in range(args.first_seed, args.first_seed + args.seeds)
     ]
-    rows, failures = [], []
-    for i, cell in enumerate(cells, start=1):
+    children = _Runs()
+
+    def run_cell(i: int, cell: Cell) -> dict[str, Any]:
         print(f"[{i}/{len(cells)}] {cell.stem}", flush=True)
+        return _run_cell(cell, args.duration, runs, args.clock, sim_delay, children)
+
+    rows, failures = [], []
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        futures = [pool.submit(run_cell, i, cell) for i, cell in enumerate(cells, start=1)]
         try:
-            summary = _run_cell(cell, args.duration, runs, args.clock, sim_delay)
-        except HilError as exc:
-            failures.append(str(exc))
+            outcomes = [_outcome(future) for future in futures]  # in the matrix's order, whatever order they end in
+        except KeyboardInterrupt:
+            for future in futures:
+                future.cancel()
+            children.interrupt()
+            raise
+    for cell, summary in zip(cells, outcomes, strict=True):
+        if isinstance(summary, HilError):
+            failures.append(str(summary))
             continue
         rows.append(
             {

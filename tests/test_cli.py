@@ -54,6 +54,8 @@ def assert_one_error_line(result: subprocess.CompletedProcess[str], *fragments: 
         (["up", "--clock", "sim", "--recorder-standby"], ["clock"]),
         (["clock", "--participants", ",", "--duration", "1"], ["participants"]),
         (["emulator", "--clock", "sundial"], ["--clock"]),
+        (["experiment", "--out", "matrix", "--jobs", "2"], ["jobs", "--clock sim"]),
+        (["experiment", "--out", "matrix", "--clock", "sim", "--jobs", "0"], ["jobs"]),
     ],
 )
 def test_bad_arguments_give_one_error_line(args: list[str], fragments: list[str]) -> None:

@@ -10,6 +10,7 @@ from hil.experiment import write_tables
 from hil.figures import paper_figure
 from hil.keys import Keys
 from tests.conftest import hil_command
+from tests.test_simtime import payloads
 
 
 def test_a_one_cell_experiment_runs_the_default_controller_within_its_target(tmp_path: Path) -> None:
@@ -47,6 +48,30 @@ def test_a_one_cell_experiment_runs_the_default_controller_within_its_target(tmp
         stdin=subprocess.DEVNULL,
     )
     assert again.returncode == 0 and list(csv.DictReader(open(out / "runs.csv"))) == rows
+
+
+def test_virtual_time_runs_side_by_side_are_the_runs_each_gives_alone(tmp_path: Path) -> None:
+    """`--jobs 2`: two cells at a time, on CPUs they share, each the same to the byte as run alone."""
+
+    def experiment(out: str, controllers: str, *more: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            hil_command(
+                "experiment", "--controllers", controllers, "--scenarios", "circle", "--profiles", "default",
+                "--seeds", "1", "--duration", "4", "--clock", "sim", "--out", str(tmp_path / out), *more,
+            ),
+            capture_output=True, text=True, timeout=180, stdin=subprocess.DEVNULL,
+        )  # fmt: skip
+
+    together = experiment("together", "baornn-secant,pinv", "--jobs", "2")
+    assert together.returncode == 0, together.stdout + together.stderr
+    rows = list(csv.DictReader(open(tmp_path / "together" / "runs.csv")))
+    assert [r["controller"] for r in rows] == ["baornn-secant", "pinv"]  # the matrix's order
+    alone = experiment("alone", "pinv")
+    assert alone.returncode == 0, alone.stdout + alone.stderr
+    stem = "pinv-circle-default-s0"
+    side_by_side = payloads(tmp_path / "together" / "runs" / f"{stem}.mcap")
+    assert side_by_side == payloads(tmp_path / "alone" / "runs" / f"{stem}.mcap")
+    assert sum(len(v) for v in side_by_side.values()) > 10_000
 
 
 def test_tables_give_mean_spread_and_runs_that_never_converged(tmp_path: Path) -> None:
