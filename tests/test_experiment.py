@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import csv
+import os
+import signal
 import subprocess
+import time
 from pathlib import Path
 
 from hil.experiment import write_tables
 from hil.figures import paper_figure
 from hil.keys import Keys
+from hil.recording import message_counts
 from tests.conftest import hil_command
 from tests.test_simtime import payloads
 
@@ -72,6 +76,34 @@ def test_virtual_time_runs_side_by_side_are_the_runs_each_gives_alone(tmp_path: 
     side_by_side = payloads(tmp_path / "together" / "runs" / f"{stem}.mcap")
     assert side_by_side == payloads(tmp_path / "alone" / "runs" / f"{stem}.mcap")
     assert sum(len(v) for v in side_by_side.values()) > 10_000
+
+
+def test_an_interrupted_matrix_stops_every_run_and_counts_none_as_finished(tmp_path: Path) -> None:
+    out = tmp_path / "matrix"
+    matrix = subprocess.Popen(
+        hil_command(
+            "experiment", "--controllers", "pinv,dls", "--scenarios", "rectangle", "--profiles", "default",
+            "--seeds", "1", "--duration", "30", "--clock", "sim", "--jobs", "2", "--out", str(out),
+        ),
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 60
+        while len(list(out.glob("runs/*.mcap"))) < 2:  # both runs under way, each recording
+            assert matrix.poll() is None and time.monotonic() < deadline, "the runs did not start"
+            time.sleep(0.2)
+        time.sleep(2.0)
+        matrix.send_signal(signal.SIGINT)  # to the matrix alone: it passes the stop on to its runs
+        output = matrix.communicate(timeout=30)[0]
+        assert matrix.returncode == 130, output
+    finally:
+        if matrix.poll() is None:
+            os.killpg(matrix.pid, signal.SIGKILL)
+    leftover = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True)
+    assert leftover.stdout == "", leftover.stdout
+    assert not list(out.glob("runs/*.json")), "an interrupted run was kept as a finished cell"
+    for record in out.glob("runs/*.mcap"):  # each run stopped its recorder cleanly
+        assert message_counts(record)["hil/iiwa14/state/joints"] > 1000
 
 
 def test_tables_give_mean_spread_and_runs_that_never_converged(tmp_path: Path) -> None:
