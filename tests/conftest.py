@@ -76,6 +76,28 @@ class Processes:
             self.stop(name)
 
 
+def interrupt(process: subprocess.Popen[str], group: bool = True, timeout_s: float = 30.0) -> str:
+    """SIGINT `process` (its process group, or it alone) and its output, once it has exited with 130;
+    its group SIGKILLed if it has not."""
+    try:
+        if group:
+            os.killpg(process.pid, signal.SIGINT)
+        else:
+            process.send_signal(signal.SIGINT)
+        output = process.communicate(timeout=timeout_s)[0]
+        assert process.returncode == 130, output
+        return output
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+
+
+def assert_no_process_left(mark: str | Path) -> None:
+    """No process has `mark` (a path of the run) in its command line."""
+    leftover = subprocess.run(["pgrep", "-f", str(mark)], capture_output=True, text=True)
+    assert leftover.stdout == "", leftover.stdout
+
+
 @pytest.fixture
 def processes(tmp_path: Path) -> Iterator[Processes]:
     procs = Processes(tmp_path)

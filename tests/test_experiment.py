@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import csv
-import os
-import signal
 import subprocess
 import time
 from pathlib import Path
@@ -13,7 +11,7 @@ from hil.experiment import write_tables
 from hil.figures import paper_figure
 from hil.keys import Keys
 from hil.recording import message_counts
-from tests.conftest import hil_command
+from tests.conftest import assert_no_process_left, hil_command, interrupt
 from tests.test_simtime import payloads
 
 
@@ -93,14 +91,9 @@ def test_an_interrupted_matrix_stops_every_run_and_counts_none_as_finished(tmp_p
             assert matrix.poll() is None and time.monotonic() < deadline, "the runs did not start"
             time.sleep(0.2)
         time.sleep(2.0)
-        matrix.send_signal(signal.SIGINT)  # to the matrix alone: it passes the stop on to its runs
-        output = matrix.communicate(timeout=30)[0]
-        assert matrix.returncode == 130, output
     finally:
-        if matrix.poll() is None:
-            os.killpg(matrix.pid, signal.SIGKILL)
-    leftover = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True)
-    assert leftover.stdout == "", leftover.stdout
+        interrupt(matrix, group=False)  # the matrix alone: it passes the stop on to its runs
+    assert_no_process_left(out)
     assert not list(out.glob("runs/*.json")), "an interrupted run was kept as a finished cell"
     for record in out.glob("runs/*.mcap"):  # each run stopped its recorder cleanly
         assert message_counts(record)["hil/iiwa14/state/joints"] > 1000

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import signal
 import subprocess
 import time
 from pathlib import Path
@@ -18,7 +16,7 @@ from mcap_ros2.decoder import DecoderFactory
 from hil.keys import TOPICS, Keys
 from hil.recording import metadata
 from hil.summary import joint_speed_ratio
-from tests.conftest import free_port, hil_command
+from tests.conftest import assert_no_process_left, free_port, hil_command, interrupt
 
 NS = "hil/iiwa14"
 
@@ -153,16 +151,11 @@ def test_ctrl_c_stops_every_process_and_keeps_the_recording(tmp_path: Path) -> N
             if "steps" in line:
                 break
         time.sleep(1.0)
-        sent = time.monotonic()
-        os.killpg(up.pid, signal.SIGINT)
-        output = up.communicate(timeout=20)[0]
-        assert time.monotonic() - sent < 10
-        assert up.returncode == 130, output
     finally:
-        if up.poll() is None:
-            os.killpg(up.pid, signal.SIGKILL)
-    leftover = subprocess.run(["pgrep", "-f", str(record)], capture_output=True, text=True)
-    assert leftover.stdout == "", leftover.stdout
+        sent = time.monotonic()
+        interrupt(up, timeout_s=20)
+    assert time.monotonic() - sent < 10
+    assert_no_process_left(record)
     with open(record, "rb") as f:
         summary = make_reader(f).get_summary()
     assert summary is not None and summary.statistics is not None  # finalized: summary section present
