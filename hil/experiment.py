@@ -149,12 +149,7 @@ class _Runs:
 
 
 def _run_cell(
-    cell: Cell,
-    duration: float,
-    runs: Path,
-    clock: str = "real",
-    sim_delay_s: float = SIM_DELAY_S,
-    children: _Runs | None = None,
+    cell: Cell, duration: float, runs: Path, clock: str, sim_delay_s: float, children: _Runs
 ) -> dict[str, Any]:
     summary = runs / f"{cell.stem}.json"
     record = runs / f"{cell.stem}.mcap"
@@ -188,7 +183,6 @@ def _run_cell(
         clock,
         *(["--sim-delay", f"{sim_delay_s:g}"] if clock == "sim" else []),
     ]
-    children = children or _Runs()
     for _attempt in range(2):  # a run that fails is tried once more, on another port, then reported
         if children.interrupted:
             raise HilError(f"run {cell.stem} interrupted")
