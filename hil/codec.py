@@ -130,6 +130,11 @@ class FixedLayout:
                 self._runs[-1] = (last[0], last[1], last[2] + 1)
             else:
                 self._runs.append((offset, i, 1))
+        # The bytes that are the same in every message of this shape: all but the stamp and the values.
+        variable = sorted([(4, 4 + _STAMP.size)] + [(o, o + 8 * n) for o, _, n in self._runs])
+        edges = [0, *(e for span in variable for e in span), len(payload)]
+        self._fixed = [(a, b, payload[a:b]) for a, b in zip(edges[::2], edges[1::2], strict=True) if b > a]
+        self._single = self._runs[0] if len(self._runs) == 1 else None
 
     def encode(self, t_ns: int, values: npt.ArrayLike) -> bytes:
         v = np.asarray(values, dtype="<f8")
@@ -140,3 +145,19 @@ class FixedLayout:
         for offset, first, count in self._runs:
             buf[offset : offset + 8 * count] = v[first : first + count].tobytes()
         return bytes(buf)
+
+    def decode(self, payload: bytes) -> tuple[int, npt.NDArray[np.float64]] | None:
+        """(stamp, values) of a message of exactly this shape, read in place; None for any other
+        payload (other names, frame or lengths, a stamp out of range), which the codec must then decode."""
+        if len(payload) != len(self._prototype) or any(payload[a:b] != fixed for a, b, fixed in self._fixed):
+            return None
+        sec, nanosec = _STAMP.unpack_from(payload, 4)
+        if nanosec >= 1_000_000_000:
+            return None
+        if self._single is not None:
+            values = np.frombuffer(payload, "<f8", self.size, self._single[0]).astype(np.float64)
+        else:
+            values = np.empty(self.size)
+            for offset, first, count in self._runs:
+                values[first : first + count] = np.frombuffer(payload, "<f8", count, offset)
+        return sec * 1_000_000_000 + nanosec, values

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
@@ -40,12 +42,16 @@ class Kinematics:
         """6 x m flange Jacobian: linear rows then angular rows, in world-aligned axes at the flange."""
         return np.asarray(pin.computeFrameJacobian(self.model, self.data, q, self.ee_id, pin.LOCAL_WORLD_ALIGNED))
 
-    @property
+    @functools.cached_property
     def link_names(self) -> list[str]:
         """Every link of the URDF but the root (the world frame), in model order."""
         return [f.name for f in self.model.frames if f.type == pin.FrameType.BODY and f.parentFrame != 0]
 
+    @functools.cached_property
+    def _link_ids(self) -> list[int]:
+        return [self.model.getFrameId(n) for n in self.link_names]
+
     def link_poses(self, q: Vector) -> list[pin.SE3]:
         """oMlink for every link of `link_names`."""
         pin.framesForwardKinematics(self.model, self.data, q)
-        return [self.data.oMf[self.model.getFrameId(n)] for n in self.link_names]
+        return [self.data.oMf[i] for i in self._link_ids]

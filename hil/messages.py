@@ -25,6 +25,8 @@ __all__ = [
     "pose_position",
     "pose_stamped",
     "quat_xyzw",
+    "read_joint_positions",
+    "read_pose",
     "stamp_ns",
     "string",
     "tf_message",
@@ -89,18 +91,36 @@ def pose_stamped(t_ns: int, position: Vector, quat_xyzw: Vector, frame_id: str =
 def pose_orientation(msg: Any) -> Vector:
     """Orientation of a PoseStamped as a unit quaternion (x, y, z, w); identity if it is not a finite rotation."""
     o = msg.pose.orientation
-    q = np.array((o.x, o.y, o.z, o.w), dtype=np.float64)
-    n = float(np.linalg.norm(q))
-    return q / n if np.isfinite(n) and n > 0 else np.array([0.0, 0.0, 0.0, 1.0])
+    return _unit_quaternion(np.array((o.x, o.y, o.z, o.w), dtype=np.float64))
 
 
 def pose_position(msg: Any) -> Vector:
     """Position of a PoseStamped, m; MessageError if it is not finite."""
     p = msg.pose.position
-    x = np.array((p.x, p.y, p.z), dtype=np.float64)
-    if not np.all(np.isfinite(x)):
+    return _finite_position(np.array((p.x, p.y, p.z), dtype=np.float64))
+
+
+def _unit_quaternion(q: Vector) -> Vector:
+    n = float(np.linalg.norm(q))
+    return q / n if np.isfinite(n) and n > 0 else np.array([0.0, 0.0, 0.0, 1.0])
+
+
+def _finite_position(x: Vector) -> Vector:
+    if not np.isfinite(x).all():
         raise MessageError(FaultCode.NOT_FINITE, "pose position must be finite (got NaN or infinity)")
     return x
+
+
+def read_pose(payload: bytes, key: str, layout: FixedLayout) -> tuple[int, Vector, Vector]:
+    """(stamp, position, unit quaternion x y z w) of a PoseStamped payload, as `pose_position` and
+    `pose_orientation` read it: in place when it has `layout`'s shape, else through the codec
+    (DecodeError naming `key` if it is not a PoseStamped)."""
+    decoded = layout.decode(payload)
+    if decoded is None:
+        msg = codec(MsgType.POSE_STAMPED).decode(payload, key)
+        return stamp_ns(msg), pose_position(msg), pose_orientation(msg)
+    stamp, v = decoded
+    return stamp, _finite_position(v[:3]), _unit_quaternion(v[3:])
 
 
 def joint_state(t_ns: int, names: Sequence[str], position: Vector, velocity: Vector | None = None) -> Any:
@@ -143,9 +163,27 @@ def joint_positions(msg: Any, joint_names: Sequence[str]) -> Vector:
             )
         order = [names.index(n) for n in joint_names]
         position = position[order]
-    if not np.all(np.isfinite(position)):
+    return _finite_joints(position)
+
+
+def _finite_joints(position: Vector) -> Vector:
+    if not np.isfinite(position).all():
         raise MessageError(FaultCode.NOT_FINITE, "joint positions must be finite (got NaN or infinity)")
     return position
+
+
+def read_joint_positions(
+    payload: bytes, key: str, layout: FixedLayout, joint_names: Sequence[str]
+) -> tuple[int, Vector]:
+    """(stamp, positions in the arm's order) of a JointState payload, as `joint_positions` reads it: in
+    place when it has `layout`'s shape (a `joint_state_layout` of `joint_names`), else through the codec
+    (DecodeError naming `key` if it is not a JointState)."""
+    decoded = layout.decode(payload)
+    if decoded is None:
+        msg = codec(MsgType.JOINT_STATE).decode(payload, key)
+        return stamp_ns(msg), joint_positions(msg, joint_names)
+    stamp, v = decoded
+    return stamp, _finite_joints(v[: len(joint_names)])
 
 
 def tf_message(t_ns: int, child_frames: Sequence[str], placements: Sequence[Any], frame_id: str = WORLD_FRAME) -> Any:

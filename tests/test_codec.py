@@ -21,7 +21,10 @@ from hil.messages import (
     joint_state_layout,
     pose_layout,
     pose_position,
+    pose_orientation,
     pose_stamped,
+    read_joint_positions,
+    read_pose,
     stamp_ns,
 )
 
@@ -117,3 +120,67 @@ def test_a_fixed_layout_encodes_the_same_bytes_as_the_codec(kind: str) -> None:
 def test_a_fixed_layout_refuses_a_message_whose_fields_it_cannot_place() -> None:
     with pytest.raises(ValueError, match="float64 field of its own"):
         FixedLayout(MsgType.POSE_STAMPED, lambda t, v: pose_stamped(t, np.zeros(3), np.array([0, 0, 0, 1.0])), 7)
+
+
+def test_a_fixed_layout_reads_back_what_it_encodes_and_only_messages_of_its_shape() -> None:
+    rng = np.random.default_rng(2)
+    pose, joints = pose_layout(), joint_state_layout(NAMES, with_velocity=True)
+    for layout in (pose, joints):
+        for _ in range(200):
+            t_ns = int(rng.integers(0, 2**31 - 1)) * 1_000_000_000 + int(rng.integers(0, 1_000_000_000))
+            v = rng.normal(size=layout.size)
+            v[rng.integers(0, layout.size)] = rng.choice([np.nan, np.inf, -np.inf, -0.0])
+            decoded = layout.decode(layout.encode(t_ns, v))
+            assert decoded is not None
+            assert decoded[0] == t_ns
+            assert decoded[1].tobytes() == v.tobytes()  # bit for bit: NaN and -0.0 too
+    other_shapes = [
+        codec(MsgType.POSE_STAMPED).encode(pose_stamped(0, np.zeros(3), np.array([0, 0, 0, 1.0]), "base")),
+        codec(MsgType.JOINT_STATE).encode(joint_state(0, NAMES[::-1], np.zeros(7), np.zeros(7))),
+        codec(MsgType.JOINT_STATE).encode(joint_state(0, (), np.zeros(7), np.zeros(7))),
+        codec(MsgType.JOINT_STATE).encode(joint_state(0, NAMES, np.zeros(7))),
+    ]
+    assert pose.decode(other_shapes[0]) is None
+    assert all(joints.decode(data) is None for data in other_shapes[1:])
+    good = pose.encode(5, np.zeros(7))
+    assert pose.decode(good[:-1]) is None
+    assert pose.decode(good[:8] + b"\xff\xff\xff\xff" + good[12:]) is None  # nanoseconds out of range
+    assert pose.decode(joints.encode(5, np.zeros(14))) is None
+
+
+def _outcome(read):  # type: ignore[no-untyped-def]
+    """What a reader gives: its values, or the kind of error and its fault code."""
+    try:
+        return [np.asarray(x).tobytes() if not isinstance(x, int) else x for x in read()]
+    except DecodeError:
+        return "DecodeError"
+    except MessageError as exc:
+        return exc.code
+
+
+def test_reading_in_place_gives_what_the_codec_path_gives() -> None:
+    rng = np.random.default_rng(3)
+    pose, command = pose_layout(), joint_state_layout(NAMES, with_velocity=False)
+    pose_codec, joints_codec = codec(MsgType.POSE_STAMPED), codec(MsgType.JOINT_STATE)
+    for i in range(300):
+        v = rng.normal(size=7) * rng.choice([1.0, 1e-320, 0.0])  # tiny and zero quaternions too
+        if i % 5 == 0:
+            v[rng.integers(0, 7)] = rng.choice([np.nan, np.inf])
+        t_ns = int(rng.integers(0, 2**40))
+        frame = "world" if i % 3 else "base"
+        data = pose_codec.encode(pose_stamped(t_ns, v[:3], v[3:], frame))
+
+        def by_codec(data: bytes = data):  # type: ignore[no-untyped-def]
+            msg = pose_codec.decode(data, "k")
+            return stamp_ns(msg), pose_position(msg), pose_orientation(msg)
+
+        assert _outcome(lambda: read_pose(data, "k", pose)) == _outcome(by_codec)
+        names = [NAMES, NAMES[::-1], (), NAMES[:6]][i % 4]
+        data = joints_codec.encode(joint_state(t_ns, names, v[: len(names) or 7]))
+
+        def joints_by_codec(data: bytes = data):  # type: ignore[no-untyped-def]
+            msg = joints_codec.decode(data, "k")
+            return stamp_ns(msg), joint_positions(msg, NAMES)
+
+        assert _outcome(lambda: read_joint_positions(data, "k", command, NAMES)) == _outcome(joints_by_codec)
+    assert _outcome(lambda: read_pose(b"\x00\x01\x00\x00garbage", "k", pose)) == "DecodeError"

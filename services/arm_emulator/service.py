@@ -26,11 +26,9 @@ from hil.injection import Deliverer, Injection
 from hil.kinematics import Kinematics
 from hil.messages import (
     FaultCode,
-    joint_positions,
     joint_state_layout,
     pose_layout,
-    quat_xyzw,
-    stamp_ns,
+    read_joint_positions,
     string,
     tf_message,
 )
@@ -130,7 +128,7 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
     motion = Motion(arm, np.zeros(arm.dof) if held is None else held, profile.actuation, rng)
     sensor = PoseSensor(profile.sensor, rng)
     keys = bus.keys()
-    command_codec = codec(MsgType.JOINT_STATE)
+    command_in = joint_state_layout(arm.joint_names, with_velocity=False)  # as controllers send them: read in place
     description = codec(MsgType.STRING).encode(string(urdf))  # the nominal model: the true one stays here
     pose_out = pose_layout()  # the state is encoded in place, the same bytes without per-sample objects
     joints_out = joint_state_layout(arm.joint_names, with_velocity=True)
@@ -225,15 +223,13 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
             att = Attachment.from_bytes(attachment)
             seq = att.command_seq if att is not None else -1
             try:
-                msg = command_codec.decode(payload, keys.command)
-                q_cmd = joint_positions(msg, arm.joint_names)
+                stamp, q_cmd = read_joint_positions(payload, keys.command, command_in, arm.joint_names)
             except DecodeError as exc:
                 faults.report(t_arrival, keys.command, FaultCode.UNDECODABLE, str(exc), seq)
                 return
             except MessageError as exc:
                 faults.report(t_arrival, keys.command, exc.code, exc.reason, seq)
                 return
-            stamp = stamp_ns(msg)
             if stamp < oldest_allowed:
                 faults.report(
                     t_arrival,
@@ -309,8 +305,7 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
         later: list[Callable[[], None]] = []
 
         def publish_truth(now: int, oMee: pin.SE3, reached: int) -> None:
-            truth_pose = np.concatenate((oMee.translation, quat_xyzw(oMee.rotation)))
-            pub_truth.put_raw(pose_out.encode(now, truth_pose), reached, now)
+            pub_truth.put_raw(pose_out.encode(now, pin.SE3ToXYZQUAT(oMee)), reached, now)
 
         acked = [-1, 0]  # the newest command a pose has acknowledged, and when that pose was published
         state_times: deque[int] = deque(maxlen=1024)  # when the latest joint states were published

@@ -27,8 +27,8 @@ from hil.messages import (
     controller_status,
     joint_positions,
     joint_state_layout,
-    pose_orientation,
-    pose_position,
+    pose_layout,
+    read_pose,
 )
 from hil.robot import ArmSpec, read_urdf
 from hil.runtime import FaultReporter, SeqPublisher, open_clock, payload_of, setup_logging
@@ -309,7 +309,7 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
     matcher = make_matcher(config, arm)
     velocity = ReferenceVelocity()
     keys = bus.keys()
-    pose_codec = codec(MsgType.POSE_STAMPED)
+    pose_in = pose_layout()  # as the emulator and the trajectory send them: read in place
     joints_codec = codec(MsgType.JOINT_STATE)
 
     with open_session(bus) as session:
@@ -333,8 +333,8 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
 
         def decode_pose(payload: bytes, key: str) -> Measurement | None:
             try:
-                msg = pose_codec.decode(payload, key)
-                return Measurement(pose_position(msg), pose_orientation(msg))
+                _, position, orientation = read_pose(payload, key, pose_in)
+                return Measurement(position, orientation)
             except DecodeError as exc:
                 faults.report(clock.now_ns(), key, FaultCode.UNDECODABLE, str(exc))
             except MessageError as exc:
