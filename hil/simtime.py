@@ -20,11 +20,12 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import struct
 import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Final, Protocol
+from typing import ClassVar, Final, Protocol
 
 import zenoh
 
@@ -366,15 +367,29 @@ class Turn:
     until_ns: int = 0
     on_ack: bool = True
 
+    # Binary, not JSON like the owner's rounds: two turns cross per probe, thousands a second.
+    # round, t_ns, until_ns, on_ack, number of keys; then one int64 count per key; then the keys, NUL-separated.
+    _HEADER: ClassVar = struct.Struct("<qqq?H")
+    _keys_seen: ClassVar[dict[bytes, tuple[str, ...]]] = {}  # a sender's keys are the same every turn
+
     def encode(self) -> bytes:
-        d = {"round": self.round, "t": self.t_ns, "published": self.published, "until": self.until_ns}
-        return json.dumps({**d, "ack": self.on_ack}).encode()
+        n = len(self.published)
+        head = self._HEADER.pack(self.round, self.t_ns, self.until_ns, self.on_ack, n)
+        return head + struct.pack(f"<{n}q", *self.published.values()) + "\0".join(self.published).encode()
 
     @classmethod
     def decode(cls, data: bytes) -> Turn:
-        d = json.loads(data)
-        published = {str(k): int(v) for k, v in d["published"].items()}
-        return cls(int(d["round"]), int(d["t"]), published, int(d["until"]), bool(d["ack"]))
+        round_, t_ns, until_ns, on_ack, n = cls._HEADER.unpack_from(data)
+        counts = struct.unpack_from(f"<{n}q", data, cls._HEADER.size)
+        names = data[cls._HEADER.size + 8 * n :]
+        keys = cls._keys_seen.get(names)
+        if keys is None:
+            if len(cls._keys_seen) >= TURNS_HELD:
+                cls._keys_seen.clear()
+            keys = cls._keys_seen[names] = tuple(names.decode().split("\0")) if n else ()
+            if len(keys) != n:
+                raise ValueError(f"a turn names {len(keys)} keys for {n} counts")
+        return cls(round_, t_ns, dict(zip(keys, counts, strict=True)), until_ns, on_ack)
 
 
 class PairClock(SimClock):

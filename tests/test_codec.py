@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 from mcap.records import Schema
@@ -20,8 +22,8 @@ from hil.messages import (
     joint_state,
     joint_state_layout,
     pose_layout,
-    pose_position,
     pose_orientation,
+    pose_position,
     pose_stamped,
     read_joint_positions,
     read_pose,
@@ -148,39 +150,37 @@ def test_a_fixed_layout_reads_back_what_it_encodes_and_only_messages_of_its_shap
     assert pose.decode(joints.encode(5, np.zeros(14))) is None
 
 
-def _outcome(read):  # type: ignore[no-untyped-def]
-    """What a reader gives: its values, or the kind of error and its fault code."""
+def _outcome(read: Callable[..., tuple[object, ...]], *args: object) -> object:
+    """What a reader gives: its values as bytes, or the kind of error and its fault code."""
     try:
-        return [np.asarray(x).tobytes() if not isinstance(x, int) else x for x in read()]
+        return [x if isinstance(x, int) else np.asarray(x).tobytes() for x in read(*args)]
     except DecodeError:
         return "DecodeError"
     except MessageError as exc:
         return exc.code
 
 
+def _pose_by_codec(data: bytes) -> tuple[object, ...]:
+    msg = codec(MsgType.POSE_STAMPED).decode(data, "k")
+    return stamp_ns(msg), pose_position(msg), pose_orientation(msg)
+
+
+def _joints_by_codec(data: bytes) -> tuple[object, ...]:
+    msg = codec(MsgType.JOINT_STATE).decode(data, "k")
+    return stamp_ns(msg), joint_positions(msg, NAMES)
+
+
 def test_reading_in_place_gives_what_the_codec_path_gives() -> None:
     rng = np.random.default_rng(3)
     pose, command = pose_layout(), joint_state_layout(NAMES, with_velocity=False)
-    pose_codec, joints_codec = codec(MsgType.POSE_STAMPED), codec(MsgType.JOINT_STATE)
     for i in range(300):
         v = rng.normal(size=7) * rng.choice([1.0, 1e-320, 0.0])  # tiny and zero quaternions too
         if i % 5 == 0:
             v[rng.integers(0, 7)] = rng.choice([np.nan, np.inf])
         t_ns = int(rng.integers(0, 2**40))
-        frame = "world" if i % 3 else "base"
-        data = pose_codec.encode(pose_stamped(t_ns, v[:3], v[3:], frame))
-
-        def by_codec(data: bytes = data):  # type: ignore[no-untyped-def]
-            msg = pose_codec.decode(data, "k")
-            return stamp_ns(msg), pose_position(msg), pose_orientation(msg)
-
-        assert _outcome(lambda: read_pose(data, "k", pose)) == _outcome(by_codec)
+        data = codec(MsgType.POSE_STAMPED).encode(pose_stamped(t_ns, v[:3], v[3:], "world" if i % 3 else "base"))
+        assert _outcome(read_pose, data, "k", pose) == _outcome(_pose_by_codec, data)
         names = [NAMES, NAMES[::-1], (), NAMES[:6]][i % 4]
-        data = joints_codec.encode(joint_state(t_ns, names, v[: len(names) or 7]))
-
-        def joints_by_codec(data: bytes = data):  # type: ignore[no-untyped-def]
-            msg = joints_codec.decode(data, "k")
-            return stamp_ns(msg), joint_positions(msg, NAMES)
-
-        assert _outcome(lambda: read_joint_positions(data, "k", command, NAMES)) == _outcome(joints_by_codec)
-    assert _outcome(lambda: read_pose(b"\x00\x01\x00\x00garbage", "k", pose)) == "DecodeError"
+        data = codec(MsgType.JOINT_STATE).encode(joint_state(t_ns, names, v[: len(names) or 7]))
+        assert _outcome(read_joint_positions, data, "k", command, NAMES) == _outcome(_joints_by_codec, data)
+    assert _outcome(read_pose, b"\x00\x01\x00\x00garbage", "k", pose) == "DecodeError"

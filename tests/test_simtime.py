@@ -64,8 +64,12 @@ def test_grants_and_reports_round_trip_their_encoding() -> None:
     assert Grant.decode(g.encode()) == g
     r = Ready(7, "emulator", {"k": 1}, None)
     assert Ready.decode(r.encode()) == r
-    t = Turn(7, T0 + 5, {"k": 3}, until_ns=T0 + 9, on_ack=False)
-    assert Turn.decode(t.encode()) == t
+    for published in ({"k": 3}, {}, {"hil/iiwa14/state/joints": 2**40, "hil/iiwa14/state/ee_pose": 0}):
+        t = Turn(7, T0 + 5, published, until_ns=T0 + 9, on_ack=False)
+        assert Turn.decode(t.encode()) == t
+        assert Turn.decode(t.encode()).published == published  # twice: the second from the keys seen
+    with pytest.raises(ValueError):
+        Turn.decode(Turn(7, T0, {"a": 1, "b": 2}).encode()[:-3])
 
 
 def sim_run(tmp_path: Path, name: str, seed: int, duration_s: float, *args: str) -> tuple[dict[str, object], Path]:
