@@ -6,7 +6,7 @@ import argparse
 import importlib
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import NoReturn
 
@@ -14,7 +14,7 @@ from hil import __version__
 from hil.bus import add_bus_arguments, bus_config_from_args, sessions_left_open
 from hil.errors import ConfigError, HilError
 
-__all__ = ["SERVICES", "main"]
+__all__ = ["COMMANDS", "SERVICES", "main"]
 
 SERVICES = {
     "trajectory": "services.trajectory.service",
@@ -35,22 +35,7 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"ERROR: {self.prog}: {message}\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = OneLineParser(prog="hil", description=__doc__)
-    parser.add_argument("--version", action="version", version=f"hil {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
-    from hil import up
-
-    up.add_arguments(sub.add_parser("up", help="run the whole system locally and summarise the run"))
-    from hil import analyze, experiment, recover
-
-    analyze.add_arguments(sub.add_parser("analyze", help="summaries, figures and a report from recordings"))
-    recover.add_arguments(sub.add_parser("recover", help="every complete chunk of a broken recording, re-indexed"))
-    experiment.add_arguments(sub.add_parser("experiment", help="run a matrix of real runs and tabulate them"))
-    from hil import bench
-
-    bench.add_arguments(sub.add_parser("bench", help="measure the loop, recorder, replay, scale"))
-    certs = sub.add_parser("certs", help="issue a CA and a certificate per identity for mutual TLS (--tls DIR)")
+def _certs_arguments(certs: argparse.ArgumentParser) -> None:
     certs.add_argument("out", metavar="DIR", help="directory to write ca.pem and NAME.pem, NAME.key into")
     certs.add_argument(
         "--host",
@@ -61,9 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
     certs.add_argument("--days", type=int, default=825, help="validity, days (default %(default)s)")
     certs.add_argument("--force", action="store_true", help="replace an existing CA and its certificates")
     certs.add_argument("--if-missing", action="store_true", help="do nothing, successfully, if DIR holds a CA already")
-    add_bus_arguments(sub.add_parser("echo", help="send every bench ping straight back (for hil bench)"))
-    add_bus_arguments(sub.add_parser("router", help="run a Zenoh router"), mode="router")
-    conformance = sub.add_parser("conformance", help="check an arm endpoint against the contract")
+
+
+def _conformance_arguments(conformance: argparse.ArgumentParser) -> None:
     conformance.add_argument(
         "--match",
         choices=("ack", "settle"),
@@ -75,10 +60,44 @@ def build_parser() -> argparse.ArgumentParser:
     conformance.add_argument("--skip", action="append", default=[], metavar="RULE", help="skip a rule, repeatable")
     conformance.add_argument("--json", metavar="FILE", help="write the checks and their figures to FILE")
     add_bus_arguments(conformance)
-    for name, module in SERVICES.items():
-        service_parser = sub.add_parser(name, help=f"run the {name} process")
-        importlib.import_module(module).add_arguments(service_parser)
-        add_bus_arguments(service_parser)
+
+
+def _module_arguments(module: str, bus: bool = False) -> Callable[[argparse.ArgumentParser], None]:
+    """The arguments of the command that `module` runs, imported only when that command is parsed."""
+
+    def add(parser: argparse.ArgumentParser) -> None:
+        importlib.import_module(module).add_arguments(parser)
+        if bus:
+            add_bus_arguments(parser)
+
+    return add
+
+
+COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None]]] = {
+    "up": ("run the whole system locally and summarise the run", _module_arguments("hil.up")),
+    "analyze": ("summaries, figures and a report from recordings", _module_arguments("hil.analyze")),
+    "recover": ("every complete chunk of a broken recording, re-indexed", _module_arguments("hil.recover")),
+    "experiment": ("run a matrix of real runs and tabulate them", _module_arguments("hil.experiment")),
+    "bench": ("measure the loop, recorder, replay, scale", _module_arguments("hil.bench")),
+    "certs": ("issue a CA and a certificate per identity for mutual TLS (--tls DIR)", _certs_arguments),
+    "echo": ("send every bench ping straight back (for hil bench)", add_bus_arguments),
+    "router": ("run a Zenoh router", lambda parser: add_bus_arguments(parser, mode="router")),
+    "conformance": ("check an arm endpoint against the contract", _conformance_arguments),
+    **{name: (f"run the {name} process", _module_arguments(module, bus=True)) for name, module in SERVICES.items()},
+}
+"""Each `hil` subcommand: its help line, and what adds its arguments."""
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser of `hil`, with the arguments of `command` only (all commands' if None): a process
+    started for one command does not import the modules of all the others."""
+    parser = OneLineParser(prog="hil", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"hil {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
+    for name, (help_line, add_arguments) in COMMANDS.items():
+        subparser = sub.add_parser(name, help=help_line)
+        if command is None or command == name:
+            add_arguments(subparser)
     return parser
 
 
@@ -140,7 +159,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser(argv[0] if argv and argv[0] in COMMANDS else None).parse_args(argv)
     try:
         code = run(args)
     except HilError as exc:
