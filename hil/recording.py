@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import logging
 import os
 from collections.abc import Iterable, Iterator
@@ -69,7 +71,7 @@ def read_by_key(path: str | Path, keys: Iterable[str], progress: bool = False) -
     by_key: Recorded = {k: [] for k in wanted}
     skipped: dict[str, int] = {}
     try:
-        with open(path, "rb") as f:
+        with open(path, "rb") as f, _no_cycle_collection():
             size = os.fstat(f.fileno()).st_size
             bar = ProgressBar(f"reading {Path(path).name}", size, progress)
             reader = make_reader(f)
@@ -92,6 +94,22 @@ def read_by_key(path: str | Path, keys: Iterable[str], progress: bool = False) -
         raise RecordingError(f"cannot read {path}: {exc}") from None
     _warn_skipped(path, skipped)
     return by_key
+
+
+@contextlib.contextmanager
+def _no_cycle_collection() -> Iterator[None]:
+    """Decoded messages form no reference cycles, yet Python's cycle collector would go through the
+    hundred thousand of a recording again and again while they are read, and after (a third of the
+    time of a summary). So it pauses during the read, and what was read is then left out of its
+    future passes (`gc.freeze`); each message is still freed as soon as it is no longer used."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.freeze()
+        if enabled:
+            gc.enable()
 
 
 def _warn_skipped(path: str | Path, skipped: dict[str, int]) -> None:
