@@ -142,7 +142,7 @@ def service_argv(name: str, plan: Plan) -> list[str]:
         bus += ["--clock", plan.clock, "--sim-delay", f"{plan.sim_delay_s:g}"]
     if name == "clock":
         duration = ["--duration", f"{plan.duration_s:g}"] if plan.duration_s else []
-        return ["clock", *bus, "--participants", ",".join(SIM_PARTICIPANTS), *duration]
+        return ["clock", *bus, "--participants", ",".join(SIM_PARTICIPANTS), "--observers", "recorder", *duration]
     if name == "recorder":
         meta = [arg for k, v in sorted(plan.metadata.items()) for arg in ("--meta", f"{k}={v}")]
         return ["recorder", *bus, "--out", plan.record, *(["--force"] if plan.force else []), *meta]
@@ -726,10 +726,11 @@ def run(args: argparse.Namespace) -> int:
         wait_for_router(plan.router_listen, processes, stop)
         with open_session(bus) as session:
             processes.start("recorder")
-            wait_alive(session, keys, ["recorder"], processes, stop)
+            if not virtual:
+                wait_alive(session, keys, ["recorder"], processes, stop)
             progress = Progress()
             _status = session.declare_subscriber(keys.status, progress)
-            if virtual:  # the clock waits for every participant to join: they can start together
+            if virtual:  # no one publishes before the clock's first grant, and the clock waits for everyone
                 for name in SIM_PARTICIPANTS:
                     processes.start(name)
                 code = _run_virtual(processes, progress, args.duration, stop)

@@ -53,6 +53,7 @@ def assert_one_error_line(result: subprocess.CompletedProcess[str], *fragments: 
         (["recorder", "--out", "x.mcap", "--standby", "--standby-window", "0"], ["standby_window"]),
         (["up", "--clock", "sim", "--recorder-standby"], ["clock"]),
         (["clock", "--participants", ",", "--duration", "1"], ["participants"]),
+        (["clock", "--participants", "a,b", "--observers", "b"], ["observers"]),
         (["emulator", "--clock", "sundial"], ["--clock"]),
         (["experiment", "--out", "matrix", "--jobs", "2"], ["jobs", "--clock sim"]),
         (["experiment", "--out", "matrix", "--clock", "sim", "--jobs", "0"], ["jobs"]),

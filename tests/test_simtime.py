@@ -94,6 +94,15 @@ def payloads(record: Path) -> dict[str, list[bytes]]:
     return dict(by_topic)
 
 
+def sequences(record: Path) -> dict[str, list[int]]:
+    """The publishers' sequence numbers recorded, per topic (0 throughout for a publisher that counts none)."""
+    by_topic: dict[str, list[int]] = defaultdict(list)
+    with open(record, "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            by_topic[channel.topic].append(message.sequence)
+    return dict(by_topic)
+
+
 def command_gaps_ms(record: Path) -> list[float]:
     """Virtual time between consecutive commands, from their log times (when they were published)."""
     with open(record, "rb") as f:
@@ -113,6 +122,10 @@ def test_two_runs_with_one_seed_give_the_same_messages_and_another_seed_does_not
         k: v for k, v in b.items() if k not in ("recording",)
     }
     assert sum(len(v) for v in pa.values()) > 10_000
+    counted = {topic: seqs for topic, seqs in sequences(rec_a).items() if max(seqs) > 0}
+    assert {"/hil/iiwa14/state/joints", "/hil/iiwa14/command/joint_position"} <= counted.keys()
+    for topic, seqs in counted.items():  # from each publisher's first sample on: the recorder starts with the rest
+        assert sorted(seqs) == list(range(len(seqs))), f"{topic}: samples missing"
     assert pa["/hil/iiwa14/state/ee_pose"] != pc["/hil/iiwa14/state/ee_pose"]  # another seed, other noise
     assert c["rms_error_m"] != a["rms_error_m"]
     # a virtual-time recording analyses like any other: the same summary from the file alone

@@ -29,6 +29,8 @@ SETTLE_S = 0.3
 @dataclass(frozen=True)
 class ClockConfig:
     participants: tuple[str, ...] = ("trajectory", "emulator", "controller")
+    observers: tuple[str, ...] = ()
+    """Services that take no part in the rounds but must listen before the first (a recorder)."""
     duration_s: float | None = None
     """Virtual seconds to grant; None: until stopped."""
     start_ns: int = SIM_EPOCH_NS
@@ -37,6 +39,8 @@ class ClockConfig:
     def __post_init__(self) -> None:
         if not self.participants or any(not p or "/" in p or "*" in p for p in self.participants):
             raise ConfigError("participants", f"must be plain names, got {self.participants!r}")
+        if any(not p or "/" in p or "*" in p or p in self.participants for p in self.observers):
+            raise ConfigError("observers", f"must be plain names, none a participant, got {self.observers!r}")
         if self.duration_s is not None and not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise ConfigError("duration", f"must be positive, got {self.duration_s}")
         if self.start_ns <= 0:
@@ -50,13 +54,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=",".join(d.participants),
         help="services that take part in every round, comma-separated (default %(default)s)",
     )
+    parser.add_argument(
+        "--observers",
+        default="",
+        help="services to wait for that take no part in the rounds (a recorder), comma-separated (default none)",
+    )
     parser.add_argument("--duration", type=float, help="virtual seconds to grant, then stop (default: until stopped)")
     parser.add_argument("--start", type=int, default=d.start_ns, metavar="NS", help="virtual time's start, ns")
 
 
 def config_from_args(args: argparse.Namespace) -> ClockConfig:
     participants = tuple(p.strip() for p in args.participants.split(",") if p.strip())
-    return ClockConfig(participants=participants, duration_s=args.duration, start_ns=args.start)
+    observers = tuple(p.strip() for p in args.observers.split(",") if p.strip())
+    return ClockConfig(participants, observers, duration_s=args.duration, start_ns=args.start)
 
 
 @dataclass
@@ -113,7 +123,7 @@ def main(config: ClockConfig, bus: BusConfig, stop: threading.Event, clock: Cloc
                     send(grant)
 
         _ready = session.declare_subscriber(ready_key(bus.ns, "*"), on_ready)
-        log.info("waiting for %s on %s", ", ".join(config.participants), bus.ns)
+        log.info("waiting for %s on %s", ", ".join(config.participants + config.observers), bus.ns)
         _wait_for_participants(session, bus.ns, config, stop)
         if stop.wait(SETTLE_S):
             return 0
@@ -141,14 +151,15 @@ def main(config: ClockConfig, bus: BusConfig, stop: threading.Event, clock: Cloc
 def _wait_for_participants(session: zenoh.Session, ns: str, config: ClockConfig, stop: threading.Event) -> None:
     """Until every participant's token is on the bus; HilError naming those missing after the timeout."""
     deadline = time.monotonic() + config.join_timeout_s
-    wanted = {participant_key(ns, p) for p in config.participants}
+    names = config.participants + config.observers
+    wanted = {participant_key(ns, p) for p in names}
     while not stop.is_set():
         replies = session.liveliness().get(participant_key(ns, "*"), timeout=0.5)
         joined = {str(r.ok.key_expr) for r in replies if r.ok}
         if wanted <= joined:
             return
         if time.monotonic() > deadline:
-            missing = sorted(p for p in config.participants if participant_key(ns, p) not in joined)
+            missing = sorted(p for p in names if participant_key(ns, p) not in joined)
             raise HilError(f"participants did not join within {config.join_timeout_s:.0f} s: {', '.join(missing)}")
         stop.wait(0.05)
 

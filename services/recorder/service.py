@@ -207,6 +207,7 @@ def record_virtual(
     in log-time order. The loop never waits for the recorder; it catches up from what it holds."""
     sink = _sink(config, keys, subscriptions, stream)
     _token = session.liveliness().declare_token(keys.alive(NAME))
+    clock.join()  # the clock owner waits for it before the first grant
     log.info("recording %s into %s, in virtual time", ", ".join(subscriptions), path)
     written: dict[str, int] = defaultdict(int)
     synced = stream.tell()
