@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 
 __all__ = ["Clock", "RealClock"]
 
@@ -28,6 +29,11 @@ class Clock:
     def idle(self, stop: threading.Event, poll_s: float) -> bool:
         """Let time pass while waiting for input (`poll_s` of it); True if stopped."""
         raise NotImplementedError
+
+    def soon(self, publish: Callable[[], None]) -> None:
+        """Run `publish`, which no one in the control loop waits for, once it holds no one up: at once
+        here; in lockstep, once the turn is handed to the other end (`hil.simtime.PairClock`)."""
+        publish()
 
 
 class RealClock(Clock):

@@ -423,6 +423,7 @@ class PairClock(SimClock):
         # The thread that waits for a turn takes it from the channel itself: no callback to hand it over.
         self._turn_sub = session.declare_subscriber(turn_key(ns, name), zenoh.handlers.FifoChannel(TURNS_HELD))
         self._own_key = turn_key(ns, name)
+        self._soon: list[Callable[[], None]] = []
         threading.Thread(target=self._wake_when_stopped, name=f"{name}-stop", daemon=True).start()
 
     def _wake_when_stopped(self) -> None:
@@ -437,15 +438,26 @@ class PairClock(SimClock):
             self.local_ns = self.grant.t_ns
         return self.grant
 
+    def soon(self, publish: Callable[[], None]) -> None:
+        self._soon.append(publish)
+
+    def _publish_soon(self) -> None:
+        """What `soon` holds: after a hand-over, while the other end works, or before a round ends."""
+        for publish in self._soon:
+            publish()
+        self._soon.clear()
+
     def _end_round(self) -> bool:
         """Report the round done once this end has run all of it; False when time has ended."""
         assert self.grant is not None
+        self._publish_soon()  # every sample of a round is published within it
         return self.step(self.grant.t_ns + PAIR_WINDOW_NS) is not None
 
     def _hand_over(self, until_ns: int = 0) -> None:
         assert self.grant is not None
         turn = Turn(self.grant.round, self.local_ns, self._published(), until_ns, self.acknowledged)
         self._turn_pub.put(turn.encode())
+        self._publish_soon()
 
     def _take_over(self) -> Turn | None:
         """The other end's turn, once every sample it counts has come; None when stopped."""

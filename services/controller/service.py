@@ -8,6 +8,7 @@ arm that gives none, by waiting for its joint state to settle at the target (`--
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import threading
 import time
@@ -436,8 +437,9 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
                 duration = time.perf_counter() - started
                 if clock.virtual:  # the step's time is virtual; its compute time has no place in a repeatable run
                     duration, compute = (clock.now_ns() - started_ns) * 1e-9, 0.0
-                status = controller_status(clock.now_ns(), config.controller, iteration, done.value, duration, compute)
-                pub_status.put(status)
+                at = clock.now_ns()
+                status = controller_status(at, config.controller, iteration, done.value, duration, compute)
+                clock.soon(functools.partial(pub_status.put, status, -1, at))  # no one waits for it
                 continue
             if not stop.is_set() and not resync():
                 break
