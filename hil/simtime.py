@@ -371,6 +371,7 @@ class Turn:
     # round, t_ns, until_ns, on_ack, number of keys; then one int64 count per key; then the keys, NUL-separated.
     _HEADER: ClassVar = struct.Struct("<qqq?H")
     _keys_seen: ClassVar[dict[bytes, tuple[str, ...]]] = {}  # a sender's keys are the same every turn
+    _KEY_SETS_HELD: ClassVar = 64
 
     def encode(self) -> bytes:
         n = len(self.published)
@@ -384,11 +385,12 @@ class Turn:
         names = data[cls._HEADER.size + 8 * n :]
         keys = cls._keys_seen.get(names)
         if keys is None:
-            if len(cls._keys_seen) >= TURNS_HELD:
-                cls._keys_seen.clear()
-            keys = cls._keys_seen[names] = tuple(names.decode().split("\0")) if n else ()
+            keys = tuple(names.decode().split("\0")) if n else ()
             if len(keys) != n:
                 raise ValueError(f"a turn names {len(keys)} keys for {n} counts")
+            if len(cls._keys_seen) >= cls._KEY_SETS_HELD:
+                cls._keys_seen.clear()
+            cls._keys_seen[names] = keys
         return cls(round_, t_ns, dict(zip(keys, counts, strict=True)), until_ns, on_ack)
 
 

@@ -149,7 +149,7 @@ def main(config: ClockConfig, bus: BusConfig, stop: threading.Event, clock: Cloc
 
 
 def _wait_for_participants(session: zenoh.Session, ns: str, config: ClockConfig, stop: threading.Event) -> None:
-    """Until every participant's token is on the bus; HilError naming those missing after the timeout."""
+    """Until every participant's and observer's token is on the bus; HilError naming those missing after the timeout."""
     deadline = time.monotonic() + config.join_timeout_s
     names = config.participants + config.observers
     wanted = {participant_key(ns, p) for p in names}
