@@ -137,9 +137,11 @@ def join(segments: Sequence[Path], out: Path) -> Recovered:
     stats: dict[str, KeyStats] = {}
     unnumbered: dict[str, bool] = {}
     earlier: set[tuple[str, int, int]] = set()  # the end of the segment before
+    earlier_end = latest = -1  # the log times the segment before and this one reached
     recent: deque[tuple[int, tuple[str, int, int]]] = deque()
 
     def admit(topic: str, message: Message) -> bool:
+        nonlocal latest
         identity = (topic, message.sequence, hash(message.data))
         if identity in earlier:
             result.duplicates += 1
@@ -147,8 +149,13 @@ def join(segments: Sequence[Path], out: Path) -> Recovered:
         recent.append((message.log_time, identity))
         while recent[0][0] < message.log_time - OVERLAP_NS:
             recent.popleft()
+        latest = max(latest, message.log_time)
         key = topic[1:]
-        stats.setdefault(key, KeyStats()).add(message.sequence)
+        counted = stats.setdefault(key, KeyStats())
+        if message.log_time <= earlier_end:  # held by a standby from before it took over: one the recorder missed
+            counted.add_missed(message.sequence)
+        else:
+            counted.add(message.sequence)
         unnumbered[key] = unnumbered.get(key, True) and message.sequence == 0
         return True
 
@@ -156,9 +163,11 @@ def join(segments: Sequence[Path], out: Path) -> Recovered:
     with open(out, "xb") as dst:
         writer = _writer(dst, "joined")
         for segment in segments:
+            latest = -1
             with open(segment, "rb") as src:
                 _copy(src, writer, result, admit)
             earlier = {identity for _, identity in recent}
+            earlier_end = latest
             recent.clear()
         recorded = {
             key: (s.encode() if not (unnumbered[key] and s.count > 1) else f"recorded={s.count} published=?")

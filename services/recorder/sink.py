@@ -82,6 +82,21 @@ class KeyStats:
         value = _fields(encoded).get("restarts", "0")
         return int(value) if value.isdigit() else 0
 
+    def add_missed(self, seq: int) -> None:
+        """A sample of the publisher's present life that another recorder kept and this count missed
+        (a standby's, joined after the recorder it took over from): it fills its gap, or moves the first
+        number back, never starts a new life."""
+        if self.first_seq is None or self.last_seq is None or seq > self.last_seq:
+            self.add(seq)
+            return
+        self.count += 1
+        if seq in self._missing:
+            self._missing.discard(seq)
+            self.gaps -= 1
+        elif seq < self.first_seq:
+            self.gaps += self.first_seq - seq - 1  # the numbers between it and the first seen are lost
+            self.first_seq = seq
+
     def add(self, seq: int | None) -> None:
         self.count += 1
         if seq is None:
