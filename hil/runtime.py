@@ -10,7 +10,8 @@ import sys
 import threading
 import time
 import zlib
-from typing import Any
+from collections.abc import Iterable
+from typing import Any, Final
 
 import zenoh
 
@@ -91,6 +92,10 @@ def stop_on_signals() -> threading.Event:
     return stop
 
 
+LISTENERS_WAIT_S: Final = 1.0
+"""Longest a service that publishes on its own waits, as it starts, to know of a subscriber."""
+
+
 class SeqPublisher:
     """A publisher for one key and type that attaches a running sequence number to every sample.
 
@@ -119,6 +124,11 @@ class SeqPublisher:
         if inject is not None and inject.active:
             self.injected = Deliverer(inject, self._put, stream=zlib.crc32(key.encode()))
 
+    def matched(self) -> bool:
+        """Whether this session knows of a subscriber to the key."""
+        status = self._pub.matching_status  # a MatchingStatus, though the stubs say bool
+        return bool(getattr(status, "matching", status))
+
     def _put(self, sample: tuple[bytes, bytes]) -> None:
         self._pub.put(sample[0], attachment=sample[1])
 
@@ -134,6 +144,21 @@ class SeqPublisher:
         else:
             self.injected.push((payload, attachment))
         self.seq += 1
+
+
+def wait_for_listeners(
+    publishers: Iterable[SeqPublisher], stop: threading.Event, timeout_s: float = LISTENERS_WAIT_S
+) -> None:
+    """Until this session knows of a subscriber to one of the publishers' keys, for at most `timeout_s`.
+
+    A session that has just joined learns of the bus's subscriptions a moment later, and the samples it
+    puts before that reach no one: a recorder started first missed an arm's first pose this way. With no
+    one listening, the publisher starts once the time is up.
+    """
+    deadline = time.monotonic() + timeout_s
+    while not any(p.matched() for p in publishers) and time.monotonic() < deadline:
+        if stop.wait(0.01):
+            return
 
 
 class FaultReporter:

@@ -183,3 +183,16 @@ def test_a_step_beyond_the_safety_limit_is_cut_to_it_never_jumped(
         steps = np.diff(np.array([m.position for m, _ in joints.items]), axis=0)
     assert np.abs(steps).max() <= 0.1 + 1e-12  # no sample ever jumped further
     del subs
+
+
+def test_the_emulator_waits_for_a_listener_before_its_first_sample(
+    router: str, session: zenoh.Session, processes: Processes
+) -> None:
+    processes.start("emulator", hil_command("emulator", "--connect", router, "--profile", "ideal"))
+    wait_alive(session, KEYS.alive("emulator"))
+    time.sleep(0.3)  # a subscriber that comes later, but within the emulator's wait for one
+    joints = Collector(MsgType.JOINT_STATE)
+    _sub = session.declare_subscriber(KEYS.joints, joints)
+    joints.wait_for(lambda m, a: True)
+    first = joints.items[0][1]
+    assert first is not None and first.seq == 0  # nothing was published to no one

@@ -33,7 +33,7 @@ from hil.messages import (
     tf_message,
 )
 from hil.robot import ArmSpec, read_urdf
-from hil.runtime import FaultReporter, SeqPublisher, open_clock, payload_of, setup_logging
+from hil.runtime import FaultReporter, SeqPublisher, open_clock, payload_of, setup_logging, wait_for_listeners
 from hil.simtime import PairClock, Turn
 from services.arm_emulator.model import Motion, PoseSensor, Vector, limit_step, true_kinematics
 from services.arm_emulator.profile import PROFILES, EmulatorProfile, load_profile
@@ -212,6 +212,10 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
         if sim is not None:
             sim.listen([keys.command])
             sim.join()
+        if (
+            sim is None
+        ):  # the first samples reach those already listening (in lockstep, nothing is sent before the first grant)
+            wait_for_listeners([pub_joints, pub_pose], stop)
         started = clock.now_ns()
         t_tick = t_tf = t_description = t_state = started
         oldest_allowed = started - round(a.start_guard_s * 1e9)

@@ -14,7 +14,7 @@ from hil.clock import Clock
 from hil.codec import MsgType
 from hil.errors import ConfigError
 from hil.messages import pose_layout
-from hil.runtime import SeqPublisher, open_clock, setup_logging
+from hil.runtime import SeqPublisher, open_clock, setup_logging, wait_for_listeners
 from hil.simtime import PAIR_WINDOW_NS, SimClock
 from services.trajectory.paths import load_scenario
 
@@ -96,6 +96,7 @@ def main(config: TrajectoryConfig, bus: BusConfig, stop: threading.Event, clock:
                 if clock.step(t_next - period) is None:  # wake me when the last sample published is due
                     break
         else:
+            wait_for_listeners([pub], stop)  # the first references reach those already listening
             t_next = clock.now_ns()
             t0 = config.path_start_ns if config.path_start_ns is not None else t_next
             while not stop.is_set():
