@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
+from mcap.records import Message
 
 from hil.errors import HilError
 from hil.simtime import SIM_EPOCH_NS, Grant, Ready, Schedule, Turn
@@ -86,21 +87,21 @@ def sim_run(tmp_path: Path, name: str, seed: int, duration_s: float, *args: str)
     return json.loads(summary.read_text()), record
 
 
-def payloads(record: Path) -> dict[str, list[bytes]]:
-    by_topic: dict[str, list[bytes]] = defaultdict(list)
+def messages(record: Path) -> dict[str, list[Message]]:
+    by_topic: dict[str, list[Message]] = defaultdict(list)
     with open(record, "rb") as f:
         for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
-            by_topic[channel.topic].append(message.data)
+            by_topic[channel.topic].append(message)
     return dict(by_topic)
+
+
+def payloads(record: Path) -> dict[str, list[bytes]]:
+    return {topic: [m.data for m in recorded] for topic, recorded in messages(record).items()}
 
 
 def sequences(record: Path) -> dict[str, list[int]]:
     """The publishers' sequence numbers recorded, per topic (0 throughout for a publisher that counts none)."""
-    by_topic: dict[str, list[int]] = defaultdict(list)
-    with open(record, "rb") as f:
-        for _, channel, message in make_reader(f).iter_messages(log_time_order=False):
-            by_topic[channel.topic].append(message.sequence)
-    return dict(by_topic)
+    return {topic: [m.sequence for m in recorded] for topic, recorded in messages(record).items()}
 
 
 def command_gaps_ms(record: Path) -> list[float]:
