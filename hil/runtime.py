@@ -32,6 +32,7 @@ __all__ = [
     "set_on_signal",
     "setup_logging",
     "stop_on_signals",
+    "wait_for_listeners",
 ]
 
 
