@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import logging
 import os
 import threading
 from collections import deque
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -301,12 +301,7 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
             publish_poses(now)
             pub_joints.put_raw(joints_out.encode(now, np.concatenate((q, motion.velocity(now)))), reached, now)
             state_times.append(now)
-            if sim is None:
-                publish_truth(now, oMee, reached)
-            else:  # no one in the loop reads the truth: published once the controller has the turn
-                later.append(lambda: publish_truth(now, oMee, reached))
-
-        later: list[Callable[[], None]] = []
+            clock.soon(functools.partial(publish_truth, now, oMee, reached))  # no one in the loop reads the truth
 
         def publish_truth(now: int, oMee: pin.SE3, reached: int) -> None:
             pub_truth.put_raw(pose_out.encode(now, pin.SE3ToXYZQUAT(oMee)), reached, now)
@@ -336,10 +331,7 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
                 sample(now)
                 q = motion.position(now)
                 if tf_period and now >= t_tf:
-                    if sim is None:
-                        publish_tf(now, q)
-                    else:
-                        later.append(lambda: publish_tf(now, q))
+                    clock.soon(functools.partial(publish_tf, now, q))
                     t_tf = max(t_tf + tf_period, now)
                 if now >= t_description:
                     pub_description.put_raw(description, -1, now)
@@ -404,18 +396,12 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
                     if wake > until - d:
                         break
                     now = wake
-                sim.give_turn(until)
-                for publish in later:
-                    publish()
-                later.clear()
+                sim.give_turn(until)  # which publishes what `soon` held: the truth and TF, read by no one in the loop
                 # Until the earliest a command sent from now on could move the arm, its state does not
                 # depend on what the controller does next: run it while the controller computes.
                 horizon = until + d + min_latency
                 while (wake := run_due(now)) < horizon:
                     now = wake
-                for publish in later:
-                    publish()
-                later.clear()
         log.info(
             "stopping after %d samples, %d commands applied, %d faults", pub_joints.seq, motion.applied, faults.count
         )
