@@ -407,5 +407,6 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
         )
         for name, deliverer in (("pose", pub_pose.injected), ("commands", injected)):
             if deliverer is not None:
+                deliverer.close()  # what it still holds is lost, and its counts are final
                 log.info("bus faults on the %s: %s", name, deliverer.injector.stats)
     return 0
