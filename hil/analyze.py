@@ -107,13 +107,17 @@ def report(summaries: list[dict[str, Any]], figures: dict[str, list[str]], out: 
     lines = [
         "# Analysis",
         "",
-        "| recording | controller | profile | " + " | ".join(label for _, label, _, _ in COLUMNS) + " |",
-        "|---|---|---|" + "---|" * len(COLUMNS),
+        "| recording | controller | profile | real time | " + " | ".join(label for _, label, _, _ in COLUMNS) + " |",
+        "|---|---|---|---|" + "---|" * len(COLUMNS),
     ]
     for s in summaries:
         cells = [_cell(s.get(metric), scale, fmt) for metric, _, scale, fmt in COLUMNS]
         name = Path(s["recording"]).name
-        lines.append(f"| {name} | {s.get('controller') or ''} | {s.get('profile') or ''} | " + " | ".join(cells) + " |")
+        realtime = s.get("realtime")
+        kept = "not reported" if realtime is None else ("kept" if realtime["kept"] else "**not kept**")
+        lines.append(
+            f"| {name} | {s.get('controller') or ''} | {s.get('profile') or ''} | {kept} | " + " | ".join(cells) + " |"
+        )
     for name, pngs in figures.items():
         lines += ["", f"## {name}", "", *(f"![{png}]({png})" for png in pngs)]
     path = out / "report.md"
@@ -141,6 +145,9 @@ def run(args: argparse.Namespace) -> int:
         recorded = read_by_key(path, analysis_keys(path, keys), progress=True)
         summary = _run_summary(path, keys, recorded)
         (out / f"{stem}.json").write_text(json.dumps(summary, indent=2) + "\n")
+        realtime = summary.get("realtime")
+        if realtime is not None and not realtime["kept"]:
+            print(f"  this run did not keep real time: {'; '.join(realtime['why'])}", flush=True)
         summaries.append(summary)
         if not args.no_figures and summary["rms_error_m"] is not None:
             paper_figure(recorded, keys, out / f"{stem}-paper.png", f"{stem}: {summary.get('controller') or ''}")

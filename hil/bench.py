@@ -35,6 +35,7 @@ from hil.codec import MsgType, codec, header_stamp_ns
 from hil.echo import ping_key, pong_key
 from hil.errors import ConfigError, HilError
 from hil.keys import Keys
+from hil.lifetime import spawn
 from hil.messages import joint_state_layout, pose_stamped
 from hil.recording import message_counts, metadata
 from hil.robot import ArmSpec, read_urdf
@@ -273,7 +274,7 @@ def baornn_steps(work: Path, profile: str, options: BenchOptions, stop: threadin
     ]  # fmt: skip
     log_path = work / f"steps-{profile}.log"
     with open(log_path, "wb") as log:
-        up = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        up = spawn(argv, stdout=log, stderr=subprocess.STDOUT)
     try:
         while up.poll() is None:
             if stop.wait(0.2):

@@ -13,6 +13,7 @@ from typing import NoReturn
 from hil import __version__
 from hil.bus import add_bus_arguments, bus_config_from_args, sessions_left_open
 from hil.errors import ConfigError, HilError
+from hil.lifetime import PARENT_ENV, follow_parent
 
 __all__ = ["COMMANDS", "SERVICES", "main"]
 
@@ -159,6 +160,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    follow_parent(os.environ.get(PARENT_ENV))  # a child of `hil up` and the like ends when its launcher does
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser(argv[0] if argv and argv[0] in COMMANDS else None).parse_args(argv)
     try:

@@ -41,6 +41,7 @@ class MsgType:
     FAULT: Final = "hil_msgs/msg/Fault"
     TF: Final = "tf2_msgs/msg/TFMessage"
     CLOCK: Final = "rosgraph_msgs/msg/Clock"
+    DIAGNOSTICS: Final = "diagnostic_msgs/msg/DiagnosticArray"
 
 
 @functools.cache

@@ -7,6 +7,7 @@ command it during the check.
 
 from __future__ import annotations
 
+import bisect
 import itertools
 import json
 import math
@@ -26,9 +27,10 @@ from hil.codec import MsgType, codec, header_stamp_ns
 from hil.errors import ConfigError, DecodeError, HilError, MessageError
 from hil.keys import Keys
 from hil.kinematics import Kinematics
-from hil.messages import FaultCode, joint_positions, joint_state, pose_position
+from hil.messages import FaultCode, diagnostic_values, joint_positions, joint_state, pose_position
+from hil.realtime import assess
 from hil.robot import ArmSpec
-from hil.runtime import SeqPublisher
+from hil.runtime import HEALTH_PERIOD_S, SeqPublisher
 
 __all__ = ["RULES", "Check", "ConformanceOptions", "main", "run_checks"]
 
@@ -45,6 +47,7 @@ RULES: Final = (
     "noise",
     "calibration",
     "tf",
+    "realtime",
 )
 MIN_SENSOR_RATE_HZ: Final = 100.0
 """The slowest state rate the contract allows (ros2_control's default update rate)."""
@@ -54,6 +57,8 @@ MOVES: Final = 20
 RATE_TOLERANCE: Final = 0.10
 
 Vector = npt.NDArray[np.float64]
+_UNREADABLE: Final[tuple[int, Vector, Attachment | None]] = (-1, np.zeros(0), None)
+"""A joint state that does not decode, or has no stamp: left out."""
 
 
 @dataclass(frozen=True)
@@ -87,20 +92,32 @@ class Check:
 
 
 class Stream:
-    """Every sample of one key, as (receive time, payload, attachment), kept by a Zenoh callback."""
+    """Every sample of one key, as (receive time, payload, attachment), kept by a Zenoh callback.
+
+    The checker looks at the newest samples every few milliseconds while the endpoint publishes at its
+    full rate on the same machine: each look costs a search, not a pass over everything received, so
+    the check does not take the CPU from the endpoint it measures."""
 
     def __init__(self, session: zenoh.Session, key: str) -> None:
         self.samples: list[tuple[int, bytes, Attachment | None]] = []
+        self._times: list[int] = []  # receive times, in order (one callback thread appends)
         self._subscriber = session.declare_subscriber(key, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         raw = sample.attachment
-        self.samples.append(
-            (time.time_ns(), sample.payload.to_bytes(), Attachment.from_bytes(raw.to_bytes() if raw else None))
-        )
+        now = max(time.time_ns(), self._times[-1] if self._times else 0)  # in order, whatever the clock does
+        self.samples.append((now, sample.payload.to_bytes(), Attachment.from_bytes(raw.to_bytes() if raw else None)))
+        self._times.append(now)
 
     def since(self, t_ns: int) -> list[tuple[int, bytes, Attachment | None]]:
-        return [s for s in list(self.samples) if s[0] >= t_ns]
+        first, end = self.span_since(t_ns)
+        return self.samples[first:end]
+
+    def span_since(self, t_ns: int) -> tuple[int, int]:
+        """[first, end) indices of the samples received since `t_ns` (the callback may append meanwhile:
+        only what is there now)."""
+        n = len(self.samples)
+        return bisect.bisect_left(self._times, t_ns, 0, n), n
 
 
 class Endpoint:
@@ -115,19 +132,24 @@ class Endpoint:
         self.command = SeqPublisher(session, keys.command, MsgType.JOINT_STATE)
         self._joint_codec = codec(MsgType.JOINT_STATE)
         self._fault_codec = codec(MsgType.FAULT)
+        self._decoded: list[tuple[int, Vector, Attachment | None]] = []
+        """The joint states decoded so far, index for index with `joints.samples`."""
 
     def joint_samples(self, since_ns: int) -> list[tuple[int, Vector, Attachment | None]]:
-        """(stamp, positions, attachment) of the joint states received since `since_ns`."""
-        out = []
-        for _, payload, att in self.joints.since(since_ns):
-            try:
-                q = joint_positions(self._joint_codec.decode(payload), self.arm.joint_names)
-            except (DecodeError, MessageError):
-                continue
-            stamp = header_stamp_ns(payload)
-            if stamp is not None:
-                out.append((stamp, q, att))
-        return out
+        """(stamp, positions, attachment) of the joint states received since `since_ns`; each sample is
+        decoded once, the first time it is asked for."""
+        first, end = self.joints.span_since(since_ns)
+        for _, payload, att in self.joints.samples[len(self._decoded) : end]:
+            self._decoded.append(self._decode_joints(payload, att))
+        return [d for d in self._decoded[first:end] if d is not _UNREADABLE]
+
+    def _decode_joints(self, payload: bytes, att: Attachment | None) -> tuple[int, Vector, Attachment | None]:
+        try:
+            q = joint_positions(self._joint_codec.decode(payload), self.arm.joint_names)
+        except (DecodeError, MessageError):
+            return _UNREADABLE
+        stamp = header_stamp_ns(payload)
+        return (stamp, q, att) if stamp is not None else _UNREADABLE
 
     def current(self) -> Vector:
         samples = self.joint_samples(0)
@@ -200,6 +222,7 @@ class _Checker:
             return self.checks
         self.urdf, self.arm = urdf, ArmSpec.from_urdf(urdf)
         self.endpoint = Endpoint(self.session, self.keys, self.arm)
+        self.diagnostics = Stream(self.session, self.keys.diagnostics)
         if not self.observe():
             return self.checks
         self.margin_low, self.margin_high = self.arm.lower + 0.3, self.arm.upper - 0.3
@@ -208,7 +231,7 @@ class _Checker:
                 getattr(self, rule)()
         self.position = self.start
         self.follows_commands()
-        for rule in ("velocity_limits", "position_limits", "bad_commands", "stale_command"):
+        for rule in ("velocity_limits", "position_limits", "bad_commands", "stale_command", "realtime"):
             if self.wanted(rule):
                 getattr(self, rule)()
         return self.checks
@@ -476,6 +499,35 @@ class _Checker:
             f"moved {drift:.1e} rad; {len(stale)} stale_command fault(s)",
             "a command stamped 1 s ago is not acted on, and reported",
         )
+
+    def realtime(self) -> None:
+        """The endpoint's own account of real time (`hil.realtime`), from its report after the checks: an
+        emulator that fell behind is not the arm it was configured as, and the figures above are not its."""
+        ended = time.time_ns()
+        deadline = time.monotonic() + 2.5 * HEALTH_PERIOD_S
+        while time.monotonic() < deadline and not self.diagnostics.since(ended):
+            time.sleep(0.05)
+        reports: dict[str, list[dict[str, float]]] = {}
+        for _, payload, _ in self.diagnostics.since(0):
+            try:
+                statuses = diagnostic_values(codec(MsgType.DIAGNOSTICS).decode(payload, self.keys.diagnostics))
+            except DecodeError:
+                continue
+            for name, values in statuses:
+                reports.setdefault(name, []).append(values)
+        verdict = assess(reports)
+        requirement = "an endpoint that reports its timing keeps it"
+        if verdict is None:
+            self.add("realtime", None, f"no timing reported on {self.keys.diagnostics}", requirement)
+            return
+        figures = {k: v for k, v in verdict.to_json().items() if isinstance(v, float)}
+        if verdict.kept:
+            rate = "" if verdict.sensor_rate_ratio is None else f"{verdict.sensor_rate_ratio:.1%} of its states"
+            p99 = verdict.command_latency_p99_s
+            ack = "" if p99 is None else f", commands acknowledged within {p99 * 1e3:.2f} ms (p99, motion aside)"
+            self.add("realtime", True, f"kept real time: {rate}{ack}", requirement, **figures)
+        else:
+            self.add("realtime", False, "did not keep real time: " + "; ".join(verdict.why), requirement, **figures)
 
 
 def run_checks(session: zenoh.Session, keys: Keys, options: ConformanceOptions) -> list[Check]:

@@ -28,6 +28,7 @@ import numpy.typing as npt
 from hil.bus import SIM_DELAY_S, BusConfig, sim_delay_from_args
 from hil.errors import ConfigError, HilError
 from hil.keys import Keys
+from hil.lifetime import spawn
 from hil.summary import summarize
 
 __all__ = ["METRICS", "Cell", "add_arguments", "run"]
@@ -93,6 +94,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         f"(default {SIM_DELAY_S:g})",
     )
     parser.add_argument(
+        "--summary-only",
+        action="store_true",
+        help="the runs and their tables only: no figures, no in-process timing of each controller's compute",
+    )
+    parser.add_argument(
         "--jobs",
         type=int,
         default=1,
@@ -125,10 +131,9 @@ class _Runs:
                     return port
 
     def run(self, argv: list[str]) -> tuple[int, str]:
-        """Exit code and stderr of `argv`, a child of its own that `interrupt` reaches."""
-        with subprocess.Popen(
-            argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True
-        ) as process:
+        """Exit code and stderr of `argv`, a child that `interrupt` reaches and that ends with the matrix
+        (`hil.lifetime`): started by this worker thread, which waits for it."""
+        with spawn(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, new_group=False, text=True) as process:
             with self._lock:
                 self.live.add(process)
                 if self.interrupted:  # started as the matrix was interrupted
@@ -299,9 +304,10 @@ def run(args: argparse.Namespace) -> int:
         writer.writeheader()
         writer.writerows(rows)
     write_tables(rows, out, controllers, scenarios, profiles)
-    write_figures(rows, out, runs, controllers, scenarios, profiles, args.first_seed)
-    with open(out / "results.md", "a") as f:
-        f.write("\n" + "\n".join(compute_table(controllers)) + "\n")
+    if not args.summary_only:
+        write_figures(rows, out, runs, controllers, scenarios, profiles, args.first_seed)
+        with open(out / "results.md", "a") as f:
+            f.write("\n" + "\n".join(compute_table(controllers)) + "\n")
     if failures:
         (out / "failures.txt").write_text("\n".join(failures) + "\n")
         print(f"{len(failures)} run(s) failed: {out / 'failures.txt'}")

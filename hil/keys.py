@@ -33,6 +33,7 @@ class Role:
     DESCRIPTION: Final = "robot_description"
     TF: Final = "tf"
     CLOCK: Final = "clock"
+    DIAGNOSTICS: Final = "diagnostics"
 
 
 @dataclass(frozen=True)
@@ -56,6 +57,7 @@ TOPICS: Final = (
     Topic(Role.DESCRIPTION, "robot_description", MsgType.STRING, "arm", "1 Hz, and on query"),
     Topic(Role.TF, "tf", MsgType.TF, "arm", "50 Hz"),
     Topic(Role.CLOCK, "clock", MsgType.CLOCK, "clock owner (virtual time)", "each time it advances"),
+    Topic(Role.DIAGNOSTICS, "diagnostics", MsgType.DIAGNOSTICS, "any service on the wall clock", "1 Hz, and at stop"),
 )
 _BY_ROLE: Final = {t.role: t for t in TOPICS}
 
@@ -65,8 +67,11 @@ SERVICE_ROLES: Final[dict[str, tuple[str, ...]]] = {
     "emulator": (Role.JOINTS, Role.EE_POSE, Role.TRUTH, Role.DESCRIPTION, Role.TF),
     "clock": (Role.CLOCK,),
 }
-"""The keys each service publishes (faults come from any service and are replayed only without --replace)."""
-assert {r for roles in SERVICE_ROLES.values() for r in roles} | {Role.FAULTS} == {t.role for t in TOPICS}
+"""The keys each service publishes (faults and diagnostics come from any service and are replayed only
+without --replace)."""
+assert {r for roles in SERVICE_ROLES.values() for r in roles} | {Role.FAULTS, Role.DIAGNOSTICS} == {
+    t.role for t in TOPICS
+}
 
 
 KEY_MAPS: Final[dict[str, dict[str, str]]] = {
@@ -165,6 +170,10 @@ class Keys:
     @property
     def clock(self) -> str:
         return self.of(Role.CLOCK)
+
+    @property
+    def diagnostics(self) -> str:
+        return self.of(Role.DIAGNOSTICS)
 
     def alive(self, service: str) -> str:
         """Liveliness token of a running service."""

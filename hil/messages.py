@@ -16,6 +16,8 @@ __all__ = [
     "WORLD_FRAME",
     "FaultCode",
     "controller_status",
+    "diagnostic_values",
+    "diagnostics",
     "fault",
     "joint_positions",
     "joint_state",
@@ -45,6 +47,10 @@ _Pose = _store_types["geometry_msgs/msg/Pose"]
 _Vector3 = _store_types["geometry_msgs/msg/Vector3"]
 _Transform = _store_types["geometry_msgs/msg/Transform"]
 _TransformStamped = _store_types["geometry_msgs/msg/TransformStamped"]
+_DiagnosticStatus = _store_types["diagnostic_msgs/msg/DiagnosticStatus"]
+_KeyValue = _store_types["diagnostic_msgs/msg/KeyValue"]
+_OK, _WARN = 0, 1
+"""The levels of diagnostic_msgs/DiagnosticStatus used here."""
 _EMPTY = np.zeros(0, dtype=np.float64)
 
 
@@ -235,3 +241,30 @@ def controller_status(
         g_right=result.g_right,
         g_new=result.g_new,
     )
+
+
+def diagnostics(t_ns: int, name: str, hardware_id: str, warn: bool, message: str, values: dict[str, float]) -> Any:
+    """A DiagnosticArray of one status (level WARN or OK), its figures as key/value text (`repr` of each
+    float, so they read back exactly)."""
+    status = _DiagnosticStatus(
+        level=_WARN if warn else _OK,
+        name=name,
+        message=message,
+        hardware_id=hardware_id,
+        values=[_KeyValue(key=k, value=repr(float(v))) for k, v in values.items()],
+    )
+    return codec(MsgType.DIAGNOSTICS).cls(header=_header(t_ns), status=[status])
+
+
+def diagnostic_values(msg: Any) -> list[tuple[str, dict[str, float]]]:
+    """(name, numeric figures) of each status of a DiagnosticArray; values that are not numbers are left out."""
+    out = []
+    for status in msg.status:
+        values = {}
+        for kv in status.values:
+            try:
+                values[str(kv.key)] = float(kv.value)
+            except ValueError:
+                continue
+        out.append((str(status.name), values))
+    return out

@@ -10,7 +10,7 @@ import sys
 import threading
 import time
 import zlib
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any, Final
 
 import zenoh
@@ -20,12 +20,15 @@ from hil.clock import Clock, RealClock
 from hil.codec import MsgType, codec
 from hil.injection import Deliverer, Injection
 from hil.keys import Keys
-from hil.messages import fault
+from hil.messages import diagnostics, fault
+from hil.realtime import START, assess
 from hil.simtime import PairClock, SimClock
 
 __all__ = [
     "DUMP_SIGNAL",
+    "HEALTH_PERIOD_S",
     "FaultReporter",
+    "HealthReporter",
     "SeqPublisher",
     "open_clock",
     "payload_of",
@@ -40,7 +43,8 @@ DUMP_SIGNAL = signal.SIGUSR2
 """Makes a service write the Python stack of each of its threads to its log, even while it is blocked
 in Zenoh; `hil up` sends it to a service that does not stop in time, before killing it."""
 
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+"""Ctrl-C, a stop request, and a closed terminal or dropped SSH session: each stops a process cleanly."""
 _on_signal: dict[int, threading.Event] = {}
 
 
@@ -86,7 +90,7 @@ def _watch_signals(read_fd: int) -> None:
 
 
 def stop_on_signals() -> threading.Event:
-    """An event set by SIGINT or SIGTERM, so loops end and sessions close in an orderly way."""
+    """An event set by SIGINT, SIGTERM or SIGHUP, so loops end and sessions close in an orderly way."""
     stop = threading.Event()
     for signum in STOP_SIGNALS:
         set_on_signal(signum, stop)
@@ -108,12 +112,13 @@ class SeqPublisher:
         self,
         session: zenoh.Session,
         key: str,
-        typename: str,
+        typename: str | None,
         inject: Injection | None = None,
         clock: Clock | None = None,
     ) -> None:
+        """`typename`: the type `put` encodes; None for a publisher of raw payloads only (`put_raw`)."""
         self.key = key
-        self._codec = codec(typename)
+        self._codec = codec(typename) if typename is not None else None
         self._pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
         self.seq = 0
         self._clock = clock if clock is not None and clock.virtual else None
@@ -134,6 +139,8 @@ class SeqPublisher:
         self._pub.put(sample[0], attachment=sample[1])
 
     def put(self, msg: object, command_seq: int = -1, at_ns: int | None = None) -> None:
+        if self._codec is None:
+            raise TypeError(f"the publisher of {self.key} takes raw payloads only")
         self.put_raw(self._codec.encode(msg), command_seq, at_ns)
 
     def put_raw(self, payload: bytes, command_seq: int = -1, at_ns: int | None = None) -> None:
@@ -186,6 +193,67 @@ class FaultReporter:
             self._last_logged[code] = now
         else:
             self._suppressed[code] = self._suppressed.get(code, 0) + 1
+
+
+HEALTH_PERIOD_S: Final = 1.0
+"""How often a service on the wall clock reports whether it keeps real time."""
+
+
+class HealthReporter:
+    """A service's real-time account on `<ns>/diagnostics`: `values(now_ns)` (its figures, see
+    `hil.realtime`), published once a second from a thread of its own and once more as it closes. In
+    virtual time it publishes nothing: there is no real time to keep, and a run must not depend on it.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        keys: Keys,
+        source: str,
+        clock: Clock,
+        values: Callable[[int], dict[str, float]],
+        period_s: float = HEALTH_PERIOD_S,
+    ) -> None:
+        self.source, self._values, self._period_s = source, values, period_s
+        self._ns = keys.ns
+        self._started_ns = time.time_ns()
+        self._closed = threading.Event()
+        self._lock = threading.Lock()
+        self._pub: SeqPublisher | None = None
+        self._thread: threading.Thread | None = None
+        if not clock.virtual:
+            self._pub = SeqPublisher(session, keys.diagnostics, MsgType.DIAGNOSTICS)
+            self._thread = threading.Thread(target=self._run, name=f"{source}-health", daemon=True)
+            self._thread.start()
+
+    def _run(self) -> None:
+        while not self._closed.wait(self._period_s):
+            self.publish()
+
+    def publish(self) -> None:
+        if self._pub is None:
+            return
+        now = time.time_ns()
+        values = {START: float(self._started_ns), **self._values(now)}
+        verdict = assess({self.source: [values]})
+        late = verdict is not None and not verdict.kept
+        message = "; ".join(verdict.why) if verdict is not None and late else "keeping real time"
+        with self._lock:  # the last report, as it closes, may race the thread's
+            self._pub.put(diagnostics(now, self.source, self._ns, late, message, values))
+
+    def close(self) -> None:
+        """The final report; nothing is published after it."""
+        if self._thread is not None and not self._closed.is_set():
+            self._closed.set()
+            self._thread.join(timeout=1.0)
+            self.publish()
+            self._pub = None
+
+    def __enter__(self) -> HealthReporter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def payload_of(sample: Any) -> tuple[bytes, bytes | None]:

@@ -196,16 +196,16 @@ def access_control(keys: Keys) -> dict[str, Any]:
         "controller": (
             ["controller"],
             Rights(
-                publish=(k.command, k.status, k.faults),
+                publish=(k.command, k.status, k.faults, k.diagnostics),
                 subscribe=(k.reference_pose, k.joints, k.ee_pose),
                 query=(k.robot_description,),
             ),
         ),
         "arm": (
             list(ARM_IDENTITIES),
-            Rights(publish=(*state, k.faults), subscribe=(k.command,), serve=(k.robot_description,)),
+            Rights(publish=(*state, k.faults, k.diagnostics), subscribe=(k.command,), serve=(k.robot_description,)),
         ),
-        "trajectory": (["trajectory"], Rights(publish=(k.reference_pose, k.faults))),
+        "trajectory": (["trajectory"], Rights(publish=(k.reference_pose, k.faults, k.diagnostics))),
         "listener": (
             ["recorder", "monitor"],
             Rights(subscribe=tuple(k.subscriptions), query=(k.robot_description,)),

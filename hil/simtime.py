@@ -33,6 +33,7 @@ from hil.clock import Clock
 from hil.errors import HilError
 
 __all__ = [
+    "LOOKAHEAD_NS",
     "PAIR_WINDOW_NS",
     "SIM_EPOCH_NS",
     "Grant",
@@ -57,8 +58,12 @@ MAX_DELTA_ROUNDS: Final = 10_000
 """Rounds at one instant before the owner gives up: the participants keep reacting to each other."""
 PAIR_WINDOW_NS: Final = 250_000_000
 """Virtual time the controller and the arm run per round of the owner, handing the turn to each other
-within it. Shorter than the trajectory's lookahead, so every reference due in a round was published
-in a round before it."""
+within it. Shorter than `LOOKAHEAD_NS`, so every reference due in a round was published in a round
+before it."""
+LOOKAHEAD_NS: Final = 2 * PAIR_WINDOW_NS
+"""How far ahead of the time granted a source of references (the trajectory, a replay) publishes them,
+each stamped and timed as when it is due, so a controller taking the newest at any time of the next
+round has it."""
 
 
 def _sync(ns: str) -> str:

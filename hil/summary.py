@@ -12,7 +12,8 @@ import numpy.typing as npt
 
 from hil.errors import MessageError
 from hil.keys import Keys
-from hil.messages import joint_positions, stamp_ns
+from hil.messages import diagnostic_values, joint_positions, stamp_ns
+from hil.realtime import Realtime, assess
 from hil.recording import Recorded, RecordedMessage, message_counts, read_by_key
 from hil.robot import ArmSpec, read_urdf
 
@@ -24,6 +25,7 @@ __all__ = [
     "analysis_keys",
     "error_key",
     "paired_reference",
+    "realtime_of",
     "stamped_positions",
     "summarize",
     "tracked_path",
@@ -61,6 +63,9 @@ class RunSummary:
     """Time the controller computed per step, in-process, mean over the run, us."""
     max_objective: float | None = None
     """Largest objective g (m^2) the controller reported over the steady state; the paper bounds it by 2e-3."""
+    realtime: Realtime | None = None
+    """Whether the run kept real time, from the services' diagnostics; None in virtual time, or for a
+    recording without them."""
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -113,6 +118,7 @@ def analysis_keys(path: str | Path, keys: Keys) -> list[str]:
         keys.command,
         keys.robot_description,
         keys.joints,
+        keys.diagnostics,
     ]
 
 
@@ -152,10 +158,13 @@ def summarize(path: str | Path, keys: Keys, recorded: Recorded | None = None) ->
     counts = message_counts(path)
     truth = error_key(counts, keys)
     if recorded is None:
-        recorded = read_by_key(path, [keys.reference_pose, truth, keys.status, keys.robot_description, keys.joints])
+        recorded = read_by_key(
+            path, [keys.reference_pose, truth, keys.status, keys.robot_description, keys.joints, keys.diagnostics]
+        )
+    realtime = realtime_of(recorded.get(keys.diagnostics, []))
     tracked = tracked_path(recorded, keys.reference_pose, truth)
     if tracked is None:
-        return RunSummary(0.0, None, None, None, None, 0.0, 0, counts, truth)
+        return RunSummary(0.0, None, None, None, None, 0.0, 0, counts, truth, realtime=realtime)
     t, err, duration = tracked.t_s, tracked.error, tracked.duration_s
     steady = err[t >= STEADY_STATE_FROM * duration]
     status = [m.msg for m in recorded[keys.status]]
@@ -181,7 +190,17 @@ def summarize(path: str | Path, keys: Keys, recorded: Recorded | None = None) ->
         motions_per_step=float(motions.mean()) if motions.size else None,
         compute_us_per_step=float(compute.mean() * 1e6) if compute.size else None,
         max_objective=float(objective.max()) if objective.size else None,
+        realtime=realtime,
     )
+
+
+def realtime_of(diagnostics: list[RecordedMessage]) -> Realtime | None:
+    """The run's real-time verdict from the diagnostics recorded (None if there are none)."""
+    reports: dict[str, list[dict[str, float]]] = {}
+    for m in sorted(diagnostics, key=lambda m: m.log_time_ns):
+        for name, values in diagnostic_values(m.msg):
+            reports.setdefault(name, []).append(values)
+    return assess(reports)
 
 
 def joint_speed_ratio(path: str | Path, keys: Keys) -> float | None:

@@ -28,13 +28,15 @@ from hil.bus import DEFAULT_ROUTER, SIM_DELAY_S, BusConfig, open_session, sim_de
 from hil.codec import MsgType, codec, header_stamp_ns
 from hil.errors import ConfigError, DecodeError, HilError
 from hil.keys import DEFAULT_NS, Keys
+from hil.lifetime import spawn
 from hil.messages import stamp_ns
+from hil.ports import listen_conflict
 from hil.recording import metadata
 from hil.recover import join, segment_path
 from hil.runtime import DUMP_SIGNAL, stop_on_signals
 from hil.security import default_identity, tls_files
 from hil.settings import override, read_settings
-from hil.simtime import SIM_EPOCH_NS
+from hil.simtime import SIM_EPOCH_NS, participant_key
 from hil.summary import RunSummary, summarize
 from services.arm_emulator.profile import PROFILES, load_profile
 from services.controller.matching import MATCHING
@@ -60,8 +62,12 @@ SERVICE_ORDER: Final = ("router", "recorder", "emulator", "controller", "traject
 SIM_PARTICIPANTS: Final = ("trajectory", "emulator", "controller")
 """The services every round of virtual time waits for (the recorder only follows the rounds)."""
 """Start order; processes stop in reverse, the recorder after everything it records, the router last."""
+NOT_REALTIME_EXIT: Final = 3
+"""Exit code of a run that did not keep real time, with --require-realtime."""
 START_TIMEOUT_S: Final = 20.0
 STOP_TIMEOUT_S: Final = 5.0
+NAMESPACE_SETTLE_S: Final = 2.0
+"""With --router-connect: how long the services on the other side of the link may take to be seen."""
 
 
 @dataclass(frozen=True)
@@ -243,6 +249,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="mutual TLS and access control with the certificates in DIR (`hil certs DIR`); "
         "--router must then be a tls/ endpoint",
     )
+    parser.add_argument(
+        "--require-realtime",
+        action="store_true",
+        help=f"exit with code {NOT_REALTIME_EXIT} when the run did not keep real time (its summary says why)",
+    )
     injection.add_arguments(parser)
 
 
@@ -334,17 +345,16 @@ class Run:
         """The recorder's files, one per life."""
 
     def start(self, name: str, argv: list[str] | None = None) -> Child:
-        """Start `hil ARGV` (the plan's command line for `name` by default) in its own process group; the
-        log of a restarted service goes on after its earlier lives'."""
+        """Start `hil ARGV` (the plan's command line for `name` by default) in its own process group, as a
+        child that ends with this process (`hil.lifetime`); the log of a restarted service goes on after
+        its earlier lives'."""
         log_path = self.log_dir / f"{name}.log"
         log = open(log_path, "ab" if name in self._argv else "wb")  # a later life's log goes on
         self._logs.append(log)
-        process = subprocess.Popen(
+        process = spawn(
             [sys.executable, "-m", "hil", *(service_argv(name, self.plan) if argv is None else argv)],
-            stdin=subprocess.DEVNULL,
             stdout=log,
             stderr=subprocess.STDOUT,
-            start_new_session=True,
         )
         child = Child(name, process, log_path)
         self.children[name] = child
@@ -445,6 +455,29 @@ def wait_for_router(endpoint: str, run: Run, stop: threading.Event) -> None:
             stop.wait(0.05)
 
 
+def _check_namespace_free(session: zenoh.Session, keys: Keys, plan: Plan) -> None:
+    """HilError if services of another run are on this bus under the plan's namespace (reached through
+    --router-connect, or left running by a run that was not stopped): their samples would mix with
+    this run's."""
+    names = ["recorder", STANDBY, "controller", "trajectory"] + (["emulator"] if plan.arm == "emulator" else [])
+    ours = {keys.alive(n) for n in names} | {participant_key(plan.ns, n) for n in SIM_PARTICIPANTS}
+    # through --router-connect, what is on the other side is known once the routers have linked up
+    deadline = time.monotonic() + (NAMESPACE_SETTLE_S if plan.router_connect else 0.0)
+    while True:
+        found = set()
+        for pattern in (keys.alive("*"), participant_key(plan.ns, "*")):
+            found |= {str(r.ok.key_expr) for r in session.liveliness().get(pattern, timeout=1.0) if r.ok}
+        taken = sorted(k.rsplit("/", 1)[1] for k in found & ours)
+        if taken:
+            raise HilError(
+                f"another run's services are on the bus under {plan.ns} ({', '.join(taken)}); stop that run, "
+                "or choose another namespace with --ns"
+            )
+        if found or time.monotonic() >= deadline:
+            return
+        time.sleep(0.1)
+
+
 def wait_alive(session: zenoh.Session, keys: Keys, names: list[str], run: Run, stop: threading.Event) -> None:
     """Block until every named service has declared its liveliness token."""
     deadline = time.monotonic() + START_TIMEOUT_S
@@ -535,13 +568,15 @@ class Progress:
             print(text, flush=True)
 
 
-def _published(record: Path) -> dict[str, int]:
-    """Messages published per key while recording, as the recorder counted them from sequence numbers."""
+def _published(record: Path, keys: Keys) -> dict[str, int]:
+    """Messages published per key while recording, as the recorder counted them from sequence numbers;
+    not for the keys every service publishes on, whose numbers are each publisher's own."""
     counts = metadata(record).get(RECORDED_METADATA, {})
-    return {key: n for key, text in counts.items() if (n := KeyStats.published_of(text)) is not None}
+    shared = {keys.faults, keys.diagnostics}
+    return {k: n for k, text in counts.items() if k not in shared and (n := KeyStats.published_of(text)) is not None}
 
 
-def _format(summary: RunSummary, record: Path) -> str:
+def _format(summary: RunSummary, record: Path, keys: Keys) -> str:
     def mm(v: float | None) -> str:
         return "n/a" if v is None else f"{v * 1e3:.2f} mm"
 
@@ -565,7 +600,7 @@ def _format(summary: RunSummary, record: Path) -> str:
             else f"{summary.max_joint_speed_ratio:.2f} x its velocity limit"
         ),
     ]
-    published = _published(record)
+    published = _published(record, keys)
     width = max((len(k) for k in summary.recorded_messages), default=0)
     lines.append(f"  {'messages per key':<{width}}  {'recorded':>8}  {'published':>9}")
     lines += [
@@ -692,12 +727,11 @@ def run(args: argparse.Namespace) -> int:
         sim_delay_s=sim_delay_from_args(args),
     )
     virtual = plan.clock == "sim"
-    if virtual and (
-        args.recorder_standby or inject_state.active or inject_commands.active or plan.arm != "emulator" or plan.replay
-    ):
+    if virtual and (args.recorder_standby or inject_state.active or inject_commands.active or plan.arm != "emulator"):
         raise ConfigError(
-            "clock", "virtual time runs the emulator and the trajectory, without a standby recorder or bus faults"
-        )
+            "clock", "virtual time runs the emulator and the trajectory (or a replayed reference), without a "
+            "standby recorder or bus faults"
+        )  # fmt: skip
     bus = BusConfig(  # validates namespace, key map, certificates and the virtual bus delay
         ns=plan.ns,
         connect=(plan.connect,),
@@ -710,6 +744,12 @@ def run(args: argparse.Namespace) -> int:
     if plan.tls is not None:
         for service in ("router", "controller", "emulator", "trajectory", "recorder"):
             tls_files(plan.tls, service)
+    conflict = listen_conflict(plan.router_listen)  # before anything starts: another run's router, say
+    if conflict is not None:
+        raise ConfigError(
+            "router", f"cannot listen on {plan.router_listen}: {conflict}; stop it, or choose another endpoint "
+            "with --router (e.g. tcp/127.0.0.1:7448)"
+        )  # fmt: skip
     log_dir = record.with_name(record.stem + "-logs")
     log_dir.mkdir(parents=True, exist_ok=True)
     if plan.arm == "emulator" and not virtual:  # where a restarted emulator finds the arm; none from before
@@ -725,6 +765,7 @@ def run(args: argparse.Namespace) -> int:
         processes.start("router")
         wait_for_router(plan.router_listen, processes, stop)
         with open_session(bus) as session:
+            _check_namespace_free(session, keys, plan)
             processes.start("recorder")
             if not virtual:
                 wait_alive(session, keys, ["recorder"], processes, stop)
@@ -748,7 +789,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"recorder restarted: {', '.join(p.name for p in parts)} joined into {record.name}", end="")
         print(f" ({joined.messages} messages)")
     summary = summarize(record, keys)
-    print(_format(summary, record))
+    print(_format(summary, record, keys))
     if processes.restarts:
         print("restarts: " + ", ".join(f"{name} {n}" for name, n in sorted(processes.restarts.items())))
     report = {
@@ -760,4 +801,8 @@ def run(args: argparse.Namespace) -> int:
     }
     summary_json.write_text(json.dumps(report, indent=2) + "\n")
     print(f"summary: {summary_json}")
+    if summary.realtime is not None and not summary.realtime.kept:
+        print(f"hil up: {summary.realtime.line()}", flush=True)
+        if args.require_realtime and not interrupted:
+            return NOT_REALTIME_EXIT
     return 130 if interrupted else 0

@@ -1,4 +1,12 @@
-"""Shared fixtures: free ports, and real service processes in their own process groups, always stopped."""
+"""Shared fixtures: free ports, and real service processes in their own process groups, always stopped.
+
+Every process the suite starts, directly or through `hil up` and the like, carries `SESSION_MARK` in its
+environment and follows its launcher (`hil.lifetime`): when the session ends, none may be left, even
+after a failed or timed-out test.
+
+Waits that end on an event have generous timeouts, all multiplied by `HIL_TEST_TIMEOUT_SCALE` (default
+1) for a machine slower than two free cores; no quality threshold depends on it.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +16,7 @@ import socket
 import subprocess
 import sys
 import time
+import uuid
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -15,6 +24,65 @@ import pytest
 import zenoh
 
 from hil.bus import BusConfig, open_session
+from hil.lifetime import PARENT_ENV, spawn
+
+TIMEOUT_SCALE = float(os.environ.get("HIL_TEST_TIMEOUT_SCALE", "1"))
+SESSION_MARK = "HIL_TEST_SESSION"
+os.environ[SESSION_MARK] = uuid.uuid4().hex  # inherited by every process started from here on
+os.environ[PARENT_ENV] = str(os.getpid())  # and the suite's own children end with it
+
+
+def scaled(seconds: float) -> float:
+    """A timeout for a wait that ends on an event, grown by HIL_TEST_TIMEOUT_SCALE."""
+    return seconds * TIMEOUT_SCALE
+
+
+def processes_with_env(name: str, value: str) -> dict[int, str]:
+    """Processes alive (zombies aside) with `name=value` in their environment: pid to command line."""
+    mark = f"{name}={value}".encode()
+    found = {}
+    for proc in Path("/proc").glob("[0-9]*"):
+        pid = int(proc.name)
+        if pid == os.getpid():
+            continue
+        try:
+            if mark not in (proc / "environ").read_bytes().split(b"\0"):
+                continue
+            if (proc / "stat").read_text().rsplit(")", 1)[1].split()[0] == "Z":
+                continue
+            found[pid] = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
+        except OSError:
+            continue
+    return found
+
+
+def _marked_processes() -> dict[int, str]:
+    """Processes started by this session, still alive."""
+    return processes_with_env(SESSION_MARK, os.environ[SESSION_MARK])
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    """No process started by the suite may outlive it: those still running shortly after the last test
+    are listed, killed, and fail the run."""
+    if not Path("/proc/self/environ").exists():
+        return
+    deadline = time.monotonic() + scaled(10.0)  # children of a test's last run may still be stopping
+    while (left := _marked_processes()) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    if not left:
+        return
+    for pid in left:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    listing = "; ".join(f"{pid}: {cmd[:160]}" for pid, cmd in sorted(left.items()))
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    reporter.ensure_newline()
+    reporter.write_line(
+        f"ERROR: {len(left)} process(es) started by the suite outlived it (killed now): {listing}", red=True
+    )
+    session.exitstatus = pytest.ExitCode.TESTS_FAILED
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -49,11 +117,8 @@ class Processes:
         self.children: dict[str, subprocess.Popen[bytes]] = {}
 
     def start(self, name: str, argv: Sequence[str]) -> subprocess.Popen[bytes]:
-        log = open(self.log_dir / f"{name}.log", "wb")
-        process = subprocess.Popen(
-            list(argv), stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
-        )
-        log.close()
+        with open(self.log_dir / f"{name}.log", "wb") as log:
+            process = spawn(argv, stdout=log, stderr=subprocess.STDOUT)
         self.children[name] = process
         return process
 
@@ -84,7 +149,7 @@ def interrupt(process: subprocess.Popen[str], group: bool = True, timeout_s: flo
             os.killpg(process.pid, signal.SIGINT)
         else:
             process.send_signal(signal.SIGINT)
-        output = process.communicate(timeout=timeout_s)[0]
+        output = process.communicate(timeout=scaled(timeout_s))[0]
         assert process.returncode == 130, output
         return output
     finally:
@@ -98,6 +163,19 @@ def assert_no_process_left(mark: str | Path) -> None:
     assert leftover.stdout == "", leftover.stdout
 
 
+def pids_of(service: str, endpoint: str) -> list[int]:
+    """Processes with both `service` and `endpoint` among their arguments."""
+    pids = []
+    for proc in Path("/proc").glob("[0-9]*"):
+        try:
+            argv = (proc / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if service.encode() in argv and endpoint.encode() in argv:
+            pids.append(int(proc.name))
+    return pids
+
+
 @pytest.fixture
 def processes(tmp_path: Path) -> Iterator[Processes]:
     procs = Processes(tmp_path)
@@ -108,7 +186,7 @@ def processes(tmp_path: Path) -> Iterator[Processes]:
 
 
 def wait_for_port(port: int, timeout_s: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout_s
+    deadline = time.monotonic() + scaled(timeout_s)
     while True:
         try:
             with socket.create_connection(("127.0.0.1", port), timeout=0.2):
@@ -137,7 +215,7 @@ def session(router: str) -> Iterator[zenoh.Session]:
 
 
 def wait_alive(session: zenoh.Session, key: str, timeout_s: float = 15.0) -> None:
-    deadline = time.monotonic() + timeout_s
+    deadline = time.monotonic() + scaled(timeout_s)
     while time.monotonic() < deadline:
         if any(r.ok for r in session.liveliness().get(key, timeout=0.5)):
             return
@@ -159,7 +237,7 @@ def pinv_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
             "up", "--controller", "pinv", "--duration", DURATION_S, "--record", str(record),
             "--router", f"tcp/127.0.0.1:{free_port()}",
         ),
-        capture_output=True, text=True, timeout=90, stdin=subprocess.DEVNULL,
+        capture_output=True, text=True, timeout=scaled(90), stdin=subprocess.DEVNULL,
     )  # fmt: skip
     assert result.returncode == 0, result.stdout + result.stderr
     return record

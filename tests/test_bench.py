@@ -10,13 +10,13 @@ import time
 from pathlib import Path
 
 from services.controller.registry import CONTROLLERS
-from tests.conftest import Processes, hil_command
+from tests.conftest import Processes, hil_command, scaled
 
 
 def test_the_quick_bench_measures_every_figure(processes: Processes, tmp_path: Path) -> None:
     out = tmp_path / "bench.json"
     bench = processes.start("bench", hil_command("bench", "--quick", "--json", str(out), "--work-dir", str(tmp_path)))
-    assert bench.wait(180) == 0, processes.log("bench")
+    assert bench.wait(scaled(180)) == 0, processes.log("bench")
     r = json.loads(out.read_text())
     for key in ("bus_rtt_us", "hil_rtt_us"):
         assert 0 < r[key]["p50"] <= r[key]["p99"] < 1e6
@@ -50,7 +50,7 @@ def test_an_interrupted_bench_stops_every_process_it_started(processes: Processe
         time.sleep(0.1)
     time.sleep(1.0)
     os.killpg(bench.pid, signal.SIGINT)
-    assert bench.wait(15) == 130
+    assert bench.wait(scaled(15)) == 130
     assert "interrupted" in processes.log("bench")
     left = [p for p in Path("/proc").glob("[0-9]*") if str(tmp_path) in _cmdline(p)]
     assert left == []

@@ -17,7 +17,7 @@ from hil.keys import Keys
 from hil.recording import metadata, read_by_key
 from hil.summary import tracked_path
 from services.recorder.sink import RECORDED_METADATA, KeyStats
-from tests.conftest import Processes, free_port, hil_command, wait_alive
+from tests.conftest import Processes, free_port, hil_command, scaled, wait_alive
 
 STATE_FAULTS = "drop=0.1,burst=0.002,burst_length=20,duplicate=0.1,reorder=0.1,delay=0.3,delay_max_s=0.003,seed=1"
 COMMAND_FAULTS = "drop=0.003,duplicate=0.05,reorder=0.05,delay=0.2,delay_max_s=0.003,seed=2"
@@ -31,7 +31,7 @@ def hil_up(tmp_path: Path, *args: str) -> tuple[dict[str, object], Path]:
             "up", "--profile", "ideal", "--scenario", "circle", "--duration", str(DURATION_S),
             "--record", str(record), "--summary-json", str(summary), *args,
         ),
-        capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL,
+        capture_output=True, text=True, timeout=scaled(120), stdin=subprocess.DEVNULL,
     )  # fmt: skip
     assert result.returncode == 0, result.stdout + result.stderr
     return json.loads(summary.read_text()), record

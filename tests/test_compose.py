@@ -15,7 +15,7 @@ from hil.keys import Keys
 from hil.recording import message_counts
 from hil.summary import joint_speed_ratio
 from hil.up import COMPOSE_PLAN, SECURE_COMPOSE_PLAN, SERVICE_ORDER, service_argv
-from tests.conftest import Processes, free_port, hil_command, wait_for_port
+from tests.conftest import Processes, free_port, hil_command, scaled, wait_for_port
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
@@ -69,7 +69,7 @@ def run_compose_commands(processes: Processes, tmp_path: Path, compose: dict[str
 
     services = compose["services"]
     if "certs" in services:
-        certs = subprocess.run(hil_command(*map(localise, services["certs"]["command"])), timeout=60)
+        certs = subprocess.run(hil_command(*map(localise, services["certs"]["command"])), timeout=scaled(60))
         assert certs.returncode == 0
     for name in SERVICE_ORDER:
         processes.start(name, hil_command(*(localise(a) for a in services[name]["command"])))

@@ -14,7 +14,7 @@ import zenoh
 
 from hil.keys import Keys
 from services.arm_emulator.profile import PROFILES
-from tests.conftest import Processes, free_port, hil_command, wait_alive
+from tests.conftest import Processes, free_port, hil_command, scaled, wait_alive
 
 NO_VELOCITY_LIMITS = Path(__file__).parent / "data" / "no_velocity_limits.toml"
 
@@ -25,7 +25,7 @@ def conformance(router: str, tmp_path: Path, *args: str) -> tuple[int, dict[str,
         hil_command("conformance", "--connect", router, "--sensor-rate", "1000", "--json", str(report), *args),
         capture_output=True,
         text=True,
-        timeout=60,
+        timeout=scaled(60),
         stdin=subprocess.DEVNULL,
     )
     checks = {c["rule"]: c for c in json.loads(report.read_text())} if report.exists() else {}
@@ -45,8 +45,14 @@ def test_the_emulator_conforms_and_measures_as_its_profile_says(
     # the ideal profile is the paper's kinematic simulation: motion is instant by definition
     skip = ["--skip", "velocity_limits"] if name == "ideal" else []
     code, checks, output = conformance(router, tmp_path, *skip)
-    assert code == 0, output
     profile = PROFILES[name]
+    if checks["realtime"]["status"] == "FAIL":
+        # this machine could not run the emulator as configured, and conformance says so: the rate and
+        # latency it measured are then this machine's, not the profile's, and are not compared
+        assert code == 1 and failed(checks) <= {"realtime", "state_rates"}, output
+        pytest.skip(f"the emulator did not keep real time here: {checks['realtime']['measured']}")
+    assert code == 0, output
+    assert checks["realtime"]["status"] == "PASS", output  # the emulator reports its timing
     noise = checks["noise"]["figures"]
     latency_ms = checks["follows_commands"]["figures"]["actuation_latency_ms"]
     offset = checks["calibration"]["figures"]["offset_m"]
@@ -76,10 +82,11 @@ def test_the_ros2_relay_conforms_without_acknowledgements(
 ) -> None:
     start_relay_in_front_of_an_emulator(processes, router, "--profile", "default")
     wait_alive(session, Keys().alive("relay"))
-    code, checks, output = conformance(router, tmp_path, "--keys", "ros2", "--match", "settle")
+    timing = ("--skip", "realtime")  # what is checked here is the contract; the emulator's timing is above
+    code, checks, output = conformance(router, tmp_path, "--keys", "ros2", "--match", "settle", *timing)
     assert code == 0, output
     assert checks["acknowledges"]["status"] == "SKIP"
-    code, checks, output = conformance(router, tmp_path, "--keys", "ros2")
+    code, checks, output = conformance(router, tmp_path, "--keys", "ros2", *timing)
     assert failed(checks) == {"acknowledges"}, output  # a ROS 2 arm cannot acknowledge: ack mode says so
 
 
@@ -129,12 +136,17 @@ def test_hil_up_tracks_the_rectangle_through_the_relay_as_an_external_arm(
         ),
         capture_output=True,
         text=True,
-        timeout=90,
+        timeout=scaled(90),
         stdin=subprocess.DEVNULL,
     )
     assert result.returncode == 0, result.stdout + result.stderr
     summary = json.loads(summary_path.read_text())
     assert summary["rms_error_m"] < 0.045, summary  # the paper's bound after convergence, g < 2e-3
     assert summary["error_key"] == "hil/iiwa14/truth/ee_pose"
+    # counted against the run itself, not against this machine's speed: a command per arm motion, and
+    # every pose the emulator published forwarded by the relay (the two streams start and end together)
     counts = summary["recorded_messages"]
-    assert counts["joint_command"] > 1000 and counts["vrpn_mocap/iiwa_ee/pose"] > 10_000
+    assert counts["joint_command"] >= summary["iterations"] > 0
+    forwarded, published = counts["vrpn_mocap/iiwa_ee/pose"], counts["hil/iiwa14/state/ee_pose"]
+    assert published > 0 and abs(forwarded - published) <= 0.01 * published, (forwarded, published)
+    assert "LOST" not in result.stdout

@@ -33,7 +33,7 @@ def run(
     settings: ControllerSettings | None = None,
     path: object = None,
 ) -> SimulationResult:
-    controller = make_controller(name, settings or ControllerSettings(), ARM, seed=1)
+    controller = make_controller(name, settings or ControllerSettings(), ARM, seed=1, virtual=True)
     return simulate(controller, path or rectangle(), profile, seconds)  # type: ignore[arg-type]
 
 
@@ -100,7 +100,7 @@ def test_an_orientation_weight_holds_the_flange_orientation_too() -> None:
     errors = {}
     for weight in (0.0, 0.2):
         settings = override(ControllerSettings(), {"pinv": {"objective": {"orientation_weight_m": weight}}})
-        controller = make_controller("pinv", settings, ARM, seed=0)
+        controller = make_controller("pinv", settings, ARM, seed=0, virtual=True)
         controller.reset(np.zeros(7), pose(np.zeros(7)))
         for _ in range(100):
             step = controller.step(target)

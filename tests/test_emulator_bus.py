@@ -22,7 +22,7 @@ from hil.messages import FaultCode, joint_state, pose_position
 from hil.recording import message_counts
 from hil.robot import read_urdf
 from hil.runtime import SeqPublisher
-from tests.conftest import Processes, hil_command, wait_alive
+from tests.conftest import Processes, hil_command, scaled, wait_alive
 
 KEYS = Keys()
 NAMES = [f"iiwa_joint_{i}" for i in range(1, 8)]
@@ -151,7 +151,7 @@ def test_the_recorder_finalizes_its_file_on_sigterm(
     time.sleep(1.5)
     started = time.monotonic()
     os.killpg(recorder.pid, signal.SIGTERM)
-    assert recorder.wait(5) == 0
+    assert recorder.wait(scaled(5)) == 0
     assert time.monotonic() - started < 2.0
     counts = message_counts(out)  # needs the summary section that finish() writes
     assert counts[KEYS.ee_pose] > 500 and counts[KEYS.joints] > 500

@@ -11,7 +11,8 @@ from hil.experiment import write_tables
 from hil.figures import paper_figure
 from hil.keys import Keys
 from hil.recording import message_counts
-from tests.conftest import assert_no_process_left, hil_command, interrupt
+from services.controller.registry import CONTROLLERS
+from tests.conftest import assert_no_process_left, hil_command, interrupt, scaled
 from tests.test_simtime import payloads
 
 
@@ -26,7 +27,7 @@ def test_a_one_cell_experiment_runs_the_default_controller_within_its_target(tmp
         one_cell,
         capture_output=True,
         text=True,
-        timeout=180,
+        timeout=scaled(180),
         stdin=subprocess.DEVNULL,
     )
     assert result.returncode == 0, result.stdout + result.stderr
@@ -46,34 +47,38 @@ def test_a_one_cell_experiment_runs_the_default_controller_within_its_target(tmp
         one_cell,
         capture_output=True,
         text=True,
-        timeout=60,
+        timeout=scaled(60),
         stdin=subprocess.DEVNULL,
     )
     assert again.returncode == 0 and list(csv.DictReader(open(out / "runs.csv"))) == rows
 
 
-def test_virtual_time_runs_side_by_side_are_the_runs_each_gives_alone(tmp_path: Path) -> None:
-    """`--jobs 2`: two cells at a time, on CPUs they share, each the same to the byte as run alone."""
+def test_every_controller_gives_the_same_run_twice_in_virtual_time_beside_any_other(tmp_path: Path) -> None:
+    """Every controller, once with `--jobs 2` and once with `--jobs 3` (cells side by side on CPUs they
+    share, beside other neighbours each time): the same recording to the byte. No controller's step may
+    depend on how fast the machine computed it (`baornn-twin` counts iterations, not microseconds, in
+    virtual time)."""
 
-    def experiment(out: str, controllers: str, *more: str) -> subprocess.CompletedProcess[str]:
+    def experiment(out: str, jobs: str) -> subprocess.CompletedProcess[str]:
         return subprocess.run(
             hil_command(
-                "experiment", "--controllers", controllers, "--scenarios", "circle", "--profiles", "default",
-                "--seeds", "1", "--duration", "4", "--clock", "sim", "--out", str(tmp_path / out), *more,
+                "experiment", "--scenarios", "rectangle", "--profiles", "default", "--seeds", "1", "--duration",
+                "2", "--clock", "sim", "--out", str(tmp_path / out), "--jobs", jobs, "--summary-only",
             ),
-            capture_output=True, text=True, timeout=180, stdin=subprocess.DEVNULL,
+            capture_output=True, text=True, timeout=scaled(300), stdin=subprocess.DEVNULL,
         )  # fmt: skip
 
-    together = experiment("together", "baornn-secant,pinv", "--jobs", "2")
-    assert together.returncode == 0, together.stdout + together.stderr
+    for out, jobs in (("together", "2"), ("again", "3")):
+        result = experiment(out, jobs)
+        assert result.returncode == 0, result.stdout + result.stderr
     rows = list(csv.DictReader(open(tmp_path / "together" / "runs.csv")))
-    assert [r["controller"] for r in rows] == ["baornn-secant", "pinv"]  # the matrix's order
-    alone = experiment("alone", "pinv")
-    assert alone.returncode == 0, alone.stdout + alone.stderr
-    stem = "pinv-circle-default-s0"
-    side_by_side = payloads(tmp_path / "together" / "runs" / f"{stem}.mcap")
-    assert side_by_side == payloads(tmp_path / "alone" / "runs" / f"{stem}.mcap")
-    assert sum(len(v) for v in side_by_side.values()) > 10_000
+    assert [r["controller"] for r in rows] == list(CONTROLLERS)  # the matrix's order
+    assert rows == list(csv.DictReader(open(tmp_path / "again" / "runs.csv")))
+    for controller in CONTROLLERS:
+        stem = f"{controller}-rectangle-default-s0"
+        side_by_side = payloads(tmp_path / "together" / "runs" / f"{stem}.mcap")
+        assert side_by_side == payloads(tmp_path / "again" / "runs" / f"{stem}.mcap"), controller
+        assert side_by_side["/hil/iiwa14/command/joint_position"], controller  # it commanded the arm
 
 
 def test_an_interrupted_matrix_stops_every_run_and_counts_none_as_finished(tmp_path: Path) -> None:

@@ -31,7 +31,7 @@ from hil.codec import MsgType, codec
 from hil.keys import Keys
 from hil.messages import FaultCode, joint_positions, joint_state, pose_stamped, string
 from hil.robot import ArmSpec, read_urdf
-from tests.conftest import Processes, free_port, hil_command, wait_alive, wait_for_port
+from tests.conftest import Processes, free_port, hil_command, scaled, wait_alive, wait_for_port
 
 ARM = ArmSpec.from_urdf(read_urdf(None))
 KEYS = Keys()
@@ -183,20 +183,22 @@ def bus(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Processes, s
         processes.stop_all()
 
 
-def _publishing(session: zenoh.Session, key: str, within_s: float = 1.0) -> tuple[int, np.ndarray | None]:
-    """Samples on `key` within the time, and the last one's joint positions if it is a joint state."""
-    seen = Counter()
+def _publishing(session: zenoh.Session, key: str, within_s: float = 1.0) -> tuple[list[int], np.ndarray | None]:
+    """The publisher's sequence numbers of the samples on `key` within the time, and the last one's joint
+    positions if it is a joint state."""
+    seqs: list[int] = []
     last: list[bytes] = []
 
     def on_sample(sample: zenoh.Sample) -> None:
         last[:] = [sample.payload.to_bytes()]
-        seen(sample)
+        att = Attachment.from_bytes(sample.attachment.to_bytes() if sample.attachment is not None else None)
+        seqs.append(att.seq if att is not None else -1)
 
     subscriber = session.declare_subscriber(key, on_sample)
     time.sleep(within_s)
     subscriber.undeclare()
     q = joint_positions(codec(MsgType.JOINT_STATE).decode(last[0]), ARM.joint_names) if last else None
-    return seen.n, q
+    return list(seqs), q
 
 
 def test_the_emulator_refuses_each_bad_command_with_one_fault(
@@ -228,8 +230,10 @@ def test_the_emulator_refuses_each_bad_command_with_one_fault(
     emulator_faults = faults.by_source["emulator"][before:]
     assert len(emulator_faults) == len(sent), "a bad command gave more than one fault"
     assert processes.children["emulator"].poll() is None
-    rate, q = _publishing(session, KEYS.joints)
-    assert rate > 500  # still at its sensor rate, about 1 kHz
+    seqs, q = _publishing(session, KEYS.joints)
+    # still publishing, every sample it numbered reaching this session: the emulator's own count, not
+    # a rate this machine may or may not keep
+    assert len(seqs) > 1 and seqs == list(range(seqs[0], seqs[0] + len(seqs))), seqs[:10]
     assert held is not None and q is not None and np.array_equal(q, held), "a bad command moved the arm"
     print(f"emulator: {len(sent)} bad commands, one fault each; by kind {dict(kinds)}")
 
@@ -350,6 +354,6 @@ def test_the_recorder_keeps_every_sample_as_it_came(
     print(f"recorder: {sum(map(len, sent.values()))} bad samples on {len(keys)} keys, every one kept byte for byte")
     analysed = subprocess.run(
         hil_command("analyze", str(out), "--out", str(tmp_path / "analysis"), "--no-figures"),
-        capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL,
+        capture_output=True, text=True, timeout=scaled(60), stdin=subprocess.DEVNULL,
     )  # fmt: skip
     assert "Traceback" not in analysed.stderr, analysed.stderr

@@ -18,7 +18,7 @@ from mcap_ros2.decoder import DecoderFactory
 from rosbags.typesys import Stores, get_typestore
 
 from hil.robot import EE_FRAME
-from tests.conftest import Processes, free_port, hil_command, wait_for_port
+from tests.conftest import Processes, free_port, hil_command, scaled, wait_for_port
 
 TOPIC = "/hil/iiwa14/"
 
@@ -72,7 +72,7 @@ def test_the_recorded_transforms_give_back_the_flange_pose(pinv_run: Path) -> No
 def test_analyze_reproduces_the_summary_of_hil_up_from_the_recording_alone(pinv_run: Path, tmp_path: Path) -> None:
     result = subprocess.run(
         hil_command("analyze", str(pinv_run), "--out", str(tmp_path / "analysis")),
-        capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL,
+        capture_output=True, text=True, timeout=scaled(120), stdin=subprocess.DEVNULL,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     up = json.loads(pinv_run.with_suffix(".json").read_text())
@@ -102,12 +102,14 @@ def test_a_recorder_killed_mid_run_keeps_every_complete_chunk(processes: Process
     assert processes.stop("clean") == 0
 
     for argv in (["analyze", str(killed), "--out", str(tmp_path / "a")], ["replay", str(killed)]):
-        refused = subprocess.run(hil_command(*argv), capture_output=True, text=True, timeout=30)
+        refused = subprocess.run(hil_command(*argv), capture_output=True, text=True, timeout=scaled(30))
         assert refused.returncode != 0 and refused.stderr.startswith("ERROR:") and "killed.mcap" in refused.stderr
         assert len(refused.stderr.strip().splitlines()) == 1
 
     fixed = tmp_path / "fixed.mcap"
-    result = subprocess.run(hil_command("recover", str(killed), str(fixed)), capture_output=True, text=True, timeout=60)
+    result = subprocess.run(
+        hil_command("recover", str(killed), str(fixed)), capture_output=True, text=True, timeout=scaled(60)
+    )
     assert result.returncode == 0, result.stderr
     with open(fixed, "rb") as f:
         reader = make_reader(f)
@@ -136,7 +138,10 @@ def test_analyze_refuses_a_file_that_is_not_a_finished_recording(
     path = tmp_path / "bad.mcap"
     path.write_bytes(pinv_run.read_bytes()[:200_000] if content is None else content)  # None: cut short
     result = subprocess.run(
-        hil_command("analyze", str(path), "--out", str(tmp_path / "out")), capture_output=True, text=True, timeout=30
+        hil_command("analyze", str(path), "--out", str(tmp_path / "out")),
+        capture_output=True,
+        text=True,
+        timeout=scaled(30),
     )
     assert result.returncode != 0 and result.stderr.startswith("ERROR:") and "bad.mcap" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
@@ -162,6 +167,6 @@ def test_a_filtered_recorder_records_only_the_keys_it_is_given(processes: Proces
     assert set(counts) == {TOPIC + "state/joints", TOPIC + "state/ee_pose"} and min(counts.values()) > 500
     bad = subprocess.run(
         hil_command("recorder", "--out", str(tmp_path / "x.mcap"), "--filter", "a//b"),
-        capture_output=True, text=True, timeout=30,
+        capture_output=True, text=True, timeout=scaled(30),
     )  # fmt: skip
     assert bad.returncode == 2 and bad.stderr.startswith("ERROR: filter:") and len(bad.stderr.splitlines()) == 1

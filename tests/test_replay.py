@@ -1,6 +1,7 @@
 """`hil replay` with the real processes: a recording replayed into a fresh recorder comes back with the
 same payloads and timing, faster at --rate 2, cut, filtered and renamed; `hil up --replay-reference`
-drives a live controller and arm with a recorded reference."""
+drives a live controller and arm with a recorded reference; and all of it, in virtual time, to the
+nanosecond."""
 
 from __future__ import annotations
 
@@ -14,8 +15,9 @@ from mcap.reader import make_reader
 
 from hil.keys import Keys
 from hil.recording import read_by_key
+from hil.simtime import SIM_EPOCH_NS
 from hil.summary import STEADY_STATE_FROM, stamped_positions, tracking_error
-from tests.conftest import DURATION_S, Processes, free_port, hil_command, wait_alive, wait_for_port
+from tests.conftest import DURATION_S, Processes, free_port, hil_command, scaled, wait_alive, wait_for_port
 
 
 def _raw(path: Path) -> dict[str, list[tuple[int, bytes]]]:
@@ -57,7 +59,7 @@ def _replay_into_recorder(processes: Processes, tmp_path: Path, recording: Path,
         wait_alive(session, f"{ns}/alive/recorder")
     replay = subprocess.run(
         hil_command("replay", str(recording), "--connect", endpoint, *options),
-        capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL,
+        capture_output=True, text=True, timeout=scaled(60), stdin=subprocess.DEVNULL,
     )  # fmt: skip
     assert replay.returncode == 0, replay.stderr
     assert processes.stop("recorder") == 0
@@ -67,15 +69,54 @@ def _replay_into_recorder(processes: Processes, tmp_path: Path, recording: Path,
 def test_a_replayed_recording_comes_back_identical_with_its_timing(
     pinv_run: Path, processes: Processes, tmp_path: Path
 ) -> None:
+    """On the wall clock: every payload, in order, at its time. Each message is due at a fixed offset from
+    the replay's start, so a scheduling stall of this machine makes one message late, never the rest:
+    the offsets are compared by their median, and against drift (a rate or schedule gone wrong) between
+    the first and the last tenth of the run. The schedule's exactness is the virtual-time test below."""
     before, after = _raw(pinv_run), _raw(_replay_into_recorder(processes, tmp_path, pinv_run))
     silent = {k for k, v in before.items() if not v}
     assert set(after) == set(before) - silent
     for key, messages in after.items():
         assert [p for _, p in messages] == [p for _, p in before[key]], key  # byte-identical, same order
-    assert abs(_span_s(after) - _span_s(before)) < 0.005
+    first_before, first_after = (min(t for m in r.values() for t, _ in m) for r in (before, after))
     for key in ("/hil/iiwa14/reference/pose", "/hil/iiwa14/state/joints", "/hil/iiwa14/command/joint_position"):
-        gaps = np.abs(np.diff([t for t, _ in after[key]]) - np.diff([t for t, _ in before[key]])) * 1e-9
-        assert np.median(gaps) < 0.0005 and np.percentile(gaps, 90) < 0.001, key  # timing within 1 ms
+        offset = (np.array([t for t, _ in after[key]]) - first_after) - (
+            np.array([t for t, _ in before[key]]) - first_before
+        )
+        offset_s = (offset - np.median(offset)) * 1e-9
+        tenth = offset_s.size // 10
+        assert np.median(np.abs(offset_s)) < 0.0005, key  # as a rule, within half a millisecond of its time
+        assert abs(np.median(offset_s[-tenth:]) - np.median(offset_s[:tenth])) < 0.001, key  # and no drift
+
+
+def test_a_replay_in_virtual_time_keeps_every_log_time_to_the_nanosecond(
+    pinv_run: Path, processes: Processes, tmp_path: Path
+) -> None:
+    """`hil replay --clock sim` publishes each message at its recorded time after the first grant: the
+    virtual-time recorder logs exactly the original's times, however busy the machine."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    processes.start("router", hil_command("router", "--listen", endpoint))
+    wait_for_port(port)
+    out = tmp_path / "virtual.mcap"
+    sim = ["--connect", endpoint, "--clock", "sim"]
+    processes.start("recorder", hil_command("recorder", *sim, "--out", str(out)))
+    processes.start("replay", hil_command("replay", *sim, str(pinv_run), "--no-progress"))
+    before = _raw(pinv_run)
+    duration = _span_s(before) + 0.5
+    granted = subprocess.run(
+        hil_command(
+            "clock", *sim, "--participants", "replay", "--observers", "recorder", "--duration", f"{duration:g}"
+        ),
+        capture_output=True, text=True, timeout=scaled(120), stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    assert granted.returncode == 0, granted.stderr
+    for name in ("replay", "recorder"):  # time has ended: both leave by themselves
+        assert processes.children[name].wait(scaled(30)) == 0, processes.log(name)
+    after = _raw(out)
+    first = min(t for m in before.values() for t, _ in m)
+    for key, messages in before.items():
+        assert [(t - SIM_EPOCH_NS, p) for t, p in after.get(key, [])] == [(t - first, p) for t, p in messages], key
 
 
 def test_rate_2_takes_half_the_time_and_options_cut_filter_and_rename(
@@ -94,27 +135,26 @@ def test_rate_2_takes_half_the_time_and_options_cut_filter_and_rename(
 def _pinv_up(record: Path, *options: str) -> dict[str, object]:
     result = subprocess.run(
         hil_command(
-            "up", "--controller", "pinv", "--duration", DURATION_S, "--record", str(record),
+            "up", "--controller", "pinv", "--duration", DURATION_S, "--record", str(record), "--clock", "sim",
             "--router", f"tcp/127.0.0.1:{free_port()}", *options,
         ),
-        capture_output=True, text=True, timeout=90, stdin=subprocess.DEVNULL,
+        capture_output=True, text=True, timeout=scaled(180), stdin=subprocess.DEVNULL,
     )  # fmt: skip
     assert result.returncode == 0, result.stdout + result.stderr
     return dict(json.loads(record.with_suffix(".json").read_text()))
 
 
 def test_a_recorded_reference_drives_a_live_controller_to_the_same_error(tmp_path: Path) -> None:
-    # the original run just before the replayed one: how fast this shared 2-core machine runs the loop
-    # changes from minute to minute, and the tracking error with it
+    """In virtual time the replayed reference is the trajectory's, to the byte and the nanosecond: the
+    live controller and arm, with the same seed, make the same run."""
     original = tmp_path / "original.mcap"
     recorded = _pinv_up(original)
     live = _pinv_up(tmp_path / "live.mcap", "--replay-reference", str(original))
-    # the median: one scheduling stall of a process (tens of ms, in either run) moves a 10 s run's RMS by
-    # more than the replay does
-    assert _median_error_m(tmp_path / "live.mcap") == pytest.approx(_median_error_m(original), rel=0.2)
-    assert float(live["rms_error_m"]) < 3 * float(recorded["rms_error_m"])  # type: ignore[arg-type]
-    counts = (r["recorded_messages"]["hil/iiwa14/reference/pose"] for r in (live, recorded))  # type: ignore[index]
-    assert next(counts) >= 0.95 * next(counts)
+    assert live["rms_error_m"] == recorded["rms_error_m"] and live["iterations"] == recorded["iterations"]
+    before, after = _raw(original), _raw(tmp_path / "live.mcap")
+    for key in ("reference/pose", "command/joint_position", "truth/ee_pose"):
+        assert after[f"/hil/iiwa14/{key}"] == before[f"/hil/iiwa14/{key}"], key
+    assert _median_error_m(tmp_path / "live.mcap") == _median_error_m(original)
 
 
 def test_bad_recordings_and_options_give_one_line_errors(tmp_path: Path) -> None:
@@ -127,7 +167,7 @@ def test_bad_recordings_and_options_give_one_line_errors(tmp_path: Path) -> None
         ([str(not_mcap), "--replace", "router"], "replace"),
     ):
         result = subprocess.run(
-            hil_command("replay", *argv), capture_output=True, text=True, timeout=30, stdin=subprocess.DEVNULL
+            hil_command("replay", *argv), capture_output=True, text=True, timeout=scaled(30), stdin=subprocess.DEVNULL
         )
         assert result.returncode != 0 and result.stderr.startswith("ERROR:") and expected in result.stderr, argv
         assert len(result.stderr.strip().splitlines()) == 1

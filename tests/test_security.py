@@ -23,7 +23,7 @@ from hil.keys import Keys
 from hil.messages import joint_positions, joint_state
 from hil.robot import ArmSpec, read_urdf
 from hil.security import access_control
-from tests.conftest import Processes, free_port, hil_command, wait_for_port
+from tests.conftest import Processes, free_port, hil_command, scaled, wait_for_port
 
 ARM = ArmSpec.from_urdf(read_urdf(None))
 KEYS = Keys()
@@ -32,7 +32,7 @@ KEYS = Keys()
 @pytest.fixture(scope="module")
 def certs(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("certs")
-    result = subprocess.run(hil_command("certs", str(out)), capture_output=True, text=True, timeout=60)
+    result = subprocess.run(hil_command("certs", str(out)), capture_output=True, text=True, timeout=scaled(60))
     assert result.returncode == 0, result.stderr
     return out
 
@@ -81,12 +81,12 @@ def test_a_client_without_the_deployments_certificate_cannot_join(secure_arm: st
     endpoint = secure_arm
     plain = subprocess.run(
         hil_command("controller", "--connect", endpoint, "--mode", "client", "--connect-timeout", "1"),
-        capture_output=True, text=True, timeout=30, stdin=subprocess.DEVNULL,
+        capture_output=True, text=True, timeout=scaled(30), stdin=subprocess.DEVNULL,
     )  # fmt: skip
     assert plain.returncode == 1 and plain.stderr.startswith("ERROR: cannot join the bus"), plain.stderr
     assert len(plain.stderr.strip().splitlines()) == 1
     rogue = tmp_path / "rogue"  # a CA of its own, with a "controller" of its own
-    assert subprocess.run(hil_command("certs", str(rogue)), capture_output=True, timeout=60).returncode == 0
+    assert subprocess.run(hil_command("certs", str(rogue)), capture_output=True, timeout=scaled(60)).returncode == 0
     with pytest.raises(BusError, match="cannot join the bus"):
         with open_session(client(endpoint, rogue, "controller")):
             pass
@@ -134,7 +134,7 @@ def test_the_loop_runs_under_mutual_tls_and_access_control(certs: Path, tmp_path
             "--scenario", "circle", "--duration", "6", "--record", str(tmp_path / "secure.mcap"),
             "--summary-json", str(summary),
         ),
-        capture_output=True, text=True, timeout=90, stdin=subprocess.DEVNULL,
+        capture_output=True, text=True, timeout=scaled(90), stdin=subprocess.DEVNULL,
     )  # fmt: skip
     assert result.returncode == 0, result.stdout + result.stderr
     report = json.loads(summary.read_text())
@@ -155,7 +155,8 @@ def test_the_access_control_gives_each_identity_only_its_part() -> None:
         }
 
     assert acl["default_permission"] == "deny"
-    assert puts("controller") == {KEYS.command, KEYS.status, KEYS.faults}
+    assert puts("controller") == {KEYS.command, KEYS.status, KEYS.faults, KEYS.diagnostics}
+    assert KEYS.diagnostics in puts("arm") and KEYS.diagnostics in puts("trajectory")
     assert KEYS.command not in puts("arm") and KEYS.joints in puts("arm")
     assert puts("listener") == set()
     subjects = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}

@@ -15,7 +15,7 @@ from mcap.records import Message
 
 from hil.errors import HilError
 from hil.simtime import SIM_EPOCH_NS, Grant, Ready, Schedule, Turn
-from tests.conftest import free_port, hil_command
+from tests.conftest import free_port, hil_command, scaled
 
 T0 = SIM_EPOCH_NS
 
@@ -80,7 +80,7 @@ def sim_run(tmp_path: Path, name: str, seed: int, duration_s: float, *args: str)
             "up", "--clock", "sim", "--seed", str(seed), "--duration", f"{duration_s:g}", "--record", str(record),
             "--summary-json", str(summary), "--router", f"tcp/127.0.0.1:{free_port()}", *args,
         ),
-        capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL,
+        capture_output=True, text=True, timeout=scaled(300), stdin=subprocess.DEVNULL,
     )  # fmt: skip
     assert result.returncode == 0, result.stdout + result.stderr
     print(result.stdout.splitlines()[-1] if result.stdout else "")
@@ -132,7 +132,7 @@ def test_two_runs_with_one_seed_give_the_same_messages_and_another_seed_does_not
     # a virtual-time recording analyses like any other: the same summary from the file alone
     analysed = subprocess.run(
         hil_command("analyze", str(rec_a), "--out", str(tmp_path / "analysis"), "--no-figures"),
-        capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL,
+        capture_output=True, text=True, timeout=scaled(120), stdin=subprocess.DEVNULL,
     )  # fmt: skip
     assert analysed.returncode == 0, analysed.stderr
     report = json.loads((tmp_path / "analysis" / "a.json").read_text())
@@ -158,7 +158,7 @@ def test_a_bus_delay_is_refused_without_virtual_time_and_none_for_an_arm_without
         ["up", "--clock", "sim", "--sim-delay", "0.5", "--duration", "1"],
         ["controller", "--sim-delay", "0.002"],
     ):
-        refused = subprocess.run(hil_command(*argv), capture_output=True, text=True, timeout=30)
+        refused = subprocess.run(hil_command(*argv), capture_output=True, text=True, timeout=scaled(30))
         assert refused.returncode == 2 and refused.stderr.startswith("ERROR: sim_delay"), refused.stderr
         assert len(refused.stderr.strip().splitlines()) == 1
     # no delay and an arm that moves at once (ideal): a probe would take no time, so the arm refuses
@@ -167,6 +167,6 @@ def test_a_bus_delay_is_refused_without_virtual_time_and_none_for_an_arm_without
             "up", "--clock", "sim", "--profile", "ideal", "--sim-delay", "0", "--duration", "1",
             "--record", str(tmp_path / "r.mcap"), "--router", f"tcp/127.0.0.1:{free_port()}",
         ),
-        capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL,
+        capture_output=True, text=True, timeout=scaled(60), stdin=subprocess.DEVNULL,
     )  # fmt: skip
     assert run.returncode == 1 and "sim_delay" in run.stderr and "no actuation latency" in run.stderr, run.stderr

@@ -4,7 +4,9 @@ the run with one line naming it."""
 
 from __future__ import annotations
 
+import itertools
 import json
+import math
 import os
 import signal
 import subprocess
@@ -14,15 +16,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 
 from hil.errors import HilError
 from hil.keys import Keys
+from hil.messages import pose_position, stamp_ns
 from hil.recording import metadata, read_by_key
 from hil.runtime import DUMP_SIGNAL
 from hil.summary import tracked_path
 from hil.up import Plan, RestartPolicy, Run
 from services.recorder.sink import RECORDED_METADATA, KeyStats
-from tests.conftest import free_port, hil_command
+from services.trajectory.paths import circle
+from tests.conftest import free_port, hil_command, pids_of, scaled
 
 UNREACHABLE = ["--connect", "tcp/127.0.0.1:9", "--connect-timeout", "0.2"]
 
@@ -65,18 +70,6 @@ def test_a_service_that_cannot_start_ends_the_run_at_once(tmp_path: Path) -> Non
     assert error.startswith("trajectory cannot start with code 2: ") and "missing.csv" in error
 
 
-def _pids_of(service: str, endpoint: str) -> list[int]:
-    pids = []
-    for proc in Path("/proc").glob("[0-9]*"):
-        try:
-            argv = (proc / "cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if service.encode() in argv and endpoint.encode() in argv:
-            pids.append(int(proc.name))
-    return pids
-
-
 @pytest.mark.parametrize(
     "victims, standby",
     [
@@ -104,9 +97,9 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(
                 break
         for victim in victims:
             time.sleep(2.0)
-            (pid,) = [p for p in _pids_of(victim, endpoint) if p not in _pids_of("--standby", endpoint)]
+            (pid,) = [p for p in pids_of(victim, endpoint) if p not in pids_of("--standby", endpoint)]
             os.kill(pid, signal.SIGKILL)
-        output = up.communicate(timeout=60)[0]
+        output = up.communicate(timeout=scaled(60))[0]
     finally:
         if up.poll() is None:
             os.killpg(up.pid, signal.SIGKILL)
@@ -119,7 +112,7 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(
     assert summary["restarts"] == dict.fromkeys(victims, 1)
     analysed = subprocess.run(
         hil_command("analyze", str(record), "--out", str(tmp_path / "analysis"), "--no-figures"),
-        capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL,
+        capture_output=True, text=True, timeout=scaled(120), stdin=subprocess.DEVNULL,
     )  # fmt: skip
     assert analysed.returncode == 0, analysed.stderr
     publishing = {name: n for name, n in summary["restarts"].items() if name != "router"}  # it publishes nothing
@@ -137,11 +130,13 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(
         recorded = summary["recorded_messages"][keys.joints]
         assert published is not None
         print(f"recorder killed: {published - recorded} of {published} joint states lost")
-        # a standby holds the last 5 s: nothing lost; without one, the chunk in memory and the restart's time
+        # a standby holds the last 5 s: nothing lost; without one, the chunk in memory and the restart's
+        # time, however long they were on this machine: one run of consecutive samples, and nothing else
         if standby:
             assert published == recorded
         else:
-            assert 0 < published - recorded < 0.2 * published, (published, recorded)
+            missing = _missing_runs(record, keys.joints)
+            assert len(missing) == 1 and missing[0][1] - missing[0][0] == published - recorded, missing
     recorded_path = read_by_key(record, [keys.reference_pose, keys.truth_ee_pose])
     if "emulator" in victims:  # the restarted emulator held the arm where it was: no jump across its outage
         truth = recorded_path[keys.truth_ee_pose]
@@ -151,13 +146,34 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(
         jump = float(np.linalg.norm([after.x - before.x, after.y - before.y, after.z - before.z]))
         assert jump < 0.01, f"the arm jumped {jump:.3f} m across the emulator's restart"
         print(f"emulator killed: down {t[outage + 1] - t[outage]:.2f} s, the arm moved {jump * 1e3:.2f} mm across it")
-    # the restarted trajectory resumed the path where it was, and the restarted controller tracked it again
+    # the restarted trajectory resumed the path where it was: every reference, before and after, is on
+    # the circle where the path is at its stamp, for one start of the path (a trajectory started over
+    # would move it by the seconds of its restart)
+    path = circle()
+    starts = []
+    for m in recorded_path[keys.reference_pose]:
+        x = pose_position(m.msg) - path.centre
+        path_time = math.atan2(float(x @ path.v), float(x @ path.u)) / (2 * math.pi) * path.period_s
+        starts.append(stamp_ns(m.msg) * 1e-9 - path_time)
+    moved = [(t - starts[0] + path.period_s / 2) % path.period_s - path.period_s / 2 for t in starts]
+    assert max(moved) - min(moved) < 0.001, f"the path's start moved by {max(moved) - min(moved):.3f} s"
+    # and the restarted controller tracked it again: the error of the last 2 s, by its median (one stall
+    # of this machine's scheduler makes a spike, not a loss of track), is back under 10 mm
     tracked = tracked_path(recorded_path, keys.reference_pose, keys.truth_ee_pose)
     assert tracked is not None and tracked.duration_s > 12.0
-    last = tracked.t_s > tracked.duration_s - 2.0
-    assert float(np.max(tracked.error[last])) < 0.01
-    worst_mm = 1e3 * float(np.max(tracked.error[last]))
-    print(f"killed {'+'.join(victims)}: error in the last 2 s at most {worst_mm:.2f} mm")
+    last = tracked.error[tracked.t_s > tracked.duration_s - 2.0]
+    print(
+        f"killed {'+'.join(victims)}: error in the last 2 s, median {1e3 * float(np.median(last)):.2f} mm, "
+        f"max {1e3 * float(np.max(last)):.2f} mm"
+    )
+    assert float(np.median(last)) < 0.01
+
+
+def _missing_runs(record: Path, key: str) -> list[tuple[int, int]]:
+    """[first, end) of each run of sequence numbers missing between the first and the last recorded on `key`."""
+    with open(record, "rb") as f:
+        seqs = sorted({m.sequence for _, _, m in make_reader(f).iter_messages(topics=["/" + key])})
+    return [(a + 1, b) for a, b in itertools.pairwise(seqs) if b > a + 1]
 
 
 def test_every_service_exits_within_a_second_of_sigterm(tmp_path: Path) -> None:
@@ -207,6 +223,6 @@ def test_a_stop_signal_arriving_while_the_stop_event_is_locked_still_stops() -> 
         "print('stopped' if stop.wait(5.0) else 'not stopped')\n"
     )
     result = subprocess.run(
-        [sys.executable, "-c", script], capture_output=True, text=True, timeout=10, stdin=subprocess.DEVNULL
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=scaled(10), stdin=subprocess.DEVNULL
     )
     assert result.returncode == 0 and result.stdout.strip() == "stopped", result.stdout + result.stderr

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import signal
 import subprocess
 import time
 from pathlib import Path
@@ -16,7 +18,7 @@ from mcap_ros2.decoder import DecoderFactory
 from hil.keys import TOPICS, Keys
 from hil.recording import metadata
 from hil.summary import joint_speed_ratio
-from tests.conftest import assert_no_process_left, free_port, hil_command, interrupt
+from tests.conftest import assert_no_process_left, free_port, hil_command, interrupt, pids_of, scaled
 
 NS = "hil/iiwa14"
 
@@ -49,7 +51,7 @@ NO_VELOCITY_LIMITS = Path(__file__).parent / "data" / "no_velocity_limits.toml"
 
 def test_rectangle_is_tracked_under_10_mm_and_everything_is_recorded(tmp_path: Path) -> None:
     """The walking skeleton's acceptance run: faithful BAORNN on the paper's rectangle, 30 s, 1 ms latency,
-    0.1 mm noise.
+    0.1 mm noise, in virtual time (the same run on any machine, however busy).
 
     The faithful algorithm is run without joint velocity limits, the conditions it was specified for:
     under them each probe costs real motion time and it falls behind (see the README).
@@ -72,10 +74,12 @@ def test_rectangle_is_tracked_under_10_mm_and_everything_is_recorded(tmp_path: P
             str(summary_path),
             "--router",
             f"tcp/127.0.0.1:{free_port()}",
+            "--clock",
+            "sim",
         ),
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=scaled(300),
         stdin=subprocess.DEVNULL,
     )
     assert result.returncode == 0, result.stdout + result.stderr
@@ -84,6 +88,7 @@ def test_rectangle_is_tracked_under_10_mm_and_everything_is_recorded(tmp_path: P
     assert summary["max_error_m"] >= summary["rms_error_m"]
     assert summary["iteration_rate_hz"] > 50
     assert summary["convergence_time_s"] is None or 0 <= summary["convergence_time_s"] <= 30.5
+    assert summary["realtime"] is None  # virtual time: no real time to keep
     assert "RMS" in result.stdout and "LOST" not in result.stdout
     table = result.stdout[result.stdout.index("messages per key") :]
     assert "recorded" in table and "published" in table
@@ -94,12 +99,8 @@ def test_rectangle_is_tracked_under_10_mm_and_everything_is_recorded(tmp_path: P
         assert key in summary["recorded_messages"], key
         assert len(messages.get("/" + key, [])) == summary["recorded_messages"][key], key
     for suffix in ("reference/pose", "state/ee_pose", "state/joints", "truth/ee_pose"):
-        assert summary["recorded_messages"][f"{NS}/{suffix}"] > 25_000, suffix  # 1 kHz for 30 s
-    # a scheduling stall of tens of ms on this shared 2-core machine can age one command past the
-    # emulator's 50 ms expiry: it is refused and re-sent, which is right; any other fault is not
-    faults = [m for _, m in messages.get(f"/{NS}/faults", [])]
-    assert len(faults) <= 4, faults
-    assert {f.code for f in faults} <= {"stale_command", "measurement_timeout"}, faults  # type: ignore[attr-defined]
+        assert summary["recorded_messages"][f"{NS}/{suffix}"] == 30_001, suffix  # 1 kHz for 30 s, both ends
+    assert messages.get(f"/{NS}/faults", []) == []  # no command aged, no pose late: time waits for everyone
 
     # the summary's RMS, recomputed from the independently decoded messages
     t_ref, x_ref = positions(messages[f"/{NS}/reference/pose"])
@@ -162,3 +163,42 @@ def test_ctrl_c_stops_every_process_and_keeps_the_recording(tmp_path: Path) -> N
     assert summary.statistics.message_count > 1000
     speed_ratio = joint_speed_ratio(record, Keys())
     assert speed_ratio is not None and 0.5 < speed_ratio <= 1.05
+
+
+def test_a_run_whose_emulator_stalls_says_it_did_not_keep_real_time(tmp_path: Path) -> None:
+    """The emulator stopped for 1.5 s mid-run (SIGSTOP, as a machine too busy to run it would): the
+    summary says the run did not keep real time and why, `--require-realtime` fails it, and `hil
+    analyze` finds the same from the recording alone."""
+    record, endpoint = tmp_path / "stalled.mcap", f"tcp/127.0.0.1:{free_port()}"
+    up = subprocess.Popen(
+        hil_command(
+            "up", "--profile", "ideal", "--scenario", "circle", "--duration", "6", "--record", str(record),
+            "--router", endpoint, "--require-realtime",
+        ),
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+    )  # fmt: skip
+    try:
+        assert up.stdout is not None
+        for line in up.stdout:  # the run is under way
+            if "steps" in line:
+                break
+        (emulator,) = pids_of("emulator", endpoint)
+        os.kill(emulator, signal.SIGSTOP)
+        time.sleep(1.5)
+        os.kill(emulator, signal.SIGCONT)
+        output = up.communicate(timeout=scaled(60))[0]
+    finally:
+        if up.poll() is None:
+            os.killpg(up.pid, signal.SIGKILL)
+    assert up.returncode == 3, output
+    realtime = json.loads(record.with_suffix(".json").read_text())["realtime"]
+    assert realtime["kept"] is False and realtime["sensor_rate_ratio"] < 0.95, realtime
+    assert realtime["why"][0].startswith("the emulator published "), realtime
+    assert f"hil up: this run did not keep real time: {realtime['why'][0]}" in output
+    analysed = subprocess.run(
+        hil_command("analyze", str(record), "--out", str(tmp_path / "analysis"), "--no-figures"),
+        capture_output=True, text=True, timeout=scaled(120), stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    assert analysed.returncode == 0, analysed.stderr
+    assert json.loads((tmp_path / "analysis" / "stalled.json").read_text())["realtime"] == realtime
+    assert "did not keep real time" in analysed.stdout

@@ -59,6 +59,7 @@ class Motion:
         self._pending: deque[tuple[int, int, Vector]] = deque()
         self._last_due = 0
         self._reached_before = -1
+        self._reached_before_ns = 0
         self.applied = 0
         self._velocity = arm.velocity * actuation.velocity_scale
 
@@ -100,7 +101,7 @@ class Motion:
             due, seq, target = self._pending.popleft()
             previous = self._segment
             if due >= previous.t0 + previous.duration_ns:
-                self._reached_before = previous.seq
+                self._reached_before, self._reached_before_ns = previous.seq, previous.duration_ns
             start = previous.at(due)
             self._segment = _Segment(due, start, target, self._duration_ns(start, target), seq)
             self.applied += 1
@@ -130,8 +131,15 @@ class Motion:
 
     def reached_seq(self, t_ns: int) -> int:
         """Sequence of the last command whose target the arm had reached at `t_ns` (-1 if none)."""
+        return self.reached(t_ns)[0]
+
+    def reached(self, t_ns: int) -> tuple[int, int]:
+        """(sequence, motion time in ns) of the last command whose target the arm had reached at `t_ns`
+        ((-1, 0) if none)."""
         segment = self._segment
-        return segment.seq if t_ns >= segment.t0 + segment.duration_ns else self._reached_before
+        if t_ns >= segment.t0 + segment.duration_ns:
+            return segment.seq, segment.duration_ns
+        return self._reached_before, self._reached_before_ns
 
 
 def limit_step(q_from: Vector, q_to: Vector, max_step: float) -> tuple[Vector, bool]:

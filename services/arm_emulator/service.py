@@ -32,8 +32,17 @@ from hil.messages import (
     string,
     tf_message,
 )
+from hil.realtime import Lateness, Pacer, latency_p99_s
 from hil.robot import ArmSpec, read_urdf
-from hil.runtime import FaultReporter, SeqPublisher, open_clock, payload_of, setup_logging, wait_for_listeners
+from hil.runtime import (
+    FaultReporter,
+    HealthReporter,
+    SeqPublisher,
+    open_clock,
+    payload_of,
+    setup_logging,
+    wait_for_listeners,
+)
 from hil.simtime import PairClock, Turn
 from services.arm_emulator.model import Motion, PoseSensor, Vector, limit_step, true_kinematics
 from services.arm_emulator.profile import PROFILES, EmulatorProfile, load_profile
@@ -218,6 +227,21 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
             wait_for_listeners([pub_joints, pub_pose], stop)
         started = clock.now_ns()
         t_tick = t_tf = t_description = t_state = started
+        pacer = Pacer(period, started)  # the sensor's schedule, kept or not
+        command_latency = Lateness()  # from a command's stamp to its first acknowledgement, motion aside
+        sent: dict[int, int] = {}  # stamps of the commands accepted and not yet acknowledged, by sequence
+        actuation_p99 = latency_p99_s(a.latency_s, a.latency_jitter_s, a.latency_distribution)
+
+        def health(now: int) -> dict[str, float]:
+            return {
+                **pacer.values(now, "sensor_"),
+                "actuation_latency_s": a.latency_s,
+                "actuation_latency_p99_s": actuation_p99,
+                **command_latency.values("command_latency"),
+                "commands": float(motion.applied),
+            }
+
+        reporter = HealthReporter(session, keys, NAME, clock, health)
         oldest_allowed = started - round(a.start_guard_s * 1e9)
         poses: deque[tuple[int, bytes, int]] = deque()  # (publish at, payload, reached command) of delayed samples
 
@@ -286,6 +310,8 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
                     seq,
                 )
             motion.submit(t_arrival, seq, q_cmd)
+            if seq >= 0:
+                sent[seq] = stamp
 
         on_reach = profile.sensor.on_reach
         last_sampled_seq = -1
@@ -293,7 +319,12 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
         def sample(now: int) -> None:
             nonlocal last_sampled_seq
             q = motion.position(now)
-            reached = last_sampled_seq = motion.reached_seq(now)
+            reached, motion_ns = motion.reached(now)
+            if reached != last_sampled_seq and reached in sent:  # its first acknowledgement
+                command_latency.add((now - sent[reached] - motion_ns) * 1e-9)
+                for seq in [s for s in sent if s <= reached]:
+                    del sent[seq]
+            last_sampled_seq = reached
             oMee = truth.ee_pose(q + joint_offsets)
             measured = sensor.measure(oMee)
             if measured is not None:
@@ -329,6 +360,7 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
                 t_state = now + STATE_PERIOD_NS
             if now >= t_tick:
                 sample(now)
+                pacer.ran(t_tick, now)
                 q = motion.position(now)
                 if tf_period and now >= t_tf:
                     clock.soon(functools.partial(publish_tf, now, q))
@@ -402,6 +434,7 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
                 horizon = until + d + min_latency
                 while (wake := run_due(now)) < horizon:
                     now = wake
+        reporter.close()
         log.info(
             "stopping after %d samples, %d commands applied, %d faults", pub_joints.seq, motion.applied, faults.count
         )

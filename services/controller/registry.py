@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Final
 
@@ -37,9 +38,10 @@ class ControllerSettings:
 
 
 def make_controller(
-    name: str, settings: ControllerSettings, arm: ArmSpec, seed: int, urdf: str | None = None
+    name: str, settings: ControllerSettings, arm: ArmSpec, seed: int, urdf: str | None = None, virtual: bool = False
 ) -> Controller:
-    """Controller `name`; the model-based ones get the nominal kinematics of `urdf` (the project's if None)."""
+    """Controller `name`; the model-based ones get the nominal kinematics of `urdf` (the project's if None).
+    With `virtual`, no wall-clock time budget bounds a step (`baornn-twin`'s): only iteration counts."""
     rng = np.random.default_rng(seed)
     if name == "baornn":
         return Baornn(arm, settings.baornn, rng)
@@ -49,7 +51,7 @@ def make_controller(
         return Broyden(arm, settings.broyden)
     model = Kinematics(urdf if urdf is not None else read_urdf())
     if name == "baornn-twin":
-        return BaornnTwin(arm, model, settings.twin, rng)
+        return BaornnTwin(arm, model, settings.twin, rng, timer=None if virtual else time.perf_counter)
     if name in ("pinv", "dls"):
         return ResolvedRate(name, arm, model, getattr(settings, name))
     raise ConfigError("controller", f"must be one of {', '.join(CONTROLLERS)}, got {name!r}")

@@ -31,8 +31,9 @@ from hil.messages import (
     pose_layout,
     read_pose,
 )
+from hil.realtime import Lateness
 from hil.robot import ArmSpec, read_urdf
-from hil.runtime import FaultReporter, SeqPublisher, open_clock, payload_of, setup_logging
+from hil.runtime import FaultReporter, HealthReporter, SeqPublisher, open_clock, payload_of, setup_logging
 from hil.settings import override, read_settings
 from hil.simtime import PairClock, SimClock
 from services.controller.interface import Measurement, Vector
@@ -306,7 +307,8 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
     log = setup_logging(NAME)
     urdf = read_urdf(config.urdf)
     arm = ArmSpec.from_urdf(urdf)
-    controller = make_controller(config.controller, config.settings, arm, config.seed, urdf)
+    virtual = bus.clock == "sim" or (clock is not None and clock.virtual)
+    controller = make_controller(config.controller, config.settings, arm, config.seed, urdf, virtual=virtual)
     matcher = make_matcher(config, arm)
     velocity = ReferenceVelocity()
     keys = bus.keys()
@@ -343,6 +345,15 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
             return None
 
         commanded = np.zeros(arm.dof)
+        deadline_misses = 0  # poses not there within the measurement timeout, control periods missed
+        ack_wait = Lateness()  # from sending a command to having the pose that answers it
+        iteration = 0
+
+        def health(now: int) -> dict[str, float]:
+            values = {"steps": float(iteration), "deadline_misses": float(deadline_misses)}
+            return values | ack_wait.values("ack_wait")
+
+        reporter = HealthReporter(session, keys, NAME, clock, health)
 
         def resync() -> bool:
             """Take theta and x from the newest measurements; False if stopped first."""
@@ -368,7 +379,7 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
 
         def move_and_measure(theta: Vector) -> Measurement | None:
             """Command theta and return the pose measured there; None after every retry timed out."""
-            nonlocal commanded
+            nonlocal commanded, deadline_misses
             motion_time = float(np.max(np.abs(theta - commanded) / arm.velocity))
             timeout = config.measurement_timeout_s + motion_time
             commanded = theta
@@ -381,7 +392,9 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
                 if stop.is_set():
                     return None
                 if payload is not None:
+                    ack_wait.add((clock.now_ns() - now) * 1e-9)
                     return decode_pose(payload, keys.ee_pose)
+                deadline_misses += 1
                 faults.report(
                     clock.now_ns(),
                     keys.ee_pose,
@@ -392,9 +405,9 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
             return None
 
         if not resync():
+            reporter.close()
             return 0
         log.info("waiting for the reference on %s", keys.reference_pose)
-        iteration = 0
         last_reference: bytes | None = None
         reference_pose: Measurement | None = None
         period_ns = round(1e9 / config.max_rate_hz) if config.max_rate_hz else 0
@@ -403,7 +416,10 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
             if period_ns:
                 if clock.sleep_until(next_step_ns, stop):
                     break
-                next_step_ns = max(next_step_ns + period_ns, clock.now_ns())
+                now = clock.now_ns()
+                if now >= next_step_ns + period_ns:  # the step before overran into this one's period
+                    deadline_misses += (now - next_step_ns) // period_ns
+                next_step_ns = max(next_step_ns + period_ns, now)
             raw_reference = reference.wait(stop)
             if raw_reference is None:
                 break
@@ -443,5 +459,6 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
                 continue
             if not stop.is_set() and not resync():
                 break
+        reporter.close()
         log.info("stopping after %d steps, %d commands, %d faults", iteration, pub_command.seq, faults.count)
     return 0

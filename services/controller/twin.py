@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,7 +29,8 @@ class TwinParams:
     iterations: int = 40
     """Most Algorithm 1 steps on the twin per control period."""
     time_budget_s: float = 0.001
-    """Search on the twin stops after this much time in a period, s."""
+    """Search on the twin stops after this much time in a period, s (on the wall clock only: in virtual
+    time the search is bounded by `iterations` alone, so that a run does not depend on the machine)."""
     tolerance_m: float = 1e-5
     """Search on the twin stops once its error is this small, m."""
     bias_smoothing: float = 0.2
@@ -50,8 +52,17 @@ class TwinParams:
 class BaornnTwin:
     name = "baornn-twin"
 
-    def __init__(self, arm: ArmSpec, twin: Kinematics, params: TwinParams, rng: np.random.Generator) -> None:
+    def __init__(
+        self,
+        arm: ArmSpec,
+        twin: Kinematics,
+        params: TwinParams,
+        rng: np.random.Generator,
+        timer: Callable[[], float] | None = time.perf_counter,
+    ) -> None:
+        """`timer` measures the time budget; None: no time budget, `params.iterations` alone (virtual time)."""
         self.arm, self.twin, self.params, self.rng = arm, twin, params, rng
+        self.timer = timer
         self._theta = np.zeros(arm.dof)
         self.m = Measurement(np.zeros(3))
         self.bias = np.zeros(3)
@@ -76,9 +87,10 @@ class BaornnTwin:
             return float(e @ e) + p.objective.secondary(self.arm, q, self._theta)
 
         g_k = g(theta)
-        deadline = time.perf_counter() + p.time_budget_s
+        timer = self.timer
+        deadline = timer() + p.time_budget_s if timer is not None else math.inf
         self.searched = 0
-        while self.searched < p.iterations and g_k > p.tolerance_m**2 and time.perf_counter() < deadline:
+        while self.searched < p.iterations and g_k > p.tolerance_m**2 and (timer is None or timer() < deadline):
             b = self.rng.standard_normal(self.arm.dof)
             b /= np.linalg.norm(b)
             lam = p.c1 * math.sqrt(g_k)

@@ -81,6 +81,12 @@ class ReplayPlan:
             return self.to_ns + key[len(self.from_ns) :]
         return key
 
+    def due_ns(self, log_time_ns: int, first_log_time_ns: int) -> int:
+        """When a message logged at `log_time_ns` is due after the replay's start, ns: the exact integer
+        of `Selected.due_s`, for virtual time."""
+        offset = log_time_ns - first_log_time_ns - round(self.start_s * 1e9)
+        return 0 if self.rate == 0 else (offset if self.rate == 1 else round(offset / self.rate))
+
     def schedule(self, messages: Iterable[RawMessage], first_log_time_ns: int) -> Iterator[Selected]:
         """The selected messages, in log-time order, each with its time after the replay's start."""
         start_ns = first_log_time_ns + round(self.start_s * 1e9)

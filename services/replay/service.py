@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import array
 import dataclasses
+import logging
 import queue
 import sys
 import threading
@@ -21,13 +22,14 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
 from hil.bus import Attachment, BusConfig, open_session
-from hil.clock import Clock, RealClock
+from hil.clock import Clock
 from hil.codec import header_stamp_ns, with_header_stamp
 from hil.errors import RecordingError
 from hil.keys import DEFAULT_NS, TOPICS, Keys
 from hil.progress import ProgressBar
 from hil.recording import read_summary
-from hil.runtime import setup_logging
+from hil.runtime import SeqPublisher, open_clock, setup_logging
+from hil.simtime import LOOKAHEAD_NS, SimClock
 from services.replay.plan import RawMessage, ReplayPlan
 
 __all__ = ["ReplayConfig", "add_arguments", "config_from_args", "main", "recorded_namespace"]
@@ -156,9 +158,58 @@ def recorded_namespace(keys: list[str]) -> str:
     return DEFAULT_NS
 
 
+def _replay_virtual(
+    config: ReplayConfig,
+    plan: ReplayPlan,
+    selected: list[str],
+    first_ns: int,
+    session: zenoh.Session,
+    ns: str,
+    sim: SimClock,
+    stop: threading.Event,
+    log: logging.Logger,
+) -> int:
+    """In virtual time: each message published at its due time from the first grant on, `LOOKAHEAD_NS`
+    ahead of the time granted as the trajectory does, so the rest of the system sees the recording as
+    it was recorded, to the nanosecond. Once it has run out (and does not loop), time goes on without it."""
+    publishers = {plan.rename(k): SeqPublisher(session, plan.rename(k), None, clock=sim) for k in selected}
+    _token = session.liveliness().declare_token(Keys(ns).alive(plan.replace or NAME))
+    sim.join()
+    log.info("replaying %s in virtual time: %d keys at rate %g", config.recording, len(publishers), plan.rate)
+    start = sim.now_ns()
+    count, passes, exhausted = 0, 0, False
+    recording_start_ns = replay_start_ns = None
+    schedule = plan.schedule(_read_ahead(_messages(config.recording, selected), stop), first_ns)
+    m = next(schedule, None)
+    last_at = start
+    while not stop.is_set():
+        while m is not None and (at := start + plan.due_ns(m.log_time_ns, first_ns)) <= sim.now_ns() + LOOKAHEAD_NS:
+            payload = m.payload
+            if recording_start_ns is None:
+                recording_start_ns, replay_start_ns = m.log_time_ns, at
+            if plan.restamp and (stamp := header_stamp_ns(payload)) is not None:
+                assert replay_start_ns is not None
+                payload = with_header_stamp(payload, plan.restamped(stamp, recording_start_ns, replay_start_ns))
+            publishers[m.key].put_raw(payload, at_ns=at)
+            last_at, count = at, count + 1
+            m = next(schedule, None)
+        if m is None and not exhausted:
+            passes += 1
+            if config.loop and count:  # again, from just after the last message
+                schedule = plan.schedule(_read_ahead(_messages(config.recording, selected), stop), first_ns)
+                m, start, recording_start_ns = next(schedule, None), last_at + 1, None
+                continue
+            exhausted = True
+            log.info("replayed %d messages in virtual time; time goes on without more", count)
+        wake = None if m is None else max(last_at, start + plan.due_ns(m.log_time_ns, first_ns) - LOOKAHEAD_NS)
+        if sim.step(wake) is None:
+            break
+    log.info("replayed %d messages in %d pass(es)", count, max(passes, 1))
+    return 0
+
+
 def main(config: ReplayConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
     log = setup_logging(NAME)
-    clock = clock or RealClock()
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     if not Path(config.recording).is_file():
         raise RecordingError(f"{config.recording}: no such file")
@@ -172,13 +223,17 @@ def main(config: ReplayConfig, bus: BusConfig, stop: threading.Event, clock: Clo
     selected = [k for k in recorded if plan.wanted(k)]
     if not selected:
         raise RecordingError(f"{config.recording}: no recorded key is selected (keys: {', '.join(sorted(recorded))})")
+    name = plan.replace or NAME  # standing in for a service, it has its name
     with open_session(bus) as session:
+        clock = clock or open_clock(bus, session, name, stop)
+        if isinstance(clock, SimClock):
+            return _replay_virtual(config, plan, selected, first_ns, session, bus.ns, clock, stop, log)
         publishers = {
             plan.rename(k): session.declare_publisher(plan.rename(k), congestion_control=zenoh.CongestionControl.BLOCK)
             for k in selected
         }
         messages = _read_ahead(_messages(config.recording, selected), stop)
-        _token = session.liveliness().declare_token(Keys(bus.ns).alive(plan.replace or NAME))  # once ready
+        _token = session.liveliness().declare_token(Keys(bus.ns).alive(name))  # once ready
         log.info("replaying %s: %d keys at rate %g", config.recording, len(publishers), plan.rate)
         progress = ProgressBar("replay", total_s, config.progress)
         count, lateness = 0, array.array("d")

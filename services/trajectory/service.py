@@ -14,8 +14,9 @@ from hil.clock import Clock
 from hil.codec import MsgType
 from hil.errors import ConfigError
 from hil.messages import pose_layout
-from hil.runtime import SeqPublisher, open_clock, setup_logging, wait_for_listeners
-from hil.simtime import PAIR_WINDOW_NS, SimClock
+from hil.realtime import Pacer
+from hil.runtime import HealthReporter, SeqPublisher, open_clock, setup_logging, wait_for_listeners
+from hil.simtime import LOOKAHEAD_NS, SimClock
 from services.trajectory.paths import load_scenario
 
 __all__ = ["TrajectoryConfig", "add_arguments", "config_from_args", "main"]
@@ -63,12 +64,6 @@ def config_from_args(args: argparse.Namespace) -> TrajectoryConfig:
     )
 
 
-LOOKAHEAD_NS = 2 * PAIR_WINDOW_NS
-"""In virtual time the path is published this far ahead of the time granted (each sample stamped and
-timed as when it is due), so a controller taking the newest reference at any time of the next round
-has it."""
-
-
 def main(config: TrajectoryConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
     log = setup_logging(NAME)
     path = load_scenario(config.scenario, config.period_s, config.radius_m)
@@ -97,14 +92,17 @@ def main(config: TrajectoryConfig, bus: BusConfig, stop: threading.Event, clock:
                     break
         else:
             wait_for_listeners([pub], stop)  # the first references reach those already listening
-            t_next = clock.now_ns()
-            t0 = config.path_start_ns if config.path_start_ns is not None else t_next
-            while not stop.is_set():
-                now = clock.now_ns()
-                publish(now, t0)
-                t_next += period
-                if t_next < now:
-                    t_next = now + period
-                clock.sleep_until(t_next, stop)
+            pacer = Pacer(period, clock.now_ns())
+            with HealthReporter(session, keys, NAME, clock, lambda now: pacer.values(now, "reference_")):
+                t_next = pacer.start_ns = clock.now_ns()  # the path starts with the first sample
+                t0 = config.path_start_ns if config.path_start_ns is not None else t_next
+                while not stop.is_set():
+                    now = clock.now_ns()
+                    publish(now, t0)
+                    pacer.ran(t_next, now)
+                    t_next += period
+                    if t_next < now:  # fell behind by more than a period: the samples missed are skipped
+                        t_next = now + period
+                    clock.sleep_until(t_next, stop)
         log.info("stopping after %d references", pub.seq)
     return 0
