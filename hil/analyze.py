@@ -49,6 +49,7 @@ def _run_summary(path: Path, keys: Keys, recorded: Recorded) -> dict[str, Any]:
         "restarts": service_restarts(path, keys),
         "controller": run_meta.get("controller"),
         "profile": run_meta.get("profile"),
+        "clock": run_meta.get("clock"),
     }
 
 
@@ -114,7 +115,10 @@ def report(summaries: list[dict[str, Any]], figures: dict[str, list[str]], out: 
         cells = [_cell(s.get(metric), scale, fmt) for metric, _, scale, fmt in COLUMNS]
         name = Path(s["recording"]).name
         realtime = s.get("realtime")
-        kept = "not reported" if realtime is None else ("kept" if realtime["kept"] else "**not kept**")
+        if realtime is None:
+            kept = "virtual time" if s.get("clock") == "sim" else "not reported"
+        else:
+            kept = "kept" if realtime["kept"] else "**not kept**"
         lines.append(
             f"| {name} | {s.get('controller') or ''} | {s.get('profile') or ''} | {kept} | " + " | ".join(cells) + " |"
         )

@@ -693,6 +693,7 @@ def run(args: argparse.Namespace) -> int:
         "controller": args.controller,
         "duration_s": str(args.duration),
         "arm": args.arm,
+        "clock": args.clock,
         "hil_version": __version__,
     }
     if args.arm == "emulator":

@@ -33,11 +33,11 @@ def main() -> None:
     bus = BusConfig(connect=(args.connect,))
     keys = bus.keys()
     q, reached = np.zeros(arm.dof), -1
-    inbox: list[tuple[bytes, bytes | None]] = []
+    inbox: list[tuple[int, bytes, bytes | None]] = []
 
-    def on_command(sample: zenoh.Sample) -> None:
+    def on_command(sample: zenoh.Sample) -> None:  # a command's age is judged on arrival, as the emulator does
         raw = sample.attachment
-        inbox.append((sample.payload.to_bytes(), raw.to_bytes() if raw else None))
+        inbox.append((time.time_ns(), sample.payload.to_bytes(), raw.to_bytes() if raw else None))
 
     with open_session(bus) as session:
         pubs = {
@@ -53,7 +53,7 @@ def main() -> None:
         while not stop.is_set():
             now = time.time_ns()
             while inbox:
-                payload, attachment = inbox.pop(0)
+                arrived, payload, attachment = inbox.pop(0)
                 att = Attachment.from_bytes(attachment)
                 seq = att.command_seq if att else -1
                 try:
@@ -64,7 +64,7 @@ def main() -> None:
                 except MessageError as exc:
                     code, reason = exc.code, exc.reason
                 else:
-                    if abs(now - stamp_ns(msg)) > 50_000_000:
+                    if abs(arrived - stamp_ns(msg)) > 50_000_000:
                         code, reason = FaultCode.STALE_COMMAND, "stale"
                     else:
                         if not args.ignore_limits:
@@ -79,6 +79,8 @@ def main() -> None:
             pubs["ee_pose"].put(pose_stamped(now, oMee.translation, quat_xyzw(oMee.rotation)), reached)
             pubs["joints"].put(joint_state(now, arm.joint_names, q), reached)
             t_next += round(1e9 / args.rate)
+            if t_next < now:  # fell behind (a busy machine): skip the samples missed, as the emulator does
+                t_next = now + round(1e9 / args.rate)
             stop.wait(max(0.0, (t_next - time.time_ns()) * 1e-9))
 
 

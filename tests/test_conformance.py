@@ -36,6 +36,12 @@ def failed(checks: dict[str, dict[str, Any]]) -> set[str]:
     return {rule for rule, c in checks.items() if c["status"] == "FAIL"}
 
 
+def late(checks: dict[str, dict[str, Any]]) -> set[str]:
+    """The rules a machine too busy to run the emulator as configured fails, once the emulator has said
+    so itself (rule realtime): its rate is then this machine's. Nothing, when it kept real time."""
+    return {"realtime"} | ({"state_rates"} & failed(checks)) if "realtime" in failed(checks) else set()
+
+
 @pytest.mark.parametrize("name", ["ideal", "default", "harsh"])
 def test_the_emulator_conforms_and_measures_as_its_profile_says(
     name: str, router: str, session: zenoh.Session, processes: Processes, tmp_path: Path
@@ -46,10 +52,10 @@ def test_the_emulator_conforms_and_measures_as_its_profile_says(
     skip = ["--skip", "velocity_limits"] if name == "ideal" else []
     code, checks, output = conformance(router, tmp_path, *skip)
     profile = PROFILES[name]
-    if checks["realtime"]["status"] == "FAIL":
+    if late(checks):
         # this machine could not run the emulator as configured, and conformance says so: the rate and
         # latency it measured are then this machine's, not the profile's, and are not compared
-        assert code == 1 and failed(checks) <= {"realtime", "state_rates"}, output
+        assert code == 1 and failed(checks) == late(checks), output
         pytest.skip(f"the emulator did not keep real time here: {checks['realtime']['measured']}")
     assert code == 0, output
     assert checks["realtime"]["status"] == "PASS", output  # the emulator reports its timing
@@ -82,12 +88,11 @@ def test_the_ros2_relay_conforms_without_acknowledgements(
 ) -> None:
     start_relay_in_front_of_an_emulator(processes, router, "--profile", "default")
     wait_alive(session, Keys().alive("relay"))
-    timing = ("--skip", "realtime")  # what is checked here is the contract; the emulator's timing is above
-    code, checks, output = conformance(router, tmp_path, "--keys", "ros2", "--match", "settle", *timing)
-    assert code == 0, output
+    code, checks, output = conformance(router, tmp_path, "--keys", "ros2", "--match", "settle")
+    assert code == (1 if late(checks) else 0) and failed(checks) == late(checks), output
     assert checks["acknowledges"]["status"] == "SKIP"
-    code, checks, output = conformance(router, tmp_path, "--keys", "ros2", *timing)
-    assert failed(checks) == {"acknowledges"}, output  # a ROS 2 arm cannot acknowledge: ack mode says so
+    code, checks, output = conformance(router, tmp_path, "--keys", "ros2")
+    assert code == 1 and failed(checks) == {"acknowledges"} | late(checks), output  # a ROS 2 arm cannot acknowledge
 
 
 @pytest.mark.parametrize(

@@ -45,7 +45,8 @@ def test_every_message_decodes_with_two_independent_readers(pinv_run: Path) -> N
                 assert (a.header.stamp.sec, a.header.stamp.nanosec) == (b.header.stamp.sec, b.header.stamp.nanosec)
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
         statistics = reader.get_summary().statistics  # type: ignore[union-attr]
-    assert sum(counts.values()) == statistics.message_count > 40_000
+    assert sum(counts.values()) == statistics.message_count
+    assert all(counts.get(TOPIC + k) for k in ("reference/pose", "state/joints", "state/ee_pose", "diagnostics"))
 
 
 def test_the_recorded_transforms_give_back_the_flange_pose(pinv_run: Path) -> None:

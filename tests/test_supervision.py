@@ -20,7 +20,7 @@ from mcap.reader import make_reader
 
 from hil.errors import HilError
 from hil.keys import Keys
-from hil.messages import pose_position, stamp_ns
+from hil.messages import joint_positions, pose_position, stamp_ns
 from hil.recording import metadata, read_by_key
 from hil.runtime import DUMP_SIGNAL
 from hil.summary import tracked_path
@@ -137,15 +137,25 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(
         else:
             missing = _missing_runs(record, keys.joints)
             assert len(missing) == 1 and missing[0][1] - missing[0][0] == published - recorded, missing
-    recorded_path = read_by_key(record, [keys.reference_pose, keys.truth_ee_pose])
-    if "emulator" in victims:  # the restarted emulator held the arm where it was: no jump across its outage
-        truth = recorded_path[keys.truth_ee_pose]
-        t = np.array([m.log_time_ns for m in truth]) * 1e-9
+    recorded_path = read_by_key(record, [keys.reference_pose, keys.truth_ee_pose, keys.joints])
+    if "emulator" in victims:  # the restarted emulator held the arm where it was, from its state file
+        joints = recorded_path[keys.joints]
+        t = np.array([m.log_time_ns for m in joints]) * 1e-9
         (outage,) = np.flatnonzero(np.diff(t) > 0.3)
-        before, after = (truth[i].msg.pose.position for i in (outage, outage + 1))
-        jump = float(np.linalg.norm([after.x - before.x, after.y - before.y, after.z - before.z]))
-        assert jump < 0.01, f"the arm jumped {jump:.3f} m across the emulator's restart"
-        print(f"emulator killed: down {t[outage + 1] - t[outage]:.2f} s, the arm moved {jump * 1e3:.2f} mm across it")
+        names = [f"iiwa_joint_{i}" for i in range(1, 8)]
+        q = np.array([joint_positions(m.msg, names) for m in joints])
+        # its first joint state is one the killed emulator published shortly before it died (the file is
+        # rewritten every 20 ms; on a busy machine the last write may be older): the arm never jumped
+        # to a place it had not been
+        recent = np.flatnonzero(t[: outage + 1] > t[outage] - 1.0)
+        gaps = np.max(np.abs(q[recent] - q[outage + 1]), axis=1)
+        assert float(np.min(gaps)) < 1e-9, f"restarted {np.min(gaps):.3g} rad from where the arm was"
+        held = recent[int(np.argmin(gaps))]
+        jump = float(np.max(np.abs(q[outage + 1] - q[outage])))
+        print(
+            f"emulator killed: down {t[outage + 1] - t[outage]:.2f} s; restarted at the state of "
+            f"{(t[outage] - t[held]) * 1e3:.0f} ms before its end, {jump:.2g} rad from its last"
+        )
     # the restarted trajectory resumed the path where it was: every reference, before and after, is on
     # the circle where the path is at its stamp, for one start of the path (a trajectory started over
     # would move it by the seconds of its restart)
