@@ -160,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    follow_parent(os.environ.get(PARENT_ENV))  # a child of `hil up` and the like ends when its launcher does
+    follow_parent(os.environ.pop(PARENT_ENV, None))  # a child of `hil up` and the like ends with its launcher
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser(argv[0] if argv and argv[0] in COMMANDS else None).parse_args(argv)
     try:

@@ -106,8 +106,8 @@ class Stream:
     def _on_sample(self, sample: zenoh.Sample) -> None:
         raw = sample.attachment
         now = max(time.time_ns(), self._times[-1] if self._times else 0)  # in order, whatever the clock does
+        self._times.append(now)  # first: a reader takes as many samples as there are, each with its time
         self.samples.append((now, sample.payload.to_bytes(), Attachment.from_bytes(raw.to_bytes() if raw else None)))
-        self._times.append(now)
 
     def since(self, t_ns: int) -> list[tuple[int, bytes, Attachment | None]]:
         first, end = self.span_since(t_ns)

@@ -32,8 +32,9 @@ __all__ = ["EXIT_GRACE_S", "PARENT_ENV", "follow_parent", "spawn"]
 
 PARENT_ENV: Final = "HIL_PARENT_PID"
 """Environment variable naming the launcher a child must not outlive."""
-EXIT_GRACE_S: Final = 5.0
-"""How long a child whose parent is gone has to stop cleanly before it exits without cleanup."""
+EXIT_GRACE_S: Final = 10.0
+"""How long a child whose parent is gone has to stop cleanly before it exits without cleanup: a clean
+stop takes well under a second here, a recorder finalising a long file on a busy machine longer."""
 WATCH_PERIOD_S: Final = 0.2
 _PR_SET_PDEATHSIG: Final = 1
 

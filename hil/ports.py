@@ -48,7 +48,7 @@ def listen_conflict(endpoint: str) -> str | None:
                 s.bind(address)
             except OSError as exc:
                 if exc.errno != errno.EADDRINUSE:
-                    return None
+                    continue  # an address this machine does not have (say ::1): the router says so itself
                 holder = holder_of(port) if kind == socket.SOCK_STREAM else None
                 return f"port {port} is in use" + (f" by {holder}" if holder else "")
     return None

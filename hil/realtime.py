@@ -45,6 +45,7 @@ LATENCY_P99_SLACK_S: Final = 5e-3
 """Allowance at the 99th percentile: a stall of a few milliseconds in a hundred commands is the operating
 system's (a free 2-core machine adds about 3 ms); tens of milliseconds is no longer the configured arm."""
 
+RERUN_IN_VIRTUAL_TIME: Final = "rerun with --clock sim for results that do not depend on this machine"
 START: Final = "started_ns"
 """The value every report carries: when the service started, telling one life of it from the next."""
 
@@ -158,10 +159,10 @@ class Realtime:
         d["why"] = list(self.why)
         return d
 
-    def line(self, command: str = "rerun with --clock sim") -> str:
+    def line(self, advice: str = RERUN_IN_VIRTUAL_TIME) -> str:
         """What to tell a user whose run did not keep real time."""
-        return f"this run did not keep real time: {'; '.join(self.why)}: the emulated arm is not the configured " \
-            f"arm; {command} for results that do not depend on this machine"  # fmt: skip
+        why = "; ".join(self.why)
+        return f"this run did not keep real time: {why}: the emulated arm is not the configured arm; {advice}"
 
 
 def _lives(reports: list[dict[str, float]], name: str) -> list[float]:

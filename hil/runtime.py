@@ -90,10 +90,12 @@ def _watch_signals(read_fd: int) -> None:
 
 
 def stop_on_signals() -> threading.Event:
-    """An event set by SIGINT, SIGTERM or SIGHUP, so loops end and sessions close in an orderly way."""
+    """An event set by SIGINT, SIGTERM or SIGHUP, so loops end and sessions close in an orderly way. A
+    signal this process was started ignoring stays ignored (`nohup hil up` outlives its terminal)."""
     stop = threading.Event()
     for signum in STOP_SIGNALS:
-        set_on_signal(signum, stop)
+        if signal.getsignal(signum) is not signal.SIG_IGN:
+            set_on_signal(signum, stop)
     return stop
 
 
@@ -239,7 +241,8 @@ class HealthReporter:
         late = verdict is not None and not verdict.kept
         message = "; ".join(verdict.why) if verdict is not None and late else "keeping real time"
         with self._lock:  # the last report, as it closes, may race the thread's
-            self._pub.put(diagnostics(now, self.source, self._ns, late, message, values))
+            if self._pub is not None:
+                self._pub.put(diagnostics(now, self.source, self._ns, late, message, values))
 
     def close(self) -> None:
         """The final report; nothing is published after it."""
@@ -247,7 +250,8 @@ class HealthReporter:
             self._closed.set()
             self._thread.join(timeout=1.0)
             self.publish()
-            self._pub = None
+            with self._lock:
+                self._pub = None
 
     def __enter__(self) -> HealthReporter:
         return self

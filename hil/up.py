@@ -31,6 +31,7 @@ from hil.keys import DEFAULT_NS, Keys
 from hil.lifetime import spawn
 from hil.messages import stamp_ns
 from hil.ports import listen_conflict
+from hil.realtime import RERUN_IN_VIRTUAL_TIME
 from hil.recording import metadata
 from hil.recover import join, segment_path
 from hil.runtime import DUMP_SIGNAL, stop_on_signals
@@ -563,9 +564,18 @@ class Progress:
             if elapsed >= 1.0:
                 text += f" ({status.iteration / elapsed:4.0f}/s)"
         if self._tty:
-            print("\r" + text, end="\n" if final else "", flush=True)
+            say("\r" + text, end="\n" if final else "")
         elif not final:
-            print(text, flush=True)
+            say(text)
+
+
+def say(text: str, end: str = "\n") -> None:
+    """Print `text` at once; once standard output is gone (a terminal hung up: EIO; a closed pipe), the
+    rest goes nowhere, and the run still stops, finalises and summarises as it would."""
+    try:
+        print(text, end=end, flush=True)
+    except OSError:
+        sys.stdout = open(os.devnull, "w")  # for the rest of the process, and the flush at its exit
 
 
 def _published(record: Path, keys: Keys) -> dict[str, int]:
@@ -641,7 +651,7 @@ def _run_real(
     started = time.monotonic()
     while not stop.is_set() and (elapsed := time.monotonic() - started) < args.duration:
         for event in processes.supervise():
-            print(f"hil up: {event}", flush=True)
+            say(f"hil up: {event}")
         progress.show(elapsed, args.duration)
         stop.wait(0.1)
     progress.show(min(time.monotonic() - started, args.duration), args.duration, final=True)
@@ -665,7 +675,7 @@ def _run_virtual(processes: Run, progress: Progress, duration_s: float, stop: th
     if code != 0:
         raise ServiceDiedError(clock)
     detail = clock.last_log_line()
-    print(f"hil up: {detail.split(' INFO ', 1)[-1]}" if detail else "hil up: virtual time granted", flush=True)
+    say(f"hil up: {detail.split(' INFO ', 1)[-1]}" if detail else "hil up: virtual time granted")
     return 0
 
 
@@ -685,6 +695,8 @@ def run(args: argparse.Namespace) -> int:
     if args.controller_config:
         override(ControllerSettings(), read_settings(args.controller_config))  # and bad hyper-parameters
     inject_state, inject_commands = injection.from_args(args)  # and bad fault specifications
+    if args.require_realtime and (inject_state.active or inject_commands.active):
+        raise ConfigError("require-realtime", "bus faults injected on purpose make a run late: not with --inject-*")
     if args.replay_reference and not Path(args.replay_reference).is_file():
         raise ConfigError("replay-reference", f"{args.replay_reference}: no such file")
     metadata = {
@@ -760,7 +772,7 @@ def run(args: argparse.Namespace) -> int:
     stop = stop_on_signals()
     keys = bus.keys()
     processes = Run(plan, log_dir, RestartPolicy() if virtual else SUPERVISED)  # no restarts in lockstep
-    print(f"hil up: {args.scenario} for {args.duration:g} s, seed {args.seed}, logs in {log_dir}", flush=True)
+    say(f"hil up: {args.scenario} for {args.duration:g} s, seed {args.seed}, logs in {log_dir}")
     interrupted = False
     try:
         processes.start("router")
@@ -784,15 +796,13 @@ def run(args: argparse.Namespace) -> int:
     failed = {name: code for name, code in codes.items() if code not in (0, -signal.SIGINT)}
     if failed and not interrupted:
         raise HilError(f"processes did not stop cleanly: {failed} (logs in {log_dir})")
+    joined_line = ""
     if len(processes.segments) > 1:
         parts = [record.rename(record.with_name(f"{record.stem}.0{record.suffix}")), *processes.segments[1:]]
         joined = join(parts, record)
-        print(f"recorder restarted: {', '.join(p.name for p in parts)} joined into {record.name}", end="")
-        print(f" ({joined.messages} messages)")
+        names = ", ".join(p.name for p in parts)
+        joined_line = f"recorder restarted: {names} joined into {record.name} ({joined.messages} messages)"
     summary = summarize(record, keys)
-    print(_format(summary, record, keys))
-    if processes.restarts:
-        print("restarts: " + ", ".join(f"{name} {n}" for name, n in sorted(processes.restarts.items())))
     report = {
         **summary.to_json(),
         "recording": str(record),
@@ -800,10 +810,17 @@ def run(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "restarts": processes.restarts,
     }
-    summary_json.write_text(json.dumps(report, indent=2) + "\n")
-    print(f"summary: {summary_json}")
+    summary_json.write_text(json.dumps(report, indent=2) + "\n")  # before anything is printed: see `say`
+    if joined_line:
+        say(joined_line)
+    say(_format(summary, record, keys))
+    if processes.restarts:
+        say("restarts: " + ", ".join(f"{name} {n}" for name, n in sorted(processes.restarts.items())))
+    say(f"summary: {summary_json}")
     if summary.realtime is not None and not summary.realtime.kept:
-        print(f"hil up: {summary.realtime.line()}", flush=True)
+        injected = inject_state.active or inject_commands.active
+        advice = "as the bus faults injected make it" if injected else RERUN_IN_VIRTUAL_TIME
+        say("hil up: " + summary.realtime.line(advice))
         if args.require_realtime and not interrupted:
             return NOT_REALTIME_EXIT
     return 130 if interrupted else 0

@@ -33,6 +33,7 @@ def assert_one_error_line(result: subprocess.CompletedProcess[str], *fragments: 
         (["up", "--scenario", "triangle"], ["scenario"]),
         (["emulator", "--profile", "gentle"], ["profile"]),
         (["up", "--profile", "gentle"], ["profile"]),
+        (["up", "--require-realtime", "--inject-state", "drop=0.1"], ["require-realtime", "inject"]),
         (["controller", "--match", "guess"], ["--match"]),
         (["emulator", "--keys", "missing.toml"], ["keys"]),
         (["conformance", "--skip", "everything"], ["skip"]),

@@ -4,7 +4,10 @@ stop hangs, and a port or a namespace already in use is refused before anything 
 
 from __future__ import annotations
 
+import json
 import os
+import pty
+import select
 import signal
 import subprocess
 import sys
@@ -52,40 +55,59 @@ def gone_within(value: str, timeout_s: float, but: int | None = None) -> float:
     return time.monotonic() - started
 
 
-def start_up(tmp_path: Path, env: dict[str, str]) -> tuple[subprocess.Popen[str], Path]:
-    """`hil up` in its own session, its output piped, once the run is under way (a step reported)."""
+def start_up(tmp_path: Path, env: dict[str, str]) -> tuple[subprocess.Popen[bytes], Path, int]:
+    """`hil up` in its own session, writing to a terminal (a pseudo-terminal, whose master this returns),
+    once the run is under way (a step reported)."""
     record = tmp_path / "run.mcap"
+    master, slave = pty.openpty()
     up = subprocess.Popen(
         hil_command(
             "up", "--duration", "60", "--record", str(record), "--router", f"tcp/127.0.0.1:{free_port()}"
         ),
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True, env=env,
+        stdin=subprocess.DEVNULL, stdout=slave, stderr=slave, start_new_session=True, env=env,
     )  # fmt: skip
-    assert up.stdout is not None
-    deadline = time.monotonic() + scaled(60.0)
-    for line in up.stdout:
-        if "steps" in line or time.monotonic() > deadline:
-            break
-    assert up.poll() is None, "hil up ended before its run was under way"
-    return up, record
+    os.close(slave)
+    seen, deadline = b"", time.monotonic() + scaled(60.0)
+    while b"steps" not in seen and time.monotonic() < deadline and up.poll() is None:
+        if select.select([master], [], [], 0.2)[0]:
+            seen += os.read(master, 4096)
+    assert up.poll() is None and b"steps" in seen, "hil up ended before its run was under way"
+    return up, record, master
 
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGHUP], ids=["SIGKILL", "SIGHUP"])
 def test_hil_up_killed_or_hung_up_leaves_no_process_and_a_finished_recording(tmp_path: Path, sig: int) -> None:
     env, mark = marked_env()
-    up, record = start_up(tmp_path, env)
+    up, record, terminal = start_up(tmp_path, env)
     try:
+        if sig == signal.SIGHUP:
+            os.close(terminal)  # the terminal is gone: every write of hil up's from now on fails (EIO)
         os.kill(up.pid, sig)  # hil up alone, as a terminal's hang-up or an OOM killer's SIGKILL reaches it
         took = gone_within(mark, GONE_WITHIN_S, but=up.pid)  # hung up, it then summarises the run
-        up.communicate(timeout=scaled(30.0))
+        up.wait(timeout=scaled(30.0))
     finally:
         if up.poll() is None:
             os.killpg(up.pid, signal.SIGKILL)
+        if sig != signal.SIGHUP:
+            os.close(terminal)
     print(f"{signal.Signals(sig).name}: every process gone in {took:.2f} s")
     assert up.returncode == (-signal.SIGKILL if sig == signal.SIGKILL else 130)
     assert message_counts(record)["hil/iiwa14/state/joints"] > 0  # the recorder finalised it as it stopped
-    if sig == signal.SIGHUP:  # stopped as on Ctrl-C: summarised too
-        assert record.with_suffix(".json").is_file()
+    if sig == signal.SIGHUP:  # stopped as on Ctrl-C, its terminal gone: summarised all the same
+        assert json.loads(record.with_suffix(".json").read_text())["recording"] == str(record)
+
+
+def test_a_process_started_under_nohup_outlives_its_terminal(router: str, processes: Processes) -> None:
+    """SIGHUP stops a service as SIGTERM does, unless it was started ignoring it."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    ignoring = processes.start("nohup", ["nohup", *hil_command("router", "--listen", endpoint)])
+    wait_for_port(port)
+    os.killpg(ignoring.pid, signal.SIGHUP)
+    time.sleep(0.5)
+    assert ignoring.poll() is None, processes.log("nohup")
+    wait_for_port(port)
+    assert processes.stop("nohup") == 0
 
 
 def test_a_killed_experiment_leaves_no_run_behind(tmp_path: Path) -> None:

@@ -157,6 +157,18 @@ def test_a_recorded_reference_drives_a_live_controller_to_the_same_error(tmp_pat
     assert _median_error_m(tmp_path / "live.mcap") == _median_error_m(original)
 
 
+def test_a_replay_in_virtual_time_stands_in_for_the_trajectory_only_and_loops_only_in_time(pinv_run: Path) -> None:
+    """The controller and the arm hand each other the turn in virtual time: a replay cannot be either;
+    and a loop that takes no time would never let time go on."""
+    for options, field in ((["--replace", "controller"], "replace"), (["--loop", "--rate", "0"], "loop")):
+        refused = subprocess.run(
+            hil_command("replay", str(pinv_run), "--clock", "sim", "--connect", "tcp/127.0.0.1:9", *options),
+            capture_output=True, text=True, timeout=scaled(30), stdin=subprocess.DEVNULL,
+        )  # fmt: skip
+        assert refused.returncode == 2 and refused.stderr.startswith(f"ERROR: {field}: "), refused.stderr
+        assert len(refused.stderr.strip().splitlines()) == 1
+
+
 def test_bad_recordings_and_options_give_one_line_errors(tmp_path: Path) -> None:
     not_mcap = tmp_path / "notes.mcap"
     not_mcap.write_text("not a recording\n")

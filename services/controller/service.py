@@ -416,13 +416,13 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
             if period_ns:
                 if clock.sleep_until(next_step_ns, stop):
                     break
-                now = clock.now_ns()
-                if now >= next_step_ns + period_ns:  # the step before overran into this one's period
-                    deadline_misses += (now - next_step_ns) // period_ns
-                next_step_ns = max(next_step_ns + period_ns, now)
+                next_step_ns = max(next_step_ns + period_ns, clock.now_ns())  # the next step's slot
+            first = last_reference is None
             raw_reference = reference.wait(stop)
             if raw_reference is None:
                 break
+            if first:  # the periods start with the reference: the wait for it missed none
+                next_step_ns = clock.now_ns() + period_ns
             if raw_reference is not last_reference:  # decoded (and a bad one reported) once per sample
                 last_reference, reference_pose = raw_reference, decode_pose(raw_reference, keys.reference_pose)
             if reference_pose is None:
@@ -456,9 +456,12 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
                 at = clock.now_ns()
                 status = controller_status(at, config.controller, iteration, done.value, duration, compute)
                 clock.soon(functools.partial(pub_status.put, status, -1, at))  # no one waits for it
+                if period_ns and at > next_step_ns:  # the step overran into the periods after its own
+                    deadline_misses += (at - next_step_ns) // period_ns + 1
                 continue
             if not stop.is_set() and not resync():
                 break
+            next_step_ns = clock.now_ns()  # after a resynchronisation the periods start again
         reporter.close()
         log.info("stopping after %d steps, %d commands, %d faults", iteration, pub_command.seq, faults.count)
     return 0

@@ -24,7 +24,7 @@ from mcap.reader import make_reader
 from hil.bus import Attachment, BusConfig, open_session
 from hil.clock import Clock
 from hil.codec import header_stamp_ns, with_header_stamp
-from hil.errors import RecordingError
+from hil.errors import ConfigError, RecordingError
 from hil.keys import DEFAULT_NS, TOPICS, Keys
 from hil.progress import ProgressBar
 from hil.recording import read_summary
@@ -38,6 +38,8 @@ NAME = "replay"
 READ_AHEAD = 200_000
 """Messages decoded ahead of their time (tens of MB at most); the clock starts once this many, or all, are
 ready, so a selection that fits is not decoded while it is replayed, beside live services."""
+LOOP_MIN_S = 0.001
+"""Shortest pass of a loop in virtual time: each pass starts after the one before, in time, not at once."""
 SWITCH_INTERVAL_S = 0.0002
 """The interpreter's thread switch interval: the reader must not hold up a due message by more than this."""
 
@@ -223,6 +225,11 @@ def main(config: ReplayConfig, bus: BusConfig, stop: threading.Event, clock: Clo
     selected = [k for k in recorded if plan.wanted(k)]
     if not selected:
         raise RecordingError(f"{config.recording}: no recorded key is selected (keys: {', '.join(sorted(recorded))})")
+    if bus.clock == "sim" or (clock is not None and clock.virtual):
+        if plan.replace not in (None, "trajectory"):  # those two hand each other the turn (PairClock)
+            raise ConfigError("replace", "in virtual time a replay stands in for the trajectory only")
+        if config.loop and total_s < LOOP_MIN_S:
+            raise ConfigError("loop", f"in virtual time each pass must last {LOOP_MIN_S:g} s or more (rate > 0)")
     name = plan.replace or NAME  # standing in for a service, it has its name
     with open_session(bus) as session:
         clock = clock or open_clock(bus, session, name, stop)
