@@ -7,8 +7,9 @@ ran, how late each ran) and `Lateness` figures for what it reacts to. It reports
 report of each service into the run's `Realtime` verdict, from a live run or from its recording alone.
 
 A run kept real time when
-- the emulator published at least `RATE_KEPT` of the states its sensor rate asks for, and the
-  trajectory as many of its references (a loop late by more than a period skips a sample);
+- the arm (the emulator, or any service whose report carries `sensor_due`) published at least
+  `RATE_KEPT` of the states its sensor rate asks for, and the trajectory as many of its references (a
+  loop late by more than a period skips a sample);
 - commands took effect as configured: from a command's stamp to the first state sample acknowledging
   it, the motion time the profile models taken out, at most the configured latency plus one sensor
   period plus `LATENCY_SLACK_S` at the median, and the configured 99th percentile plus two sensor
@@ -193,7 +194,9 @@ def assess(reports: dict[str, list[dict[str, float]]]) -> Realtime | None:
     values of each report); None when no service reported (a run in virtual time)."""
     if not any(reports.values()):
         return None
-    emulator, trajectory, controller = (reports.get(n, []) for n in ("emulator", "trajectory", "controller"))
+    # the arm is whichever service reports its sensor's schedule: the emulator, or another arm's driver
+    arm = next((n for n, rs in reports.items() if any("sensor_due" in r for r in rs)), "emulator")
+    emulator, trajectory, controller = (reports.get(n, []) for n in (arm, "trajectory", "controller"))
     why = []
 
     sensor_ratio = sensor_hz = None
@@ -203,7 +206,7 @@ def assess(reports: dict[str, list[dict[str, float]]]) -> Realtime | None:
         if due > 0:
             sensor_ratio = done / due
             if sensor_ratio < RATE_KEPT and sensor_hz is not None:
-                why.append(f"the emulator published {sensor_ratio * sensor_hz:.0f} of {sensor_hz:.0f} states/s")
+                why.append(f"the {arm} published {sensor_ratio * sensor_hz:.0f} of {sensor_hz:.0f} states/s")
 
     reference_ratio = None
     if trajectory:

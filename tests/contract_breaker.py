@@ -10,15 +10,18 @@ import argparse
 import time
 
 import numpy as np
+import pinocchio as pin
 import zenoh
 
 from hil.bus import Attachment, BusConfig, open_session
+from hil.clock import RealClock
 from hil.codec import MsgType, codec
 from hil.errors import DecodeError, MessageError
 from hil.kinematics import Kinematics
-from hil.messages import FaultCode, fault, joint_positions, joint_state, pose_stamped, quat_xyzw, stamp_ns, string
+from hil.messages import FaultCode, fault, joint_positions, joint_state_layout, pose_layout, stamp_ns, string
+from hil.realtime import Pacer
 from hil.robot import ArmSpec, read_urdf
-from hil.runtime import SeqPublisher, stop_on_signals
+from hil.runtime import HealthReporter, SeqPublisher, stop_on_signals
 
 
 def main() -> None:
@@ -49,7 +52,11 @@ def main() -> None:
         _q = session.declare_queryable(
             keys.robot_description, lambda query: query.reply(keys.robot_description, description)
         )
+        pose_out, joints_out = pose_layout(), joint_state_layout(arm.joint_names, with_velocity=False)
         t_next = time.time_ns()
+        period = round(1e9 / args.rate)
+        pacer = Pacer(period, t_next)  # it says when this machine keeps it from its rate, as the emulator does
+        reporter = HealthReporter(session, keys, "breaker", RealClock(), lambda now: pacer.values(now, "sensor_"))
         while not stop.is_set():
             now = time.time_ns()
             while inbox:
@@ -75,13 +82,14 @@ def main() -> None:
                         q, reached = target, seq
                         continue
                 pubs["faults"].put(fault(now, "breaker", keys.command, code, reason, seq))
-            oMee = kin.ee_pose(q)
-            pubs["ee_pose"].put(pose_stamped(now, oMee.translation, quat_xyzw(oMee.rotation)), reached)
-            pubs["joints"].put(joint_state(now, arm.joint_names, q), reached)
-            t_next += round(1e9 / args.rate)
+            pubs["ee_pose"].put_raw(pose_out.encode(now, pin.SE3ToXYZQUAT(kin.ee_pose(q))), reached)
+            pubs["joints"].put_raw(joints_out.encode(now, q), reached)
+            pacer.ran(t_next, now)
+            t_next += period
             if t_next < now:  # fell behind (a busy machine): skip the samples missed, as the emulator does
-                t_next = now + round(1e9 / args.rate)
+                t_next = now + period
             stop.wait(max(0.0, (t_next - time.time_ns()) * 1e-9))
+        reporter.close()
 
 
 if __name__ == "__main__":

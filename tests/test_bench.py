@@ -44,7 +44,7 @@ def test_the_quick_bench_measures_every_figure(processes: Processes, tmp_path: P
 
 def test_an_interrupted_bench_stops_every_process_it_started(processes: Processes, tmp_path: Path) -> None:
     bench = processes.start("bench", hil_command("bench", "--quick", "--work-dir", str(tmp_path)))
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + scaled(60)
     while "(3) faithful" not in processes.log("bench"):  # inside a whole `hil up` run
         assert bench.poll() is None and time.monotonic() < deadline, processes.log("bench")
         time.sleep(0.1)

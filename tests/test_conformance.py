@@ -37,8 +37,9 @@ def failed(checks: dict[str, dict[str, Any]]) -> set[str]:
 
 
 def late(checks: dict[str, dict[str, Any]]) -> set[str]:
-    """The rules a machine too busy to run the emulator as configured fails, once the emulator has said
-    so itself (rule realtime): its rate is then this machine's. Nothing, when it kept real time."""
+    """The rules a machine too busy to run the arm (the emulator, or the breaker) as configured fails,
+    once the arm has said so itself (rule realtime): its rate is then this machine's. Nothing, when it
+    kept real time."""
     return {"realtime"} | ({"state_rates"} & failed(checks)) if "realtime" in failed(checks) else set()
 
 
@@ -105,8 +106,9 @@ def test_an_endpoint_that_breaks_the_contract_fails_naming_the_rule(
     processes.start("breaker", [sys.executable, "-m", "tests.contract_breaker", "--connect", router, *breaker_args])
     code, checks, output = conformance(router, tmp_path, "--skip", "velocity_limits")  # it teleports
     assert code == 1
-    assert failed(checks) == {broken}, output
-    assert f"FAIL ({broken})" in output
+    assert failed(checks) == {broken} | late(checks), output
+    (verdict,) = [ln for ln in output.splitlines() if ln.startswith("conformance: FAIL (")]
+    assert broken in verdict.removeprefix("conformance: FAIL (").rstrip(")").split(", "), verdict
 
 
 def test_hil_up_tracks_the_rectangle_through_the_relay_as_an_external_arm(

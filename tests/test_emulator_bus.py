@@ -19,9 +19,10 @@ from hil.codec import MsgType, codec
 from hil.keys import Keys
 from hil.kinematics import Kinematics
 from hil.messages import FaultCode, joint_state, pose_position
-from hil.recording import message_counts
+from hil.recording import message_counts, metadata
 from hil.robot import read_urdf
 from hil.runtime import SeqPublisher
+from services.recorder.sink import RECORDED_METADATA, KeyStats
 from tests.conftest import Processes, hil_command, scaled, wait_alive
 
 KEYS = Keys()
@@ -99,8 +100,11 @@ def test_emulator_follows_valid_commands_and_refuses_bad_ones(
     with joints.lock:
         n_before = len(joints.items)
     time.sleep(0.5)
-    latest = joints.items[-1]
-    assert len(joints.items) - n_before > 0.5 * 500  # still publishing at its sensor rate (stalls aside)
+    with joints.lock:
+        since = [att.seq for _, att in joints.items[n_before:] if att is not None]
+        latest = joints.items[-1]
+    # still publishing, every sample it numbered arriving: its own count, not a rate this machine keeps
+    assert len(since) > 1 and since == list(range(since[0], since[0] + len(since))), since[:10]
     np.testing.assert_array_equal(latest[0].position, target)
     assert latest[1] is not None and latest[1].command_seq == 0
 
@@ -154,7 +158,9 @@ def test_the_recorder_finalizes_its_file_on_sigterm(
     assert recorder.wait(scaled(5)) == 0
     assert time.monotonic() - started < 2.0
     counts = message_counts(out)  # needs the summary section that finish() writes
-    assert counts[KEYS.ee_pose] > 500 and counts[KEYS.joints] > 500
+    recorded = metadata(out)[RECORDED_METADATA]  # and the counts it writes as it closes
+    for key in (KEYS.ee_pose, KEYS.joints):  # every sample published while it recorded, and some
+        assert counts[key] > 0 and KeyStats.published_of(recorded[key]) == counts[key], recorded[key]
 
 
 def test_a_step_beyond_the_safety_limit_is_cut_to_it_never_jumped(

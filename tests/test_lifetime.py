@@ -55,6 +55,10 @@ def gone_within(value: str, timeout_s: float, but: int | None = None) -> float:
     return time.monotonic() - started
 
 
+def _hang_ups_stop() -> None:
+    signal.signal(signal.SIGHUP, signal.SIG_DFL)
+
+
 def start_up(tmp_path: Path, env: dict[str, str]) -> tuple[subprocess.Popen[bytes], Path, int]:
     """`hil up` in its own session, writing to a terminal (a pseudo-terminal, whose master this returns),
     once the run is under way (a step reported)."""
@@ -65,6 +69,7 @@ def start_up(tmp_path: Path, env: dict[str, str]) -> tuple[subprocess.Popen[byte
             "up", "--duration", "60", "--record", str(record), "--router", f"tcp/127.0.0.1:{free_port()}"
         ),
         stdin=subprocess.DEVNULL, stdout=slave, stderr=slave, start_new_session=True, env=env,
+        preexec_fn=_hang_ups_stop,  # as in a terminal, whatever the suite was started under (nohup, say)
     )  # fmt: skip
     os.close(slave)
     seen, deadline = b"", time.monotonic() + scaled(60.0)

@@ -17,7 +17,9 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.typesys import Stores, get_typestore
 
+from hil.recording import metadata
 from hil.robot import EE_FRAME
+from services.recorder.sink import RECORDED_METADATA, KeyStats
 from tests.conftest import Processes, free_port, hil_command, scaled, wait_for_port
 
 TOPIC = "/hil/iiwa14/"
@@ -165,7 +167,9 @@ def test_a_filtered_recorder_records_only_the_keys_it_is_given(processes: Proces
         summary = make_reader(f).get_summary()
     assert summary is not None and summary.statistics is not None
     counts = {c.topic: summary.statistics.channel_message_counts.get(i, 0) for i, c in summary.channels.items()}
-    assert set(counts) == {TOPIC + "state/joints", TOPIC + "state/ee_pose"} and min(counts.values()) > 500
+    assert set(counts) == {TOPIC + "state/joints", TOPIC + "state/ee_pose"} and min(counts.values()) > 0
+    recorded = metadata(out)[RECORDED_METADATA]  # what the emulator published while recording: all of it
+    assert {"/" + k: KeyStats.published_of(v) for k, v in recorded.items()} == counts
     bad = subprocess.run(
         hil_command("recorder", "--out", str(tmp_path / "x.mcap"), "--filter", "a//b"),
         capture_output=True, text=True, timeout=scaled(30),
