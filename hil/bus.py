@@ -7,6 +7,7 @@ import contextlib
 import json
 import logging
 import math
+import os
 import re
 import struct
 import threading
@@ -64,6 +65,9 @@ class BusConfig:
     sim_delay_s: float = SIM_DELAY_S
     """With the `sim` clock: the virtual time a sample takes from one end of the control loop to the
     other (controller to arm, arm to controller), s. The wall clock has the real one."""
+    health_file: str | None = None
+    """A file the process rewrites every second while it is on the bus (`hil.runtime.declare_alive`):
+    a container's healthcheck looks at its age."""
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
@@ -79,6 +83,8 @@ class BusConfig:
         if not self.connect_timeout_s > 0:
             raise ConfigError("connect_timeout", "must be positive")
         self.keys()  # refuse a bad key map before joining the bus
+        if self.health_file is not None and not os.path.isdir(os.path.dirname(os.path.abspath(self.health_file))):
+            raise ConfigError("health_file", f"{self.health_file}: its folder does not exist")
         if self.tls is not None:
             if self.mode == "peer":
                 raise ConfigError(
@@ -222,6 +228,11 @@ def add_bus_arguments(parser: argparse.ArgumentParser, mode: str = "peer") -> No
         help="with --tls: the certificate to present (default: the service's name, e.g. controller)",
     )
     group.add_argument(
+        "--health-file",
+        metavar="PATH",
+        help="rewrite PATH every second once this process is on the bus (for a container's healthcheck)",
+    )
+    group.add_argument(
         "--connect-timeout",
         type=float,
         default=5.0,
@@ -252,6 +263,7 @@ def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
         identity=args.identity or default_identity(args.command),
         clock=args.clock,
         sim_delay_s=sim_delay_from_args(args),
+        health_file=args.health_file,
     )
 
 

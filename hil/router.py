@@ -5,7 +5,7 @@ from __future__ import annotations
 import threading
 
 from hil.bus import BusConfig, open_session
-from hil.runtime import setup_logging
+from hil.runtime import Alive, setup_logging
 
 __all__ = ["main"]
 
@@ -16,5 +16,6 @@ def main(bus: BusConfig, stop: threading.Event) -> int:
     log = setup_logging(NAME)
     with open_session(bus) as session:
         log.info("routing on %s (zid %s)", ", ".join(bus.listen), session.info.zid())
+        _alive = Alive(None, bus, None)  # no token of its own: it is the bus
         stop.wait()
     return 0

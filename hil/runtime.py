@@ -27,9 +27,11 @@ from hil.simtime import PairClock, SimClock
 __all__ = [
     "DUMP_SIGNAL",
     "HEALTH_PERIOD_S",
+    "Alive",
     "FaultReporter",
     "HealthReporter",
     "SeqPublisher",
+    "declare_alive",
     "open_clock",
     "payload_of",
     "set_on_signal",
@@ -258,6 +260,43 @@ class HealthReporter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+HEARTBEAT_PERIOD_S: Final = 1.0
+"""How often a process with a health file rewrites it."""
+
+
+class Alive:
+    """A service on the bus: its liveliness token (`<ns>/alive/<name>`), and with `bus.health_file` a
+    file rewritten every second for as long as the process runs, so a container's healthcheck can tell
+    a service that is up from one that is starting or hung (the file's age), without a process of its
+    own joining the bus. Keep a reference: the token lives as long as this object."""
+
+    def __init__(self, session: zenoh.Session | None, bus: BusConfig, token_key: str | None) -> None:
+        self._token = session.liveliness().declare_token(token_key) if session and token_key else None
+        if bus.health_file is not None:
+            path = bus.health_file
+            _beat(path)  # healthy from the moment the token is declared
+            threading.Thread(target=_heartbeat, args=(path,), name="heartbeat", daemon=True).start()
+
+
+def _beat(path: str) -> None:
+    with open(path, "w") as f:
+        f.write(f"{os.getpid()} {time.time():.3f}\n")
+
+
+def _heartbeat(path: str) -> None:
+    while True:
+        time.sleep(HEARTBEAT_PERIOD_S)
+        try:
+            _beat(path)
+        except OSError:
+            pass  # the healthcheck sees the file age, and says so
+
+
+def declare_alive(session: zenoh.Session, bus: BusConfig, name: str) -> Alive:
+    """Declare service `name` on the bus (its liveliness token) and start its heartbeat, if any."""
+    return Alive(session, bus, bus.keys().alive(name))
 
 
 def payload_of(sample: Any) -> tuple[bytes, bytes | None]:

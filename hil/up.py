@@ -59,6 +59,8 @@ __all__ = [
     "wait_for_router",
 ]
 
+COMPOSE_HEALTH_FILE: Final = "/tmp/hil-health"
+"""Where each container's process keeps its health file (`--health-file`)."""
 SERVICE_ORDER: Final = ("router", "recorder", "emulator", "controller", "trajectory")
 SIM_PARTICIPANTS: Final = ("trajectory", "emulator", "controller")
 """The services every round of virtual time waits for (the recorder only follows the rounds)."""
@@ -115,6 +117,13 @@ class Plan:
     """Bus faults on the emulator's state (`hil.injection.Injection` text); empty for none."""
     inject_commands: str = ""
     """Bus faults on the commands the emulator receives."""
+    health_file: str | None = None
+    """A file every process rewrites each second while it is on the bus, for a container's healthcheck."""
+    trajectory_duration: str = ""
+    """How long the trajectory publishes before it exits, s (empty or 0: until stopped); text, so that a
+    compose file can hold a variable (`${HIL_DURATION:-0}`)."""
+    recorder_summary: bool = False
+    """The recorder writes the run's summary beside the recording as it stops."""
 
 
 COMPOSE_PLAN: Final = Plan(
@@ -123,8 +132,13 @@ COMPOSE_PLAN: Final = Plan(
     peer_listen="tcp/0.0.0.0:0",
     record="/data/hil-{time}.mcap",
     metadata={"scenario": "rectangle", "seed": "0", "controller": DEFAULT_CONTROLLER, "profile": "default"},
+    health_file=COMPOSE_HEALTH_FILE,
+    trajectory_duration="${HIL_DURATION:-0}",
+    recorder_summary=True,
 )
-"""The plan docker-compose.yml runs: services reach the router by its service name, recordings go to ./runs."""
+"""The plan docker-compose.yml runs: services reach the router by its service name, recordings go to ./runs
+with their summaries, each container's healthcheck reads its health file, and `HIL_DURATION=S` makes the
+trajectory stop after S seconds (docker compose substitutes it)."""
 
 SECURE_COMPOSE_PLAN: Final = dataclasses.replace(
     COMPOSE_PLAN, router_listen="tls/0.0.0.0:7447", connect="tls/router:7447", tls="/certs"
@@ -136,10 +150,11 @@ under its access control, with the certificates the `certs` service issues."""
 def service_argv(name: str, plan: Plan) -> list[str]:
     """Arguments of `hil` that run service `name` under `plan`."""
     keys = ["--keys", plan.key_map] if plan.key_map != "hil" else []
+    health = ["--health-file", plan.health_file] if plan.health_file else []
     if name == "router":
         argv = ["router", "--listen", plan.router_listen, *(a for e in plan.router_connect for a in ("--connect", e))]
-        return argv + (["--tls", plan.tls, "--ns", plan.ns, *keys] if plan.tls else [])  # the keys it guards
-    bus = ["--ns", plan.ns, "--connect", plan.connect]
+        return argv + (["--tls", plan.tls, "--ns", plan.ns, *keys] if plan.tls else []) + health  # the keys it guards
+    bus = ["--ns", plan.ns, "--connect", plan.connect, *health]
     if plan.tls:
         bus += ["--mode", "client", "--tls", plan.tls]
     elif plan.peer_listen:
@@ -152,7 +167,9 @@ def service_argv(name: str, plan: Plan) -> list[str]:
         return ["clock", *bus, "--participants", ",".join(SIM_PARTICIPANTS), "--observers", "recorder", *duration]
     if name == "recorder":
         meta = [arg for k, v in sorted(plan.metadata.items()) for arg in ("--meta", f"{k}={v}")]
-        return ["recorder", *bus, "--out", plan.record, *(["--force"] if plan.force else []), *meta]
+        options = ["--force"] if plan.force else []
+        options += ["--summary"] if plan.recorder_summary else []
+        return ["recorder", *bus, "--out", plan.record, *options, *meta]
     if name == "emulator":
         config = ["--config", plan.profile_config] if plan.profile_config else []
         config += ["--state-file", plan.emulator_state] if plan.emulator_state else []
@@ -168,6 +185,7 @@ def service_argv(name: str, plan: Plan) -> list[str]:
         if plan.replay:
             return ["replay", *bus, plan.replay, "--replace", "trajectory", "--no-progress"]
         start = ["--path-start", str(plan.path_start_ns)] if plan.path_start_ns is not None else []
+        start += ["--duration", plan.trajectory_duration] if plan.trajectory_duration else []
         return ["trajectory", *bus, "--scenario", plan.scenario, *start]
     raise ValueError(f"unknown service {name!r}")
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 import time
@@ -22,29 +23,46 @@ COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
 SECURE = yaml.safe_load((ROOT / "docker-compose.secure.yml").read_text())
 
 
+STARTED = {"condition": "service_healthy"}
+STARTS_AFTER = {  # what each service waits for, healthy, as `hil up` waits for liveliness tokens
+    "router": {},
+    "recorder": {"router": STARTED},
+    "emulator": {"router": STARTED},
+    "controller": {"router": STARTED, "emulator": STARTED},
+    "trajectory": {"router": STARTED, "controller": STARTED, "recorder": STARTED},
+}
+
+
 def test_compose_runs_the_commands_hil_up_runs() -> None:
     services = COMPOSE["services"]
     assert list(services) == list(SERVICE_ORDER)
     for name in SERVICE_ORDER:
         assert services[name]["command"] == service_argv(name, COMPOSE_PLAN), name
-        assert services[name]["restart"] == "unless-stopped"
+        # a bounded run's trajectory ends with 0 and stays down; one that dies is started again
+        assert services[name]["restart"] == ("on-failure" if name == "trajectory" else "unless-stopped")
         assert services[name]["build"] == "."
+        assert services[name].get("depends_on", {}) == STARTS_AFTER[name], name
+        health = services[name]["healthcheck"]
+        assert COMPOSE_PLAN.health_file is not None and COMPOSE_PLAN.health_file in health["test"][1], name
 
 
 def test_the_secure_override_runs_the_secure_plan_after_issuing_certificates() -> None:
     services = SECURE["services"]
     assert list(services) == ["certs", *SERVICE_ORDER]
+    issued = {"certs": {"condition": "service_completed_successfully"}}
     for name in SERVICE_ORDER:
         assert services[name]["command"] == service_argv(name, SECURE_COMPOSE_PLAN), name
-        assert services[name]["depends_on"] == {"certs": {"condition": "service_completed_successfully"}}
+        assert services[name]["depends_on"] == issued | STARTS_AFTER[name], name
         assert "certs:/certs:ro" in services[name]["volumes"]
     assert services["certs"]["command"][:2] == ["certs", SECURE_COMPOSE_PLAN.tls]
     assert "router" in services["certs"]["command"]  # the name the services dial the router by
 
 
-def test_the_dockerfile_runs_hil() -> None:
+def test_the_dockerfile_runs_hil_as_a_user_on_a_slim_base() -> None:
     text = (ROOT / "Dockerfile").read_text()
-    assert 'ENTRYPOINT ["hil"]' in text and "FROM python:3.11" in text
+    assert 'ENTRYPOINT ["hil"]' in text and "ARG BASE=python:3.11-slim" in text and "FROM ${BASE}" in text
+    assert "libgomp1" in text and "--no-install-recommends" in text  # what pinocchio links, nothing more
+    assert "\nUSER hil\n" in text
 
 
 @pytest.mark.skipif(shutil.which("docker-compose") is None, reason="docker-compose not installed")
@@ -58,13 +76,15 @@ def run_compose_commands(processes: Processes, tmp_path: Path, compose: dict[str
     """Every service's command, with the router's host name mapped to loopback, for 6 s; each stops cleanly."""
     port = free_port()
 
-    def localise(arg: str) -> str:
+    def localise(arg: str, name: str = "") -> str:
         return (
             arg.replace(f"{scheme}/router:7447", f"{scheme}/127.0.0.1:{port}")
             .replace(f"{scheme}/0.0.0.0:7447", f"{scheme}/127.0.0.1:{port}")
             .replace("tcp/0.0.0.0:0", "tcp/127.0.0.1:0")
             .replace("/data/", f"{tmp_path}/")
             .replace("/certs", f"{tmp_path}/certs")
+            .replace("/tmp/hil-health", f"{tmp_path}/{name}-health")
+            .replace("${HIL_DURATION:-0}", "0")  # as docker compose substitutes it, unset
         )
 
     services = compose["services"]
@@ -72,13 +92,17 @@ def run_compose_commands(processes: Processes, tmp_path: Path, compose: dict[str
         certs = subprocess.run(hil_command(*map(localise, services["certs"]["command"])), timeout=scaled(60))
         assert certs.returncode == 0
     for name in SERVICE_ORDER:
-        processes.start(name, hil_command(*(localise(a) for a in services[name]["command"])))
+        processes.start(name, hil_command(*(localise(a, name) for a in services[name]["command"])))
         if name == "router":
             wait_for_port(port)
     time.sleep(6.0)
+    for name in SERVICE_ORDER:  # each healthy, as its container's healthcheck reads it
+        age = time.time() - (tmp_path / f"{name}-health").stat().st_mtime
+        assert age < 3.0, (name, age)
     for name in reversed(SERVICE_ORDER):
         assert processes.stop(name) == 0, processes.log(name)
     [recording] = tmp_path.glob("hil-*.mcap")
+    assert json.loads(recording.with_suffix(".json").read_text())["recording"] == str(recording)  # --summary
     counts = message_counts(recording)
     speed_ratio = joint_speed_ratio(recording, Keys())  # the default profile: KUKA velocity limits
     assert speed_ratio is not None and speed_ratio <= 1.05

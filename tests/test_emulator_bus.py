@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
 import threading
 import time
 from collections.abc import Callable
@@ -18,7 +19,7 @@ from hil.bus import Attachment
 from hil.codec import MsgType, codec
 from hil.keys import Keys
 from hil.kinematics import Kinematics
-from hil.messages import FaultCode, joint_state, pose_position
+from hil.messages import FaultCode, joint_state, pose_position, stamp_ns
 from hil.recording import message_counts, metadata
 from hil.robot import read_urdf
 from hil.runtime import SeqPublisher
@@ -202,3 +203,28 @@ def test_the_emulator_waits_for_a_listener_before_its_first_sample(
     joints.wait_for(lambda m, a: True)
     first = joints.items[0][1]
     assert first is not None and first.seq == 0  # nothing was published to no one
+
+
+def test_a_trajectory_with_a_duration_publishes_its_path_for_that_long_and_exits(
+    router: str, session: zenoh.Session, processes: Processes, tmp_path: Path
+) -> None:
+    """How a compose deployment runs one experiment to its end (`HIL_DURATION`), and how its container
+    says it is up (`--health-file`)."""
+    references = Collector(MsgType.POSE_STAMPED)
+    _sub = session.declare_subscriber(KEYS.reference_pose, references)
+    health = tmp_path / "health"
+    trajectory = processes.start(
+        "trajectory", hil_command("trajectory", "--connect", router, "--duration", "0.5", "--health-file", str(health))
+    )
+    assert trajectory.wait(scaled(30)) == 0, processes.log("trajectory")
+    assert health.read_text().split()[0] == str(trajectory.pid)
+    with references.lock:
+        stamps = [stamp_ns(m) for m, _ in references.items]
+        seqs = [a.seq for _, a in references.items if a is not None]
+    assert seqs == list(range(len(seqs))) and len(seqs) > 1  # from the first sample on, none missing
+    assert (stamps[-1] - stamps[0]) * 1e-9 <= 0.5  # and none after the path's 0.5 s
+    refused = subprocess.run(
+        hil_command("trajectory", "--duration", "1", "--clock", "sim", "--connect", router),
+        capture_output=True, text=True, timeout=scaled(30), stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    assert refused.returncode == 2 and refused.stderr.startswith("ERROR: duration: "), refused.stderr

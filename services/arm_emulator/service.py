@@ -38,6 +38,7 @@ from hil.runtime import (
     FaultReporter,
     HealthReporter,
     SeqPublisher,
+    declare_alive,
     open_clock,
     payload_of,
     setup_logging,
@@ -197,7 +198,7 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
 
             sim.drained_by(drain)
         _queryable = session.declare_queryable(keys.robot_description, on_description_query)
-        _token = session.liveliness().declare_token(keys.alive(NAME))
+        _alive = declare_alive(session, bus, NAME)
         a, s, c = profile.actuation, profile.sensor, profile.calibration
         log.info(
             "profile %s: latency %.2f ms (+- %.2f %s), velocity limits %s, sensor %.0f Hz (+%.1f ms), "

@@ -33,7 +33,15 @@ from hil.messages import (
 )
 from hil.realtime import Lateness
 from hil.robot import ArmSpec, read_urdf
-from hil.runtime import FaultReporter, HealthReporter, SeqPublisher, open_clock, payload_of, setup_logging
+from hil.runtime import (
+    FaultReporter,
+    HealthReporter,
+    SeqPublisher,
+    declare_alive,
+    open_clock,
+    payload_of,
+    setup_logging,
+)
 from hil.settings import override, read_settings
 from hil.simtime import PairClock, SimClock
 from services.controller.interface import Measurement, Vector
@@ -326,7 +334,7 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
         reference = newest(session, keys.reference_pose, clock)
         joints = newest(session, keys.joints, clock, matcher.on_joints if config.match == "settle" else None)
         pose = newest(session, keys.ee_pose, clock, matcher.on_pose)
-        _token = session.liveliness().declare_token(keys.alive(NAME))
+        _alive = declare_alive(session, bus, NAME)
         if isinstance(clock, SimClock):
             clock.listen([keys.reference_pose, keys.joints, keys.ee_pose])
             clock.join()

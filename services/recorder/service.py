@@ -21,7 +21,7 @@ from hil.bus import Attachment, BusConfig, open_session
 from hil.clock import Clock
 from hil.errors import ConfigError
 from hil.keys import Keys
-from hil.runtime import open_clock, set_on_signal, setup_logging
+from hil.runtime import declare_alive, open_clock, set_on_signal, setup_logging
 from hil.simtime import SimClock
 from services.recorder.sink import McapSink
 
@@ -51,6 +51,8 @@ class RecorderConfig:
     """Receive, but hold only the last `standby_window_s` in memory and write nothing until SIGUSR1: then
     take over from a recorder that died, from what it held on."""
     standby_window_s: float = 5.0
+    summary: bool = False
+    """As it stops, write the run's summary beside the recording (`FILE.json`), as `hil up` does."""
 
     def __post_init__(self) -> None:
         if not (0.1 <= self.standby_window_s <= 600.0):
@@ -84,6 +86,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--standby-window", type=float, default=5.0, metavar="S", help="with --standby: seconds held (default 5)"
     )
+    parser.add_argument(
+        "--summary",
+        action="store_true",
+        help="as it stops, write the run's summary beside the recording (FILE.json), as `hil up` does",
+    )
 
 
 def config_from_args(args: argparse.Namespace) -> RecorderConfig:
@@ -100,6 +107,7 @@ def config_from_args(args: argparse.Namespace) -> RecorderConfig:
         filters=tuple(args.filter),
         standby=args.standby,
         standby_window_s=args.standby_window,
+        summary=args.summary,
     )
 
 
@@ -165,16 +173,30 @@ def main(config: RecorderConfig, bus: BusConfig, stop: threading.Event, clock: C
             log.info("taking over, from the %d samples of the last %.1f s", len(inbox), held_s)
         with _create(path, config.force) as stream:
             if sim is None:
-                sink = record(config, path, keys, session, subscriptions, inbox, stream, stop, log)
+                sink = record(config, path, bus, session, subscriptions, inbox, stream, stop, log)
             else:
                 sim.listen(subscriptions)
-                sink = record_virtual(config, path, keys, session, subscriptions, by_key, sim, stream, stop, log)
+                sink = record_virtual(config, path, bus, session, subscriptions, by_key, sim, stream, stop, log)
     total = sum(s.count for s in sink.stats.values())
     gaps = {k: s.gaps for k, s in sink.stats.items() if s.gaps}
     log.info(
         "wrote %d messages on %d keys to %s%s", total, len(sink.stats), path, f"; sequence gaps {gaps}" if gaps else ""
     )
+    if config.summary:
+        write_summary(path, keys, config.metadata)
+        log.info("summary: %s", path.with_suffix(".json"))
     return 0
+
+
+def write_summary(path: Path, keys: Keys, metadata: dict[str, str]) -> None:
+    """The run's figures from the finished recording, as JSON beside it: the same fields as `hil up`'s
+    summary, with the run's metadata (scenario, seed, controller, profile) as they were given."""
+    import json
+
+    from hil.summary import summarize  # the kinematics, read only now: a recorder starts without them
+
+    report = {**summarize(path, keys).to_json(), "recording": str(path), **metadata}
+    path.with_suffix(".json").write_text(json.dumps(report, indent=2) + "\n")
 
 
 def _sink(config: RecorderConfig, keys: Keys, subscriptions: list[str], stream: BinaryIO) -> McapSink:
@@ -193,7 +215,7 @@ def _sync(stream: BinaryIO, synced: int) -> int:
 def record_virtual(
     config: RecorderConfig,
     path: Path,
-    keys: Keys,
+    bus: BusConfig,
     session: zenoh.Session,
     subscriptions: list[str],
     by_key: dict[str, deque[tuple[int, str, bytes, bytes | None]]],
@@ -205,8 +227,8 @@ def record_virtual(
     """In virtual time: at each round, what was published before it for times up to it, in the order of
     the times it was published at (then key, then number), so the file is the same from run to run and
     in log-time order. The loop never waits for the recorder; it catches up from what it holds."""
-    sink = _sink(config, keys, subscriptions, stream)
-    _token = session.liveliness().declare_token(keys.alive(NAME))
+    sink = _sink(config, bus.keys(), subscriptions, stream)
+    _alive = declare_alive(session, bus, NAME)
     clock.join()  # the clock owner waits for it before the first grant
     log.info("recording %s into %s, in virtual time", ", ".join(subscriptions), path)
     written: dict[str, int] = defaultdict(int)
@@ -254,7 +276,7 @@ def record_virtual(
 def record(
     config: RecorderConfig,
     path: Path,
-    keys: Keys,
+    bus: BusConfig,
     session: zenoh.Session,
     subscriptions: list[str],
     inbox: deque[tuple[int, str, bytes, bytes | None]],
@@ -263,8 +285,8 @@ def record(
     log: logging.Logger,
 ) -> McapSink:
     """Write what arrives in `inbox` until stopped; each chunk is on disk before the next one is filled."""
-    sink = _sink(config, keys, subscriptions, stream)
-    _token = session.liveliness().declare_token(keys.alive(NAME))
+    sink = _sink(config, bus.keys(), subscriptions, stream)
+    _alive = declare_alive(session, bus, NAME)
     log.info("recording %s into %s", ", ".join(subscriptions), path)
     synced = stream.tell()
 

@@ -23,7 +23,7 @@ from hil.clock import Clock
 from hil.errors import ConfigError
 from hil.injection import Deliverer, Injection
 from hil.keys import KEY_MAPS, Keys, Role
-from hil.runtime import payload_of, setup_logging
+from hil.runtime import Alive, payload_of, setup_logging
 
 __all__ = ["RelayConfig", "add_arguments", "config_from_args", "main"]
 
@@ -129,7 +129,7 @@ def main(config: RelayConfig, bus: BusConfig, stop: threading.Event, clock: Cloc
                 query.reply(served.robot_description, description[0])
 
         _queryable = session.declare_queryable(served.robot_description, on_description_query)
-        _token = session.liveliness().declare_token(served.alive(NAME))
+        _alive = Alive(session, bus, served.alive(NAME))
         for source, target in routes:
             log.info("relaying %s -> %s", source, target)
         stop.wait()

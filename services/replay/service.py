@@ -28,7 +28,7 @@ from hil.errors import ConfigError, RecordingError
 from hil.keys import DEFAULT_NS, TOPICS, Keys
 from hil.progress import ProgressBar
 from hil.recording import read_summary
-from hil.runtime import SeqPublisher, open_clock, setup_logging
+from hil.runtime import Alive, SeqPublisher, open_clock, setup_logging
 from hil.simtime import LOOKAHEAD_NS, SimClock
 from services.replay.plan import RawMessage, ReplayPlan
 
@@ -166,7 +166,7 @@ def _replay_virtual(
     selected: list[str],
     first_ns: int,
     session: zenoh.Session,
-    ns: str,
+    bus: BusConfig,
     sim: SimClock,
     stop: threading.Event,
     log: logging.Logger,
@@ -175,7 +175,7 @@ def _replay_virtual(
     ahead of the time granted as the trajectory does, so the rest of the system sees the recording as
     it was recorded, to the nanosecond. Once it has run out (and does not loop), time goes on without it."""
     publishers = {plan.rename(k): SeqPublisher(session, plan.rename(k), None, clock=sim) for k in selected}
-    _token = session.liveliness().declare_token(Keys(ns).alive(plan.replace or NAME))
+    _alive = Alive(session, bus, Keys(bus.ns).alive(plan.replace or NAME))  # as on the wall clock
     sim.join()
     log.info("replaying %s in virtual time: %d keys at rate %g", config.recording, len(publishers), plan.rate)
     start = sim.now_ns()
@@ -234,13 +234,13 @@ def main(config: ReplayConfig, bus: BusConfig, stop: threading.Event, clock: Clo
     with open_session(bus) as session:
         clock = clock or open_clock(bus, session, name, stop)
         if isinstance(clock, SimClock):
-            return _replay_virtual(config, plan, selected, first_ns, session, bus.ns, clock, stop, log)
+            return _replay_virtual(config, plan, selected, first_ns, session, bus, clock, stop, log)
         publishers = {
             plan.rename(k): session.declare_publisher(plan.rename(k), congestion_control=zenoh.CongestionControl.BLOCK)
             for k in selected
         }
         messages = _read_ahead(_messages(config.recording, selected), stop)
-        _token = session.liveliness().declare_token(Keys(bus.ns).alive(name))  # once ready
+        _alive = Alive(session, bus, Keys(bus.ns).alive(name))  # once ready
         log.info("replaying %s: %d keys at rate %g", config.recording, len(publishers), plan.rate)
         progress = ProgressBar("replay", total_s, config.progress)
         count, lateness = 0, array.array("d")

@@ -15,7 +15,7 @@ from hil.codec import MsgType
 from hil.errors import ConfigError
 from hil.messages import pose_layout
 from hil.realtime import Pacer
-from hil.runtime import HealthReporter, SeqPublisher, open_clock, setup_logging, wait_for_listeners
+from hil.runtime import HealthReporter, SeqPublisher, declare_alive, open_clock, setup_logging, wait_for_listeners
 from hil.simtime import LOOKAHEAD_NS, SimClock
 from services.trajectory.paths import load_scenario
 
@@ -36,10 +36,17 @@ class TrajectoryConfig:
     path_start_ns: int | None = None
     """Wall-clock time (ns since the epoch) of the path's t = 0; None: when the publisher starts. Given,
     a restarted publisher resumes where the path is instead of at its beginning."""
+    duration_s: float = 0.0
+    """On the wall clock: publish for this long from the path's start, then exit (0: until stopped), so a
+    deployment such as docker compose can run one experiment to its end."""
 
     def __post_init__(self) -> None:
         if self.path_start_ns is not None and self.path_start_ns <= 0:
             raise ConfigError("path_start", f"must be a positive time in ns since the epoch, got {self.path_start_ns}")
+        if not (math.isfinite(self.duration_s) and self.duration_s >= 0):
+            raise ConfigError(
+                "duration", f"must be a non-negative number of seconds (0: until stopped), got {self.duration_s}"
+            )
         if not (math.isfinite(self.rate_hz) and 0 < self.rate_hz <= 10_000):
             raise ConfigError("rate", f"must be within (0, 10000] Hz, got {self.rate_hz}")
         load_scenario(self.scenario, self.period_s, self.radius_m)  # refuse a bad path at start-up
@@ -52,6 +59,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--period", type=float, help="period of the rectangle (30 s) or circle (15 s), s")
     parser.add_argument("--radius", type=float, default=d.radius_m, help="circle radius, m (default %(default)s)")
     parser.add_argument("--path-start", type=int, metavar="NS", help="wall-clock ns of the path's t = 0 (default: now)")
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=d.duration_s,
+        metavar="S",
+        help="publish for S seconds of the path, then exit (default 0: until stopped; wall clock only)",
+    )
 
 
 def config_from_args(args: argparse.Namespace) -> TrajectoryConfig:
@@ -61,10 +75,13 @@ def config_from_args(args: argparse.Namespace) -> TrajectoryConfig:
         period_s=args.period,
         radius_m=args.radius,
         path_start_ns=args.path_start,
+        duration_s=args.duration,
     )
 
 
 def main(config: TrajectoryConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
+    if config.duration_s and (bus.clock == "sim" or (clock is not None and clock.virtual)):
+        raise ConfigError("duration", "in virtual time the clock's --duration ends the run")
     log = setup_logging(NAME)
     path = load_scenario(config.scenario, config.period_s, config.radius_m)
     keys = bus.keys()
@@ -73,7 +90,7 @@ def main(config: TrajectoryConfig, bus: BusConfig, stop: threading.Event, clock:
         clock = clock or open_clock(bus, session, NAME, stop)
         pub = SeqPublisher(session, keys.reference_pose, MsgType.POSE_STAMPED, clock=clock)
         reference = pose_layout()
-        _token = session.liveliness().declare_token(keys.alive(NAME))
+        _alive = declare_alive(session, bus, NAME)
         log.info("publishing %s on %s at %.0f Hz", config.scenario, keys.reference_pose, config.rate_hz)
 
         def publish(t_ns: int, t0: int) -> None:
@@ -96,7 +113,8 @@ def main(config: TrajectoryConfig, bus: BusConfig, stop: threading.Event, clock:
             with HealthReporter(session, keys, NAME, clock, lambda now: pacer.values(now, "reference_")):
                 t_next = pacer.start_ns = clock.now_ns()  # the path starts with the first sample
                 t0 = config.path_start_ns if config.path_start_ns is not None else t_next
-                while not stop.is_set():
+                t_end = t0 + round(config.duration_s * 1e9) if config.duration_s else None
+                while not stop.is_set() and (t_end is None or t_next <= t_end):
                     now = clock.now_ns()
                     publish(now, t0)
                     pacer.ran(t_next, now)
