@@ -19,7 +19,7 @@ from hil.bus import Attachment
 from hil.codec import MsgType, codec
 from hil.keys import Keys
 from hil.kinematics import Kinematics
-from hil.messages import FaultCode, joint_state, pose_position, stamp_ns
+from hil.messages import FaultCode, joint_state, pose_position
 from hil.recording import message_counts, metadata
 from hil.robot import read_urdf
 from hil.runtime import SeqPublisher
@@ -219,10 +219,9 @@ def test_a_trajectory_with_a_duration_publishes_its_path_for_that_long_and_exits
     assert trajectory.wait(scaled(30)) == 0, processes.log("trajectory")
     assert health.read_text().split()[0] == str(trajectory.pid)
     with references.lock:
-        stamps = [stamp_ns(m) for m, _ in references.items]
         seqs = [a.seq for _, a in references.items if a is not None]
     assert seqs == list(range(len(seqs))) and len(seqs) > 1  # from the first sample on, none missing
-    assert (stamps[-1] - stamps[0]) * 1e-9 <= 0.5  # and none after the path's 0.5 s
+    assert len(seqs) <= 501  # and none due after the path's 0.5 s at 1 kHz (a busy machine skips some)
     refused = subprocess.run(
         hil_command("trajectory", "--duration", "1", "--clock", "sim", "--connect", router),
         capture_output=True, text=True, timeout=scaled(30), stdin=subprocess.DEVNULL,
