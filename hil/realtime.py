@@ -189,6 +189,22 @@ def _last(reports: list[dict[str, float]], name: str) -> float | None:
     return lives[-1] if lives else None
 
 
+def _kept_rate(reports: list[dict[str, float]], prefix: str, phrase: str, why: list[str]) -> float | None:
+    """Ticks run over ticks due of a `Pacer` reported under `prefix`, over every life; `phrase` (with
+    "N of M" in its braces) added to `why` below `RATE_KEPT`. None without a tick due."""
+    due, done, rate = (
+        _total(reports, f"{prefix}due"),
+        _total(reports, f"{prefix}done"),
+        _last(reports, f"{prefix}rate_hz"),
+    )
+    if not due > 0:
+        return None
+    ratio = done / due
+    if ratio < RATE_KEPT and rate is not None:
+        why.append(phrase.format(f"{ratio * rate:.0f} of {rate:.0f}"))
+    return ratio
+
+
 def assess(reports: dict[str, list[dict[str, float]]]) -> Realtime | None:
     """The verdict from each service's reports in the order they were published (service name to the
     values of each report); None when no service reported (a run in virtual time)."""
@@ -197,25 +213,11 @@ def assess(reports: dict[str, list[dict[str, float]]]) -> Realtime | None:
     # the arm is whichever service reports its sensor's schedule: the emulator, or another arm's driver
     arm = next((n for n, rs in reports.items() if any("sensor_due" in r for r in rs)), "emulator")
     emulator, trajectory, controller = (reports.get(n, []) for n in (arm, "trajectory", "controller"))
-    why = []
+    why: list[str] = []
 
-    sensor_ratio = sensor_hz = None
-    if emulator:
-        due, done = _total(emulator, "sensor_due"), _total(emulator, "sensor_done")
-        sensor_hz = _last(emulator, "sensor_rate_hz")
-        if due > 0:
-            sensor_ratio = done / due
-            if sensor_ratio < RATE_KEPT and sensor_hz is not None:
-                why.append(f"the {arm} published {sensor_ratio * sensor_hz:.0f} of {sensor_hz:.0f} states/s")
-
-    reference_ratio = None
-    if trajectory:
-        due, done = _total(trajectory, "reference_due"), _total(trajectory, "reference_done")
-        rate = _last(trajectory, "reference_rate_hz")
-        if due > 0:
-            reference_ratio = done / due
-            if reference_ratio < RATE_KEPT and rate is not None:
-                why.append(f"the trajectory published {reference_ratio * rate:.0f} of {rate:.0f} references/s")
+    sensor_ratio = _kept_rate(emulator, "sensor_", f"the {arm} published {{}} states/s", why)
+    sensor_hz = _last(emulator, "sensor_rate_hz")
+    reference_ratio = _kept_rate(trajectory, "reference_", "the trajectory published {} references/s", why)
 
     p50, p99 = _last(emulator, "command_latency_p50_s"), _largest(emulator, "command_latency_p99_s")
     configured, configured_p99 = _last(emulator, "actuation_latency_s"), _last(emulator, "actuation_latency_p99_s")
