@@ -92,11 +92,15 @@ def _watch_signals(read_fd: int) -> None:
 
 
 def stop_on_signals() -> threading.Event:
-    """An event set by SIGINT, SIGTERM or SIGHUP, so loops end and sessions close in an orderly way. A
-    signal this process was started ignoring stays ignored (`nohup hil up` outlives its terminal)."""
+    """An event set by SIGINT, SIGTERM or SIGHUP, so loops end and sessions close in an orderly way.
+
+    SIGHUP stays ignored in a process started ignoring it (`nohup hil up` outlives its terminal). SIGINT
+    is always taken, even where it was inherited ignored (a shell starts background jobs so): it is the
+    signal `hil up` stops its services with.
+    """
     stop = threading.Event()
     for signum in STOP_SIGNALS:
-        if signal.getsignal(signum) is not signal.SIG_IGN:
+        if signum != signal.SIGHUP or signal.getsignal(signum) is not signal.SIG_IGN:
             set_on_signal(signum, stop)
     return stop
 
