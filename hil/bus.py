@@ -41,6 +41,10 @@ CLOCKS: Final = ("real", "sim")
 SIM_DELAY_S: Final = 1e-3
 """Virtual time a sample takes between the controller and the arm, by default: one cycle of KUKA FRI's
 fastest interface, and about what a hop through the Python services takes on the wall clock."""
+SIM_WAIT_BEFORE_CLOSE_US: Final = 600_000_000
+"""In virtual time, how long a publisher waits for a subscriber too slow to take its samples before Zenoh
+closes the link between them (its default, 5 s, loses the samples queued: seen here as a recorder on a
+busy machine missing a few hundred of a replay's burst, and waiting for them to the end)."""
 _RUST_LOCATION = re.compile(r"\s+at /\S+\.rs:\d+\.?")
 _NS = re.compile(r"[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*")
 
@@ -113,6 +117,10 @@ def zenoh_config(bus: BusConfig) -> zenoh.Config:
         conf.insert_json5("connect/endpoints", json.dumps(list(bus.connect)))
         listen = list(bus.listen) or (["tcp/127.0.0.1:0"] if bus.mode == "peer" else [])
         conf.insert_json5("listen/endpoints", json.dumps(listen))
+        if bus.clock == "sim":  # time waits for everyone: a slow subscriber is waited for, never cut off
+            conf.insert_json5(
+                "transport/link/tx/queue/congestion_control/block/wait_before_close", str(SIM_WAIT_BEFORE_CLOSE_US)
+            )
         if bus.connect and bus.mode != "router":
             conf.insert_json5("connect/exit_on_failure", "true")
             conf.insert_json5("connect/timeout_ms", str(int(bus.connect_timeout_s * 1000)))

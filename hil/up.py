@@ -69,6 +69,9 @@ NOT_REALTIME_EXIT: Final = 3
 """Exit code of a run that did not keep real time, with --require-realtime."""
 START_TIMEOUT_S: Final = 20.0
 STOP_TIMEOUT_S: Final = 5.0
+LEAVE_TIMEOUT_S: Final = 60.0
+"""In virtual time, how long the services have, once the clock has granted the whole run, to leave by
+themselves (a recorder on a busy machine may still be writing the last rounds) before they are stopped."""
 NAMESPACE_SETTLE_S: Final = 2.0
 """With --router-connect: how long the services on the other side of the link may take to be seen."""
 
@@ -694,7 +697,16 @@ def _run_virtual(processes: Run, progress: Progress, duration_s: float, stop: th
         raise ServiceDiedError(clock)
     detail = clock.last_log_line()
     say(f"hil up: {detail.split(' INFO ', 1)[-1]}" if detail else "hil up: virtual time granted")
-    return 0
+    # Time has ended: the participants and the recorder leave by themselves, the recorder once it has every
+    # sample of the last round. Stopped now, a recorder behind a busy machine would lose that round's tail.
+    deadline = time.monotonic() + LEAVE_TIMEOUT_S
+    for name in ("recorder", *SIM_PARTICIPANTS):
+        child = processes.children[name]
+        while child.process.poll() is None and time.monotonic() < deadline and not stop.wait(0.05):
+            pass
+        if child.process.poll() not in (None, 0):
+            raise ServiceDiedError(child)
+    return 130 if stop.is_set() else 0
 
 
 def run(args: argparse.Namespace) -> int:
