@@ -12,21 +12,14 @@ from typing import NoReturn
 
 from hil import __version__
 from hil.bus import add_bus_arguments, bus_config_from_args, sessions_left_open
+from hil.container import COMPONENTS, ComponentError, members_of, parse_members, run_container, split_spec
 from hil.errors import ConfigError, HilError
 from hil.lifetime import PARENT_ENV, follow_parent
 
 __all__ = ["COMMANDS", "SERVICES", "main"]
 
-SERVICES = {
-    "trajectory": "services.trajectory.service",
-    "emulator": "services.arm_emulator.service",
-    "controller": "services.controller.service",
-    "recorder": "services.recorder.service",
-    "relay": "services.relay.service",
-    "replay": "services.replay.service",
-    "clock": "services.clock.service",
-}
-"""`hil` subcommand to the module of the service it runs; each has add_arguments, config_from_args, main."""
+SERVICES = COMPONENTS
+"""`hil` subcommand to the module of the service it runs, a component (`hil.container`)."""
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -63,6 +56,17 @@ def _conformance_arguments(conformance: argparse.ArgumentParser) -> None:
     add_bus_arguments(conformance)
 
 
+def _container_arguments(container: argparse.ArgumentParser) -> None:
+    container.add_argument(
+        "components",
+        metavar="COMPONENT+COMPONENT...",
+        help=f"the components to run on one session: {', '.join(COMPONENTS)}; each takes the flags of "
+        "`hil COMPONENT`, prefixed with its name (--emulator.profile ideal; a positional argument as "
+        "--replay.recording FILE); the bus flags below are shared",
+    )
+    add_bus_arguments(container)
+
+
 def _module_arguments(module: str, bus: bool = False) -> Callable[[argparse.ArgumentParser], None]:
     """The arguments of the command that `module` runs, imported only when that command is parsed."""
 
@@ -84,6 +88,7 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None]]] = {
     "echo": ("send every bench ping straight back (for hil bench)", add_bus_arguments),
     "router": ("run a Zenoh router", lambda parser: add_bus_arguments(parser, mode="router")),
     "conformance": ("check an arm endpoint against the contract", _conformance_arguments),
+    "container": ("run several components in one process, on one Zenoh session", _container_arguments),
     **{name: (f"run the {name} process", _module_arguments(module, bus=True)) for name, module in SERVICES.items()},
 }
 """Each `hil` subcommand: its help line, and what adds its arguments."""
@@ -102,8 +107,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
-def run(args: argparse.Namespace) -> int:
-    from hil.runtime import stop_on_signals
+def run(args: argparse.Namespace, members_args: dict[str, argparse.Namespace] | None = None) -> int:
+    from hil.runtime import setup_logging, stop_on_signals
 
     if args.command == "up":
         from hil import up
@@ -154,20 +159,30 @@ def run(args: argparse.Namespace) -> int:
             match=args.match, sensor_rate_hz=args.sensor_rate, tolerance_rad=args.tolerance, skip=tuple(args.skip)
         )
         return conformance.main(bus, options, args.json)
-    service = importlib.import_module(SERVICES[args.command])
-    config = service.config_from_args(args)
-    return int(service.main(config, bus, stop_on_signals()))
+    setup_logging(args.command)
+    if args.command == "container":
+        names = split_spec(args.components)
+        members = members_of(names, members_args if members_args is not None else parse_members(names, [])[1], bus)
+    else:
+        members = members_of([args.command], {args.command: args}, bus)
+    return run_container(members, bus, stop_on_signals())
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     follow_parent(os.environ.pop(PARENT_ENV, None))  # a child of `hil up` and the like ends with its launcher
     argv = sys.argv[1:] if argv is None else list(argv)
-    args = build_parser(argv[0] if argv and argv[0] in COMMANDS else None).parse_args(argv)
     try:
-        code = run(args)
+        members_args = None
+        if argv[:1] == ["container"] and len(argv) > 1 and not argv[1].startswith("-"):
+            # each component's flags go to its own parser; the container's parser takes the rest
+            shared, members_args = parse_members(split_spec(argv[1]), argv[2:])
+            argv = argv[:2] + shared
+        args = build_parser(argv[0] if argv and argv[0] in COMMANDS else None).parse_args(argv)
+        code = run(args, members_args)
     except HilError as exc:
         print(f"ERROR: {exc}", file=sys.stderr)
-        code = 2 if isinstance(exc, ConfigError) else 1
+        cause = exc.cause if isinstance(exc, ComponentError) else exc
+        code = 2 if isinstance(cause, ConfigError) else 1
     except KeyboardInterrupt:
         code = 130
     if sessions_left_open():  # its threads would keep the interpreter from exiting

@@ -94,6 +94,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         f"(default {SIM_DELAY_S:g})",
     )
     parser.add_argument(
+        "--compose",
+        metavar="GROUPS",
+        help="containers for each run, as `hil up --compose` takes them, or `none`: a process per service "
+        "(default: `all` in virtual time, where a composed run is the same run to the byte; none on the wall clock)",
+    )
+    parser.add_argument(
         "--summary-only",
         action="store_true",
         help="the runs and their tables only: no figures, no in-process timing of each controller's compute",
@@ -154,7 +160,7 @@ class _Runs:
 
 
 def _run_cell(
-    cell: Cell, duration: float, runs: Path, clock: str, sim_delay_s: float, children: _Runs
+    cell: Cell, duration: float, runs: Path, clock: str, sim_delay_s: float, compose: str, children: _Runs
 ) -> dict[str, Any]:
     summary = runs / f"{cell.stem}.json"
     record = runs / f"{cell.stem}.mcap"
@@ -187,6 +193,7 @@ def _run_cell(
         "--clock",
         clock,
         *(["--sim-delay", f"{sim_delay_s:g}"] if clock == "sim" else []),
+        *(["--compose", compose] if compose != "none" else []),
     ]
     for _attempt in range(2):  # a run that fails is tried once more, on another port, then reported
         if children.interrupted:
@@ -247,9 +254,14 @@ def run(args: argparse.Namespace) -> int:
             "jobs", "runs share the CPUs only in virtual time (--clock sim): on the wall clock each would "
             "slow the others' loops and change their results"
         )  # fmt: skip
+    from hil.up import compose_groups
     from services.arm_emulator.profile import load_profile
     from services.controller.registry import CONTROLLERS
     from services.trajectory.paths import load_scenario
+
+    compose = args.compose or ("all" if args.clock == "sim" else "none")
+    if compose != "none":
+        compose_groups([compose], args.clock == "sim", "emulator")  # a bad one is refused before any run
 
     for c in controllers:
         if c not in CONTROLLERS:
@@ -272,7 +284,7 @@ def run(args: argparse.Namespace) -> int:
 
     def run_cell(i: int, cell: Cell) -> dict[str, Any]:
         print(f"[{i}/{len(cells)}] {cell.stem}", flush=True)
-        return _run_cell(cell, args.duration, runs, args.clock, sim_delay, children)
+        return _run_cell(cell, args.duration, runs, args.clock, sim_delay, compose, children)
 
     rows, failures = [], []
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:

@@ -50,16 +50,18 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 _on_signal: dict[int, threading.Event] = {}
 
 
-def setup_logging(service: str, level: int = logging.INFO) -> logging.Logger:
+def setup_logging(process: str, level: int = logging.INFO) -> logging.Logger:
+    """The process's logging, once, at its entry point: each line names the component (or library
+    module) that wrote it, so the components of one container share one log and stay apart in it."""
     logging.basicConfig(
         level=level,
         stream=sys.stderr,
-        format=f"%(asctime)s.%(msecs)03d {service} %(levelname)s %(message)s",
+        format="%(asctime)s.%(msecs)03d %(name)s %(levelname)s %(message)s",
         datefmt="%H:%M:%S",
     )
     zenoh.init_log_from_env_or("error")
     faulthandler.register(DUMP_SIGNAL, all_threads=True)
-    return logging.getLogger(service)
+    return logging.getLogger(process)
 
 
 def set_on_signal(signum: int, event: threading.Event) -> None:

@@ -26,6 +26,7 @@ import zenoh
 from hil import __version__, injection
 from hil.bus import DEFAULT_ROUTER, SIM_DELAY_S, BusConfig, open_session, sim_delay_from_args
 from hil.codec import MsgType, codec, header_stamp_ns
+from hil.container import SEPARATOR, prefixed
 from hil.errors import ConfigError, DecodeError, HilError
 from hil.keys import DEFAULT_NS, Keys
 from hil.lifetime import spawn
@@ -127,6 +128,8 @@ class Plan:
     compose file can hold a variable (`${HIL_DURATION:-0}`)."""
     recorder_summary: bool = False
     """The recorder writes the run's summary beside the recording as it stops."""
+    compose: tuple[tuple[str, ...], ...] = ()
+    """Groups of services each run as the components of one container (`hil container`), on one session."""
 
 
 COMPOSE_PLAN: Final = Plan(
@@ -152,45 +155,65 @@ under its access control, with the certificates the `certs` service issues."""
 
 def service_argv(name: str, plan: Plan) -> list[str]:
     """Arguments of `hil` that run service `name` under `plan`."""
+    if name == "router":
+        return _router_argv(plan)
+    command, bus, own = service_parts(name, plan)
+    return [command, *bus, *own]
+
+
+def _router_argv(plan: Plan) -> list[str]:
     keys = ["--keys", plan.key_map] if plan.key_map != "hil" else []
     health = ["--health-file", plan.health_file] if plan.health_file else []
-    if name == "router":
-        argv = ["router", "--listen", plan.router_listen, *(a for e in plan.router_connect for a in ("--connect", e))]
-        return argv + (["--tls", plan.tls, "--ns", plan.ns, *keys] if plan.tls else []) + health  # the keys it guards
-    bus = ["--ns", plan.ns, "--connect", plan.connect, *health]
+    argv = ["router", "--listen", plan.router_listen, *(a for e in plan.router_connect for a in ("--connect", e))]
+    return argv + (["--tls", plan.tls, "--ns", plan.ns, *keys] if plan.tls else []) + health  # the keys it guards
+
+
+def service_parts(name: str, plan: Plan) -> tuple[str, list[str], list[str]]:
+    """The `hil` command that runs service `name` under `plan` (not the router), its bus flags (the
+    same for every service) and its own."""
+    bus = ["--ns", plan.ns, "--connect", plan.connect]
+    bus += ["--health-file", plan.health_file] if plan.health_file else []
     if plan.tls:
         bus += ["--mode", "client", "--tls", plan.tls]
     elif plan.peer_listen:
         bus += ["--listen", plan.peer_listen]
-    bus += keys
+    bus += ["--keys", plan.key_map] if plan.key_map != "hil" else []
     if plan.clock != "real":
         bus += ["--clock", plan.clock, "--sim-delay", f"{plan.sim_delay_s:g}"]
     if name == "clock":
         duration = ["--duration", f"{plan.duration_s:g}"] if plan.duration_s else []
-        return ["clock", *bus, "--participants", ",".join(SIM_PARTICIPANTS), "--observers", "recorder", *duration]
+        return "clock", bus, ["--participants", ",".join(SIM_PARTICIPANTS), "--observers", "recorder", *duration]
     if name == "recorder":
         meta = [arg for k, v in sorted(plan.metadata.items()) for arg in ("--meta", f"{k}={v}")]
         options = ["--force"] if plan.force else []
         options += ["--summary"] if plan.recorder_summary else []
-        return ["recorder", *bus, "--out", plan.record, *options, *meta]
+        return "recorder", bus, ["--out", plan.record, *options, *meta]
     if name == "emulator":
         config = ["--config", plan.profile_config] if plan.profile_config else []
         config += ["--state-file", plan.emulator_state] if plan.emulator_state else []
         config += ["--inject-state", plan.inject_state] if plan.inject_state else []
         config += ["--inject-commands", plan.inject_commands] if plan.inject_commands else []
-        return ["emulator", *bus, "--profile", plan.profile, *config, "--seed", str(plan.seed)]
+        return "emulator", bus, ["--profile", plan.profile, *config, "--seed", str(plan.seed)]
     if name == "controller":
         extra = ["--match", plan.match] if plan.match != "ack" else []
         extra += ["--controller-config", plan.controller_config] if plan.controller_config else []
         extra += ["--lead", str(plan.lead_s)] if plan.lead_s else []
-        return ["controller", *bus, "--controller", plan.controller, "--seed", str(plan.seed), *extra]
+        return "controller", bus, ["--controller", plan.controller, "--seed", str(plan.seed), *extra]
     if name == "trajectory":
         if plan.replay:
-            return ["replay", *bus, plan.replay, "--replace", "trajectory", "--no-progress"]
+            return "replay", bus, [plan.replay, "--replace", "trajectory", "--no-progress"]
         start = ["--path-start", str(plan.path_start_ns)] if plan.path_start_ns is not None else []
         start += ["--duration", plan.trajectory_duration] if plan.trajectory_duration else []
-        return ["trajectory", *bus, "--scenario", plan.scenario, *start]
+        return "trajectory", bus, ["--scenario", plan.scenario, *start]
     raise ValueError(f"unknown service {name!r}")
+
+
+def container_argv(group: tuple[str, ...], plan: Plan) -> list[str]:
+    """Arguments of `hil` that run the services of `group` as the components of one container, each
+    with the command line it has alone (`hil.container.prefixed`)."""
+    parts = [service_parts(name, plan) for name in group]
+    own = [arg for command, _, args in parts for arg in prefixed(command, args)]
+    return ["container", SEPARATOR.join(command for command, _, _ in parts), *parts[0][1], *own]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -276,7 +299,45 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help=f"exit with code {NOT_REALTIME_EXIT} when the run did not keep real time (its summary says why)",
     )
+    parser.add_argument(
+        "--compose",
+        action="append",
+        default=[],
+        metavar="GROUPS",
+        help=f"run these services as the components of one process each, on one Zenoh session: groups of "
+        f"{', '.join(COMPOSABLE)} joined with + (several groups comma-separated or the flag repeated), or "
+        "`all`: every service but the router in one (default: each service a process of its own)",
+    )
     injection.add_arguments(parser)
+
+
+COMPOSABLE: Final = ("trajectory", "emulator", "controller", "recorder", "clock")
+"""The services `hil up --compose` can put into containers (the router is a Zenoh router, not a component)."""
+
+
+def compose_groups(specs: list[str], virtual: bool, arm: str) -> tuple[tuple[str, ...], ...]:
+    """The containers `--compose` names; ConfigError, listing the valid names, for an unknown name, one
+    named twice or in two groups, or a service this run does not have."""
+    present = [n for n in COMPOSABLE if (n != "clock" or virtual) and (n != "emulator" or arm == "emulator")]
+    groups: list[tuple[str, ...]] = []
+    for spec in (g for text in specs for g in text.split(",")):
+        group = tuple(present) if spec == "all" else tuple(spec.split(SEPARATOR))
+        for name in group:
+            if name not in present:
+                why = "not a service" if name not in COMPOSABLE else "not a service of this run"
+                what = repr(name) if name else "an empty name"
+                raise ConfigError(
+                    "compose", f"{what} in {spec!r} is {why}; the services are {', '.join(present)} (joined with "
+                    f"{SEPARATOR}, groups comma-separated), or all"
+                )  # fmt: skip
+        twice = sorted({n for n in group if group.count(n) > 1})
+        if twice:
+            raise ConfigError("compose", f"{', '.join(twice)} named twice in {spec!r}")
+        overlap = sorted({n for g in groups for n in g} & set(group))
+        if overlap:
+            raise ConfigError("compose", f"{', '.join(overlap)} in two groups: a service runs in one process")
+        groups.append(group)
+    return tuple(groups)
 
 
 @dataclass
@@ -285,26 +346,37 @@ class Child:
     process: subprocess.Popen[bytes]
     log_path: Path
 
-    def last_log_line(self) -> str:
+    def last_log_line(self, component: str | None = None) -> str:
+        """The log's last line (of those `component` wrote, in a container's log)."""
         try:
             lines = [ln for ln in self.log_path.read_text(errors="replace").splitlines() if ln.strip()]
         except OSError:
             return ""
+        if component is not None:
+            lines = [ln for ln in lines if f" {component} " in ln]
         return lines[-1] if lines else ""
 
     def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> int:
         """SIGINT the child's process group; if it has not exited within the timeout, have it write its stacks
         to its log (`DUMP_SIGNAL`), then SIGKILL it."""
-        if self.process.poll() is None:
-            _signal_group(self.process, signal.SIGINT)
-            try:
-                self.process.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                _signal_group(self.process, DUMP_SIGNAL)  # where it hangs, into its log
-                time.sleep(0.2)
-                _signal_group(self.process, signal.SIGKILL)
-                self.process.wait()
-        return self.process.returncode
+        return stop_together([self], timeout_s)[self.name]
+
+
+def stop_together(children: list[Child], timeout_s: float = STOP_TIMEOUT_S) -> dict[str, int]:
+    """`Child.stop` for several at once: each is sent SIGINT, and has the same `timeout_s` to exit."""
+    for child in children:
+        if child.process.poll() is None:
+            _signal_group(child.process, signal.SIGINT)
+    deadline = time.monotonic() + timeout_s
+    for child in children:
+        try:
+            child.process.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            _signal_group(child.process, DUMP_SIGNAL)  # where it hangs, into its log
+            time.sleep(0.2)
+            _signal_group(child.process, signal.SIGKILL)
+            child.process.wait()
+    return {child.name: child.process.returncode for child in children}
 
 
 def _signal_group(process: subprocess.Popen[bytes], sig: int) -> None:
@@ -350,8 +422,8 @@ others into the recording when the run ends; with a standby recorder, the standb
 
 
 class Run:
-    """The processes of one `hil up` (or of a benchmark), started in order and always stopped in reverse:
-    the recorder after everything it records, the router last."""
+    """The processes of one `hil up` (or of a benchmark), started in order and stopped in stages: the
+    services at once, then the recorder, after everything it records, and the router last."""
 
     def __init__(self, plan: Plan, log_dir: Path, policy: RestartPolicy = RestartPolicy()) -> None:
         self.plan = plan
@@ -365,22 +437,45 @@ class Run:
         self._logs: list[IO[bytes]] = []
         self.segments = [Path(plan.record)]
         """The recorder's files, one per life."""
+        self.units = {SEPARATOR.join(group): group for group in plan.compose}
+        """Each container's name (its services joined with +) and its services."""
+        self._unit_of = {name: unit for unit, group in self.units.items() for name in group}
+
+    def unit_of(self, name: str) -> str:
+        """The child that runs service `name`: the container that holds it, or the service's own process."""
+        return self._unit_of.get(name, name)
+
+    def members(self, unit: str) -> tuple[str, ...]:
+        return self.units.get(unit, (unit,))
+
+    def service_restarts(self) -> dict[str, int]:
+        """Restarts per service: a restarted container restarted each of its services."""
+        return {name: n for unit, n in self.restarts.items() for name in self.members(unit)}
+
+    def child(self, name: str) -> Child:
+        """The child that runs service `name`."""
+        return self.children[self.unit_of(name)]
 
     def start(self, name: str, argv: list[str] | None = None) -> Child:
-        """Start `hil ARGV` (the plan's command line for `name` by default) in its own process group, as a
-        child that ends with this process (`hil.lifetime`); the log of a restarted service goes on after
-        its earlier lives'."""
-        log_path = self.log_dir / f"{name}.log"
-        log = open(log_path, "ab" if name in self._argv else "wb")  # a later life's log goes on
+        """Start `hil ARGV` (the plan's command line for `name` by default, or for the container that holds
+        it, if that is not running already) in its own process group, as a child that ends with this
+        process (`hil.lifetime`); the log of a restarted service goes on after its earlier lives'."""
+        unit = self.unit_of(name)
+        running = self.children.get(unit)
+        if unit in self.units and running is not None and running.process.poll() is None:
+            return running  # started with another of its components
+        log_path = self.log_dir / f"{unit}.log"
+        log = open(log_path, "ab" if unit in self._argv else "wb")  # a later life's log goes on
         self._logs.append(log)
+        if argv is None:
+            group = self.units.get(unit)
+            command = container_argv(group, self.plan) if group else service_argv(unit, self.plan)
         process = spawn(
-            [sys.executable, "-m", "hil", *(service_argv(name, self.plan) if argv is None else argv)],
-            stdout=log,
-            stderr=subprocess.STDOUT,
+            [sys.executable, "-m", "hil", *(command if argv is None else argv)], stdout=log, stderr=subprocess.STDOUT
         )
-        child = Child(name, process, log_path)
-        self.children[name] = child
-        self._argv[name] = argv
+        child = Child(unit, process, log_path)
+        self.children[unit] = child
+        self._argv[unit] = argv
         return child
 
     def check(self) -> None:
@@ -398,11 +493,12 @@ class Run:
             code = child.process.poll()
             if code is None:
                 continue
-            if name not in self.policy.services:
+            members = self.members(name)
+            if not set(members) <= self.policy.services:
                 raise ServiceDiedError(child)
             if code in self.policy.permanent_codes:
                 raise ServiceDiedError(child, "cannot start")
-            if name == "recorder" and self._standing_by():
+            if members == ("recorder",) and self._standing_by():
                 events.append(self._take_over(child, code))
                 continue
             if name not in self._due:
@@ -411,7 +507,7 @@ class Run:
                 if len(deaths) > self.policy.limit:
                     raise ServiceDiedError(child, f"died {len(deaths)} times within {self.policy.window_s:g} s, last")
                 delay = self.policy.backoff_s[min(len(deaths), len(self.policy.backoff_s)) - 1]
-                if name in self.policy.immediate and len(deaths) == 1:
+                if self.policy.immediate & set(members) and len(deaths) == 1:
                     delay = 0.0
                 self._due[name] = now + delay
                 detail = child.last_log_line()
@@ -421,7 +517,7 @@ class Run:
             if name in self._due and now >= self._due[name]:
                 del self._due[name]
                 self.restarts[name] = self.restarts.get(name, 0) + 1
-                if name == "recorder":  # a new segment: the killed one keeps every chunk it completed
+                if "recorder" in members:  # a new segment: the killed one keeps every chunk it completed
                     self.segments.append(self._next_segment())
                     self.plan = dataclasses.replace(self.plan, record=str(self.segments[-1]))
                 self.start(name, self._argv[name])
@@ -455,7 +551,13 @@ class Run:
         )  # fmt: skip
 
     def stop(self) -> dict[str, int]:
-        codes = {name: self.children[name].stop() for name in reversed(list(self.children))}
+        # in three stages, each at once: the services, then what records them, then the router they meet at
+        units = list(reversed(list(self.children)))
+        recording = [u for u in units if u != "router" and {"recorder", STANDBY} & set(self.members(u))]
+        stages = [[u for u in units if u != "router" and u not in recording], recording, ["router"]]
+        codes: dict[str, int] = {}
+        for stage in stages:
+            codes.update(stop_together([self.children[u] for u in stage if u in self.children]))
         for log in self._logs:
             log.close()
         return codes
@@ -648,6 +750,7 @@ def _run_real(
     progress: Progress,
     session: zenoh.Session,
     keys: Keys,
+    first_reference: FirstStamp,
     stop: threading.Event,
 ) -> bool:
     """Start the arm's side, the controller and the trajectory in order, each once the one before is
@@ -662,8 +765,6 @@ def _run_real(
         _wait_for_samples(session, keys.joints, processes, stop)
     processes.start("controller")
     wait_alive(session, keys, ["controller"], processes, stop)
-    first_reference = FirstStamp()
-    first_reference.subscriber = session.declare_subscriber(keys.reference_pose, first_reference)
     processes.start("trajectory")
     wait_alive(session, keys, ["trajectory"], processes, stop)
     if plan.replay is None and first_reference.wait(START_TIMEOUT_S, stop) is not None:
@@ -695,13 +796,13 @@ def _run_virtual(processes: Run, progress: Progress, duration_s: float, stop: th
     code = clock.process.returncode
     if code != 0:
         raise ServiceDiedError(clock)
-    detail = clock.last_log_line()
+    detail = clock.last_log_line("clock")
     say(f"hil up: {detail.split(' INFO ', 1)[-1]}" if detail else "hil up: virtual time granted")
     # Time has ended: the participants and the recorder leave by themselves, the recorder once it has every
     # sample of the last round. Stopped now, a recorder behind a busy machine would lose that round's tail.
     deadline = time.monotonic() + LEAVE_TIMEOUT_S
     for name in ("recorder", *SIM_PARTICIPANTS):
-        child = processes.children[name]
+        child = processes.child(name)
         while child.process.poll() is None and time.monotonic() < deadline and not stop.wait(0.05):
             pass
         if child.process.poll() not in (None, 0):
@@ -768,8 +869,14 @@ def run(args: argparse.Namespace) -> int:
         clock=args.clock,
         duration_s=args.duration,
         sim_delay_s=sim_delay_from_args(args),
+        compose=compose_groups(args.compose, args.clock == "sim", args.arm),
     )
     virtual = plan.clock == "sim"
+    composed = {name for group in plan.compose if len(group) > 1 for name in group}
+    if args.recorder_standby and "recorder" in composed:
+        raise ConfigError("compose", "a standby stands in for a recorder of its own: compose the others only")
+    if plan.tls and composed:
+        raise ConfigError("compose", "a container presents one identity, and mutual TLS grants each service its own")
     if virtual and (args.recorder_standby or inject_state.active or inject_commands.active or plan.arm != "emulator"):
         raise ConfigError(
             "clock", "virtual time runs the emulator and the trajectory (or a replayed reference), without a "
@@ -809,6 +916,8 @@ def run(args: argparse.Namespace) -> int:
         wait_for_router(plan.router_listen, processes, stop)
         with open_session(bus) as session:
             _check_namespace_free(session, keys, plan)
+            first_reference = FirstStamp()  # before any container that may hold the trajectory starts
+            first_reference.subscriber = session.declare_subscriber(keys.reference_pose, first_reference)
             processes.start("recorder")
             if not virtual:
                 wait_alive(session, keys, ["recorder"], processes, stop)
@@ -820,7 +929,7 @@ def run(args: argparse.Namespace) -> int:
                 code = _run_virtual(processes, progress, args.duration, stop)
                 interrupted = stop.is_set() and code != 0
             else:
-                interrupted = _run_real(args, plan, processes, progress, session, keys, stop)
+                interrupted = _run_real(args, plan, processes, progress, session, keys, first_reference, stop)
     finally:
         codes = processes.stop()
     failed = {name: code for name, code in codes.items() if code not in (0, -signal.SIGINT)}
@@ -838,7 +947,7 @@ def run(args: argparse.Namespace) -> int:
         "recording": str(record),
         "scenario": args.scenario,
         "seed": args.seed,
-        "restarts": processes.restarts,
+        "restarts": processes.service_restarts(),
     }
     summary_json.write_text(json.dumps(report, indent=2) + "\n")  # before anything is printed: see `say`
     if joined_line:

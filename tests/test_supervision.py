@@ -77,6 +77,7 @@ def test_a_service_that_cannot_start_ends_the_run_at_once(tmp_path: Path) -> Non
         pytest.param(("router", "emulator"), False, id="router+emulator"),
         pytest.param(("recorder",), False, id="recorder"),
         pytest.param(("recorder",), True, id="recorder-with-standby"),
+        pytest.param(("controller+emulator",), False, id="container-controller+emulator"),
     ],
 )
 def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(
@@ -86,6 +87,8 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(
     record, summary_path = tmp_path / "run.mcap", tmp_path / "run.json"
     argv = ["up", "--profile", "ideal", "--scenario", "circle", "--duration", "14"]
     argv += ["--recorder-standby"] if standby else []
+    argv += [a for v in victims if "+" in v for a in ("--compose", v)]  # a container, killed as one
+    killed = {name for victim in victims for name in victim.split("+")}
     argv += ["--record", str(record), "--summary-json", str(summary_path), "--router", endpoint]
     up = subprocess.Popen(
         hil_command(*argv), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
@@ -97,7 +100,7 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(
                 break
         for victim in victims:
             time.sleep(2.0)
-            (pid,) = [p for p in pids_of(victim, endpoint) if p not in pids_of("--standby", endpoint)]
+            (pid,) = [p for p in pids_of(victim, endpoint) if p not in pids_of("--standby", endpoint) and p != up.pid]
             os.kill(pid, signal.SIGKILL)
         output = up.communicate(timeout=scaled(60))[0]
     finally:
@@ -109,7 +112,7 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(
         took_over = "its standby took over, into run.1.mcap" if standby else f"hil up: {victim} restarted (1 so far)"
         assert took_over in output, output
     summary = json.loads(summary_path.read_text())
-    assert summary["restarts"] == dict.fromkeys(victims, 1)
+    assert summary["restarts"] == dict.fromkeys(killed, 1)
     analysed = subprocess.run(
         hil_command("analyze", str(record), "--out", str(tmp_path / "analysis"), "--no-figures"),
         capture_output=True, text=True, timeout=scaled(120), stdin=subprocess.DEVNULL,
@@ -120,10 +123,10 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(
     keys = Keys()
     counts = metadata(record)[RECORDED_METADATA]
     for victim, key in (("controller", keys.command), ("trajectory", keys.reference_pose), ("emulator", keys.joints)):
-        assert ("restarts=1" in counts[key]) == (victim in victims), (victim, counts[key])
+        assert ("restarts=1" in counts[key]) == (victim in killed), (victim, counts[key])
     lost = {k: n - summary["recorded_messages"].get(k, 0) for k in counts if (n := KeyStats.published_of(counts[k]))}
     print(f"killed {'+'.join(victims)}{' (standby)' if standby else ''}: lost per key {lost}")
-    if "recorder" in victims:  # its two lives' files, the first cut short, joined into the recording
+    if "recorder" in killed:  # its two lives' files, the first cut short, joined into the recording
         assert (tmp_path / "run.0.mcap").is_file() and (tmp_path / "run.1.mcap").is_file()
         assert "recorder restarted: run.0.mcap, run.1.mcap joined into run.mcap" in output
         published = KeyStats.published_of(counts[keys.joints])
@@ -138,7 +141,7 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(
             missing = _missing_runs(record, keys.joints)
             assert len(missing) == 1 and missing[0][1] - missing[0][0] == published - recorded, missing
     recorded_path = read_by_key(record, [keys.reference_pose, keys.truth_ee_pose, keys.joints])
-    if "emulator" in victims:  # the restarted emulator held the arm where it was, from its state file
+    if "emulator" in killed:  # the restarted emulator held the arm where it was, from its state file
         joints = recorded_path[keys.joints]
         t = np.array([m.log_time_ns for m in joints]) * 1e-9
         (outage,) = np.flatnonzero(np.diff(t) > 0.3)

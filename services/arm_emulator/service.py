@@ -18,9 +18,9 @@ import pinocchio as pin
 import zenoh
 
 from hil import injection
-from hil.bus import Attachment, BusConfig, open_session
-from hil.clock import Clock
+from hil.bus import Attachment, BusConfig
 from hil.codec import MsgType, codec
+from hil.container import Component
 from hil.errors import ConfigError, DecodeError, MessageError
 from hil.injection import Deliverer, Injection
 from hil.kinematics import Kinematics
@@ -41,14 +41,13 @@ from hil.runtime import (
     declare_alive,
     open_clock,
     payload_of,
-    setup_logging,
     wait_for_listeners,
 )
 from hil.simtime import PairClock, Turn
 from services.arm_emulator.model import Motion, PoseSensor, Vector, limit_step, true_kinematics
 from services.arm_emulator.profile import PROFILES, EmulatorProfile, load_profile
 
-__all__ = ["EmulatorConfig", "add_arguments", "config_from_args", "main"]
+__all__ = ["EmulatorConfig", "add_arguments", "config_from_args", "prepare"]
 
 NAME = "emulator"
 LIMIT_TOLERANCE_RAD = 1e-9
@@ -120,8 +119,8 @@ def hold_position(path: Path, q: Vector) -> None:
     os.replace(tmp, path)
 
 
-def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
-    log = setup_logging(NAME)
+def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
+    log = logging.getLogger(NAME)
     profile = config.profile
     urdf = read_urdf(config.urdf)
     arm = ArmSpec.from_urdf(urdf)
@@ -156,8 +155,8 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
     def on_description_query(query: zenoh.Query) -> None:
         query.reply(keys.robot_description, description)
 
-    with open_session(bus) as session:
-        clock = clock or open_clock(bus, session, NAME, stop, peer="controller")
+    def run(session: zenoh.Session, stop: threading.Event) -> int:
+        clock = open_clock(bus, session, NAME, stop, peer="controller")
         sim = clock if isinstance(clock, PairClock) else None
         if sim is not None and (config.inject_state.active or config.inject_commands.active):
             raise ConfigError("inject", "bus faults run on the wall clock: not with --clock sim")
@@ -443,4 +442,6 @@ def main(config: EmulatorConfig, bus: BusConfig, stop: threading.Event, clock: C
             if deliverer is not None:
                 deliverer.close()  # what it still holds is lost, and its counts are final
                 log.info("bus faults on the %s: %s", name, deliverer.injector.stats)
-    return 0
+        return 0
+
+    return run

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 import threading
 import time
@@ -10,14 +11,13 @@ from dataclasses import dataclass
 
 import zenoh
 
-from hil.bus import BusConfig, open_session
-from hil.clock import Clock
+from hil.bus import BusConfig
 from hil.codec import MsgType, codec
+from hil.container import Component
 from hil.errors import ConfigError, HilError
-from hil.runtime import setup_logging
 from hil.simtime import SIM_EPOCH_NS, Grant, Ready, Schedule, grant_key, participant_key, ready_key
 
-__all__ = ["ClockConfig", "add_arguments", "config_from_args", "main"]
+__all__ = ["ClockConfig", "add_arguments", "config_from_args", "prepare"]
 
 NAME = "clock"
 RESEND_S = 1.0
@@ -79,8 +79,8 @@ class _Granted:
     clock_time: int = -1
 
 
-def main(config: ClockConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
-    log = setup_logging(NAME)
+def prepare(config: ClockConfig, bus: BusConfig) -> Component:
+    log = logging.getLogger(NAME)
     keys = bus.keys()
     until = None if config.duration_s is None else config.start_ns + round(config.duration_s * 1e9)
     schedule = Schedule(frozenset(config.participants), config.start_ns, until)
@@ -88,7 +88,7 @@ def main(config: ClockConfig, bus: BusConfig, stop: threading.Event, clock: Cloc
     ended = threading.Event()
     last = _Granted()
 
-    with open_session(bus) as session:
+    def run(session: zenoh.Session, stop: threading.Event) -> int:
         block = zenoh.CongestionControl.BLOCK
         pub_grant = session.declare_publisher(grant_key(bus.ns), congestion_control=block)
         pub_clock = session.declare_publisher(keys.clock, congestion_control=block)
@@ -145,7 +145,9 @@ def main(config: ClockConfig, bus: BusConfig, stop: threading.Event, clock: Cloc
             virtual, elapsed, virtual / elapsed if elapsed > 0 else math.inf, schedule.round,
         )  # fmt: skip
         stop.wait(0.3)  # the last grant reaches everyone before the session closes
-    return 0
+        return 0
+
+    return run
 
 
 def _wait_for_participants(session: zenoh.Session, ns: str, config: ClockConfig, stop: threading.Event) -> None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import logging
 import math
 import threading
 import time
@@ -19,9 +20,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
-from hil.bus import Attachment, BusConfig, open_session
+from hil.bus import Attachment, BusConfig
 from hil.clock import Clock
 from hil.codec import MsgType, codec, header_stamp_ns
+from hil.container import Component
 from hil.errors import ConfigError, DecodeError, MessageError
 from hil.messages import (
     FaultCode,
@@ -40,7 +42,6 @@ from hil.runtime import (
     declare_alive,
     open_clock,
     payload_of,
-    setup_logging,
 )
 from hil.settings import override, read_settings
 from hil.simtime import PairClock, SimClock
@@ -48,7 +49,7 @@ from services.controller.interface import Measurement, Vector
 from services.controller.matching import MATCHING, AckMatcher, Matcher, SettleMatcher
 from services.controller.registry import CONTROLLERS, DEFAULT_CONTROLLER, ControllerSettings, make_controller
 
-__all__ = ["ControllerConfig", "add_arguments", "config_from_args", "main"]
+__all__ = ["ControllerConfig", "add_arguments", "config_from_args", "prepare"]
 
 NAME = "controller"
 
@@ -311,11 +312,11 @@ def make_matcher(config: ControllerConfig, arm: ArmSpec) -> Matcher:
     return AckMatcher()
 
 
-def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
-    log = setup_logging(NAME)
+def prepare(config: ControllerConfig, bus: BusConfig) -> Component:
+    log = logging.getLogger(NAME)
     urdf = read_urdf(config.urdf)
     arm = ArmSpec.from_urdf(urdf)
-    virtual = bus.clock == "sim" or (clock is not None and clock.virtual)
+    virtual = bus.clock == "sim"
     controller = make_controller(config.controller, config.settings, arm, config.seed, urdf, virtual=virtual)
     matcher = make_matcher(config, arm)
     velocity = ReferenceVelocity()
@@ -323,8 +324,8 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
     pose_in = pose_layout()  # as the emulator and the trajectory send them: read in place
     joints_codec = codec(MsgType.JOINT_STATE)
 
-    with open_session(bus) as session:
-        clock = clock or open_clock(bus, session, NAME, stop, peer="emulator")
+    def run(session: zenoh.Session, stop: threading.Event) -> int:
+        clock = open_clock(bus, session, NAME, stop, peer="emulator")
         if isinstance(clock, PairClock):
             clock.acknowledged = config.match == "ack"
         faults = FaultReporter(session, keys, NAME, log, clock)
@@ -472,4 +473,6 @@ def main(config: ControllerConfig, bus: BusConfig, stop: threading.Event, clock:
             next_step_ns = clock.now_ns()  # after a resynchronisation the periods start again
         reporter.close()
         log.info("stopping after %d steps, %d commands, %d faults", iteration, pub_command.seq, faults.count)
-    return 0
+        return 0
+
+    return run

@@ -17,15 +17,15 @@ from typing import BinaryIO
 
 import zenoh
 
-from hil.bus import Attachment, BusConfig, open_session
-from hil.clock import Clock
+from hil.bus import Attachment, BusConfig
+from hil.container import Component
 from hil.errors import ConfigError
 from hil.keys import Keys
-from hil.runtime import declare_alive, open_clock, set_on_signal, setup_logging
+from hil.runtime import declare_alive, open_clock, set_on_signal
 from hil.simtime import SimClock
 from services.recorder.sink import McapSink
 
-__all__ = ["RecorderConfig", "add_arguments", "config_from_args", "main", "resolve_output"]
+__all__ = ["RecorderConfig", "add_arguments", "config_from_args", "prepare", "resolve_output"]
 
 NAME = "recorder"
 STANDBY = "recorder_standby"
@@ -132,19 +132,20 @@ def _create(path: Path, force: bool) -> BinaryIO:
         raise ConfigError("out", f"cannot write {path}: {exc.strerror}") from None
 
 
-def main(config: RecorderConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
-    log = setup_logging(NAME)
+def prepare(config: RecorderConfig, bus: BusConfig) -> Component:
+    log = logging.getLogger(NAME)
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     path = resolve_output(config)
     keys = bus.keys()
     promoted = threading.Event()
+    if config.standby and bus.clock == "sim":
+        raise ConfigError("standby", "a standby takes over in real time: not with --clock sim")
     if config.standby:
         set_on_signal(signal.SIGUSR1, promoted)
-    with open_session(bus) as session:
-        clock = clock or open_clock(bus, session, NAME, stop, observer=True)
+
+    def run(session: zenoh.Session, stop: threading.Event) -> int:
+        clock = open_clock(bus, session, NAME, stop, observer=True)
         sim = clock if isinstance(clock, SimClock) else None
-        if sim is not None and config.standby:
-            raise ConfigError("standby", "a standby takes over in real time: not with --clock sim")
         subscriptions = list(config.filters) or keys.subscriptions
         inbox: deque[tuple[int, str, bytes, bytes | None]] = deque()
         by_key: dict[str, deque[tuple[int, str, bytes, bytes | None]]] = defaultdict(deque)
@@ -177,15 +178,21 @@ def main(config: RecorderConfig, bus: BusConfig, stop: threading.Event, clock: C
             else:
                 sim.listen(subscriptions)
                 sink = record_virtual(config, path, bus, session, subscriptions, by_key, sim, stream, stop, log)
-    total = sum(s.count for s in sink.stats.values())
-    gaps = {k: s.gaps for k, s in sink.stats.items() if s.gaps}
-    log.info(
-        "wrote %d messages on %d keys to %s%s", total, len(sink.stats), path, f"; sequence gaps {gaps}" if gaps else ""
-    )
-    if config.summary:
-        write_summary(path, keys, config.metadata)
-        log.info("summary: %s", path.with_suffix(".json"))
-    return 0
+        total = sum(s.count for s in sink.stats.values())
+        gaps = {k: s.gaps for k, s in sink.stats.items() if s.gaps}
+        log.info(
+            "wrote %d messages on %d keys to %s%s",
+            total,
+            len(sink.stats),
+            path,
+            f"; sequence gaps {gaps}" if gaps else "",
+        )
+        if config.summary:
+            write_summary(path, keys, config.metadata)
+            log.info("summary: %s", path.with_suffix(".json"))
+        return 0
+
+    return run
 
 
 def write_summary(path: Path, keys: Keys, metadata: dict[str, str]) -> None:

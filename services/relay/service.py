@@ -10,6 +10,7 @@ it is a faulty link between an arm in one namespace and its controller in anothe
 from __future__ import annotations
 
 import argparse
+import logging
 import threading
 import zlib
 from collections.abc import Callable
@@ -18,14 +19,14 @@ from dataclasses import dataclass, field
 import zenoh
 
 from hil import injection
-from hil.bus import Attachment, BusConfig, open_session
-from hil.clock import Clock
+from hil.bus import Attachment, BusConfig
+from hil.container import Component
 from hil.errors import ConfigError
 from hil.injection import Deliverer, Injection
 from hil.keys import KEY_MAPS, Keys, Role
-from hil.runtime import Alive, payload_of, setup_logging
+from hil.runtime import Alive, payload_of
 
-__all__ = ["RelayConfig", "add_arguments", "config_from_args", "main"]
+__all__ = ["RelayConfig", "add_arguments", "config_from_args", "prepare"]
 
 NAME = "relay"
 DOWNSTREAM: tuple[str, ...] = (Role.JOINTS, Role.EE_POSE, Role.TF, Role.FAULTS, Role.DESCRIPTION)
@@ -76,8 +77,8 @@ def config_from_args(args: argparse.Namespace) -> RelayConfig:
     )
 
 
-def main(config: RelayConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
-    log = setup_logging(NAME)
+def prepare(config: RelayConfig, bus: BusConfig) -> Component:
+    log = logging.getLogger(NAME)
     served, upstream = bus.keys(), Keys.mapped(config.upstream_ns or bus.ns, config.upstream_keys)
     routes = [(upstream.of(r), served.of(r)) for r in DOWNSTREAM if upstream.of(r) != served.of(r)]
     if served.command != upstream.command:
@@ -92,7 +93,7 @@ def main(config: RelayConfig, bus: BusConfig, stop: threading.Event, clock: Cloc
         if spec.active:
             log.warning("injecting bus faults on the %s: %s", what, spec.describe())
 
-    with open_session(bus) as session:
+    def run(session: zenoh.Session, stop: threading.Event) -> int:
         subscribers, deliverers = [], []
         for source, target in routes:
             publisher = session.declare_publisher(target, congestion_control=block)
@@ -137,4 +138,6 @@ def main(config: RelayConfig, bus: BusConfig, stop: threading.Event, clock: Cloc
             if deliverer is not None:
                 deliverer.close()
                 log.info("bus faults on %s: %s", target, deliverer.injector.stats)
-    return 0
+        return 0
+
+    return run

@@ -21,18 +21,18 @@ import zenoh
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
-from hil.bus import Attachment, BusConfig, open_session
-from hil.clock import Clock
+from hil.bus import Attachment, BusConfig
 from hil.codec import header_stamp_ns, with_header_stamp
+from hil.container import Component
 from hil.errors import ConfigError, RecordingError
 from hil.keys import DEFAULT_NS, TOPICS, Keys
 from hil.progress import ProgressBar
 from hil.recording import read_summary
-from hil.runtime import Alive, SeqPublisher, open_clock, setup_logging
+from hil.runtime import Alive, SeqPublisher, open_clock
 from hil.simtime import LOOKAHEAD_NS, SimClock
 from services.replay.plan import RawMessage, ReplayPlan
 
-__all__ = ["ReplayConfig", "add_arguments", "config_from_args", "main", "recorded_namespace"]
+__all__ = ["ReplayConfig", "add_arguments", "config_from_args", "prepare", "recorded_namespace"]
 
 NAME = "replay"
 READ_AHEAD = 200_000
@@ -210,8 +210,8 @@ def _replay_virtual(
     return 0
 
 
-def main(config: ReplayConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
-    log = setup_logging(NAME)
+def prepare(config: ReplayConfig, bus: BusConfig) -> Component:
+    log = logging.getLogger(NAME)
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     if not Path(config.recording).is_file():
         raise RecordingError(f"{config.recording}: no such file")
@@ -225,14 +225,15 @@ def main(config: ReplayConfig, bus: BusConfig, stop: threading.Event, clock: Clo
     selected = [k for k in recorded if plan.wanted(k)]
     if not selected:
         raise RecordingError(f"{config.recording}: no recorded key is selected (keys: {', '.join(sorted(recorded))})")
-    if bus.clock == "sim" or (clock is not None and clock.virtual):
+    if bus.clock == "sim":
         if plan.replace not in (None, "trajectory"):  # those two hand each other the turn (PairClock)
             raise ConfigError("replace", "in virtual time a replay stands in for the trajectory only")
         if config.loop and total_s < LOOP_MIN_S:
             raise ConfigError("loop", f"in virtual time each pass must last {LOOP_MIN_S:g} s or more (rate > 0)")
     name = plan.replace or NAME  # standing in for a service, it has its name
-    with open_session(bus) as session:
-        clock = clock or open_clock(bus, session, name, stop)
+
+    def run(session: zenoh.Session, stop: threading.Event) -> int:
+        clock = open_clock(bus, session, name, stop)
         if isinstance(clock, SimClock):
             return _replay_virtual(config, plan, selected, first_ns, session, bus, clock, stop, log)
         publishers = {
@@ -263,10 +264,12 @@ def main(config: ReplayConfig, bus: BusConfig, stop: threading.Event, clock: Clo
                 break
             messages = _read_ahead(_messages(config.recording, selected), stop)
         progress.show(total_s, f"{total_s:6.1f}/{total_s:.1f} s  {count} messages", final=True)
-    late_ms = np.percentile(lateness, [50, 99, 100]) * 1e3 if lateness else np.zeros(3)
-    log.info(
-        "replayed %d messages; published after their time by %.3f ms (median), %.3f ms (p99), %.3f ms (max)",
-        count,
-        *late_ms,
-    )
-    return 0
+        late_ms = np.percentile(lateness, [50, 99, 100]) * 1e3 if lateness else np.zeros(3)
+        log.info(
+            "replayed %d messages; published after their time by %.3f ms (median), %.3f ms (p99), %.3f ms (max)",
+            count,
+            *late_ms,
+        )
+        return 0
+
+    return run

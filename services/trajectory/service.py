@@ -3,23 +3,25 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import math
 import threading
 from dataclasses import dataclass
 
 import numpy as np
+import zenoh
 
-from hil.bus import BusConfig, open_session
-from hil.clock import Clock
+from hil.bus import BusConfig
 from hil.codec import MsgType
+from hil.container import Component
 from hil.errors import ConfigError
 from hil.messages import pose_layout
 from hil.realtime import Pacer
-from hil.runtime import HealthReporter, SeqPublisher, declare_alive, open_clock, setup_logging, wait_for_listeners
+from hil.runtime import HealthReporter, SeqPublisher, declare_alive, open_clock, wait_for_listeners
 from hil.simtime import LOOKAHEAD_NS, SimClock
 from services.trajectory.paths import load_scenario
 
-__all__ = ["TrajectoryConfig", "add_arguments", "config_from_args", "main"]
+__all__ = ["TrajectoryConfig", "add_arguments", "config_from_args", "prepare"]
 
 NAME = "trajectory"
 IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
@@ -79,15 +81,16 @@ def config_from_args(args: argparse.Namespace) -> TrajectoryConfig:
     )
 
 
-def main(config: TrajectoryConfig, bus: BusConfig, stop: threading.Event, clock: Clock | None = None) -> int:
-    if config.duration_s and (bus.clock == "sim" or (clock is not None and clock.virtual)):
+def prepare(config: TrajectoryConfig, bus: BusConfig) -> Component:
+    if config.duration_s and bus.clock == "sim":
         raise ConfigError("duration", "in virtual time the clock's --duration ends the run")
-    log = setup_logging(NAME)
+    log = logging.getLogger(NAME)
     path = load_scenario(config.scenario, config.period_s, config.radius_m)
     keys = bus.keys()
     period = round(1e9 / config.rate_hz)
-    with open_session(bus) as session:
-        clock = clock or open_clock(bus, session, NAME, stop)
+
+    def run(session: zenoh.Session, stop: threading.Event) -> int:
+        clock = open_clock(bus, session, NAME, stop)
         pub = SeqPublisher(session, keys.reference_pose, MsgType.POSE_STAMPED, clock=clock)
         reference = pose_layout()
         _alive = declare_alive(session, bus, NAME)
@@ -123,4 +126,6 @@ def main(config: TrajectoryConfig, bus: BusConfig, stop: threading.Event, clock:
                         t_next = now + period
                     clock.sleep_until(t_next, stop)
         log.info("stopping after %d references", pub.seq)
-    return 0
+        return 0
+
+    return run

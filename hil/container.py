@@ -1,0 +1,230 @@
+"""Components: the services as parts one process can hold, on one Zenoh session, as a ROS 2 component
+container holds nodes.
+
+A component is a service module with `add_arguments(parser)`, `config_from_args(args)` and
+`prepare(config, bus) -> Component`: preparing checks the config and loads what the component needs
+(a bad one is refused before any session is open), and gives the component's `run(session, stop)`,
+which is handed the open session and the stop event, opens its own side of the clock on that session,
+and opens no session itself. `hil SERVICE` runs a
+container of one; `hil container A+B+...` runs several on one session, each component with the flags it
+takes alone, prefixed with its name (`--emulator.profile ideal`, `--replay.recording FILE` for a
+positional argument); the bus flags are the container's, shared by all. The key expressions and the
+bytes on the wire do not change: Zenoh delivers a put to the subscribers of its own session and to
+every remote one alike.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from types import ModuleType
+from typing import Final, NoReturn
+
+import zenoh
+
+from hil.bus import BusConfig, open_session
+from hil.errors import ConfigError, HilError
+
+__all__ = [
+    "COMPONENTS",
+    "Component",
+    "ComponentError",
+    "Member",
+    "members_of",
+    "parse_members",
+    "prefixed",
+    "run_container",
+    "split_spec",
+]
+
+COMPONENTS: Final = {
+    "trajectory": "services.trajectory.service",
+    "emulator": "services.arm_emulator.service",
+    "controller": "services.controller.service",
+    "recorder": "services.recorder.service",
+    "relay": "services.relay.service",
+    "replay": "services.replay.service",
+    "clock": "services.clock.service",
+}
+"""Each component's name (its `hil` subcommand) and module."""
+SEPARATOR: Final = "+"
+Component = Callable[[zenoh.Session, threading.Event], int]
+"""A prepared component: run it on an open session until it ends or the event is set; its exit code."""
+SWITCH_INTERVAL_S: Final = 0.0002
+"""The interpreter's thread switch interval in a container of several: its components share one
+interpreter lock, and at Python's default (5 ms) a component that computes would hold a 1 kHz loop up
+for five of its periods."""
+
+
+class ComponentError(HilError):
+    """A component of a container failed; names it, with its own one-line error."""
+
+    def __init__(self, name: str, cause: BaseException) -> None:
+        self.name = name
+        self.cause = cause
+        text = str(cause) if isinstance(cause, HilError) else f"{type(cause).__name__}: {cause}"
+        super().__init__(f"component {name}: {text}")
+
+
+def split_spec(spec: str, field: str = "container") -> tuple[str, ...]:
+    """The component names of `A+B+...`; ConfigError, listing the valid names, for an unknown one or
+    one named twice."""
+    names = tuple(spec.split(SEPARATOR))
+    valid = ", ".join(COMPONENTS)
+    for name in names:
+        if name not in COMPONENTS:
+            what = "an empty name" if not name else f"unknown component {name!r}"
+            raise ConfigError(field, f"{what} in {spec!r}; the components are {valid} (joined with {SEPARATOR})")
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise ConfigError(field, f"{', '.join(twice)} named twice in {spec!r}")
+    return names
+
+
+def module_of(name: str) -> ModuleType:
+    return importlib.import_module(COMPONENTS[name])
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        raise ConfigError(self.prog, message)
+
+
+def prefixed(name: str, argv: Sequence[str]) -> list[str]:
+    """A component's own command line (as `hil NAME` takes it) as a container's flags for it:
+    `--flag` becomes `--NAME.flag`, a positional argument `--NAME.DEST VALUE`."""
+    parser = _Parser(prog=name, add_help=False)
+    module_of(name).add_arguments(parser)
+    positional = [a.dest for a in parser._actions if not a.option_strings]
+    out, rest = [], list(argv)
+    taken = 0
+    for token in rest:
+        if token.startswith("--"):
+            out.append(f"--{name}.{token[2:]}")
+        elif out and out[-1].startswith(f"--{name}.") and _takes_value(parser, out[-1]):
+            out.append(token)
+        else:
+            out += [f"--{name}.{positional[taken]}", token]
+            taken += 1
+    return out
+
+
+def _takes_value(parser: argparse.ArgumentParser, flag: str) -> bool:
+    option = "--" + flag.split(".", 1)[1].split("=", 1)[0]
+    if "=" in flag:
+        return False
+    for action in parser._actions:
+        if option in action.option_strings:
+            return action.nargs != 0
+    return False
+
+
+def parse_members(names: Sequence[str], argv: Sequence[str]) -> tuple[list[str], dict[str, argparse.Namespace]]:
+    """Split a container's flags: those prefixed `--NAME.` parsed by component NAME's own parser (so a
+    bad one is refused as `hil NAME` refuses it), the rest returned for the container's bus flags."""
+    own: dict[str, list[str]] = {n: [] for n in names}
+    shared: list[str] = []
+    current = shared
+    for token in argv:
+        if not token.startswith("--"):
+            (current if not token.startswith("-") or _is_number(token) else shared).append(token)
+            continue
+        prefix, dot, flag = token[2:].partition(".")
+        if not dot or "=" in prefix:
+            current = shared
+            shared.append(token)
+        elif prefix in own:
+            current = own[prefix]
+            current.append("--" + flag)
+        else:
+            what = "a component not in this container" if prefix in COMPONENTS else "not a component"
+            raise ConfigError("container", f"{token}: {prefix!r} is {what} ({SEPARATOR.join(names)})")
+    parsed = {}
+    for name in names:
+        parser = _Parser(prog=f"{name}", add_help=False)
+        module_of(name).add_arguments(parser)
+        positional = {a.dest for a in parser._actions if not a.option_strings}
+        tokens: list[str] = []
+        flags = iter(own[name])
+        for token in flags:  # `--DEST VALUE` of a positional argument: the value alone, in its place
+            dest, eq, value = token[2:].partition("=")
+            tokens.append((value if eq else next(flags, "")) if dest in positional else token)
+        parsed[name] = parser.parse_args(tokens)
+    return shared, parsed
+
+
+def _is_number(token: str) -> bool:
+    try:
+        float(token)
+    except ValueError:
+        return False
+    return True
+
+
+@dataclass(frozen=True)
+class Member:
+    """One component of a container, configured."""
+
+    name: str
+    run: Component
+
+
+def members_of(names: Sequence[str], args: dict[str, argparse.Namespace], bus: BusConfig) -> list[Member]:
+    """Each named component prepared from its parsed flags: every one is checked before any starts."""
+    members = []
+    for name in names:
+        module = module_of(name)
+        try:
+            members.append(Member(name, module.prepare(module.config_from_args(args[name]), bus)))
+        except HilError as exc:
+            if len(names) == 1:
+                raise
+            raise ComponentError(name, exc) from None
+    return members
+
+
+def run_container(members: Sequence[Member], bus: BusConfig, stop: threading.Event) -> int:
+    """Run `members` on one session until each has returned; the first non-zero code, or
+    ComponentError naming the first component that raised (the others are stopped, and finish what
+    they hold: a recorder finalises its recording)."""
+    with open_session(bus) as session:
+        if len(members) == 1:  # a service alone: on the main thread, as it always ran
+            return members[0].run(session, stop)
+        sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
+        failures: list[tuple[str, BaseException]] = []
+        codes: dict[str, int] = {}
+
+        # each its own stop event, as a process of its own has: a component may end itself (its side of
+        # virtual time does, at the end of time) while the others still finish their work
+        stops = {m.name: threading.Event() for m in members}
+
+        def pass_stop_on() -> None:
+            stop.wait()
+            for own in stops.values():
+                own.set()
+
+        threading.Thread(target=pass_stop_on, name="container-stop", daemon=True).start()
+
+        def run(member: Member) -> None:
+            try:
+                codes[member.name] = member.run(session, stops[member.name])
+            except BaseException as exc:  # whatever it is, it stops the container, named
+                if not isinstance(exc, HilError):
+                    logging.getLogger(member.name).exception("failed")
+                failures.append((member.name, exc))
+                stop.set()
+
+        threads = [threading.Thread(target=run, args=(m,), name=m.name, daemon=True) for m in members]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+        if failures:
+            name, exc = failures[0]
+            raise ComponentError(name, exc)
+        return next((code for code in (codes.get(m.name, 0) for m in members) if code), 0)

@@ -1,0 +1,106 @@
+"""Components composed into containers (`hil container`, `hil up --compose`): the same bus seen from
+outside, to the byte, and a container supervised and failing as one process does."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from hil.recording import message_counts
+from tests.conftest import Processes, assert_no_process_left, free_port, hil_command, scaled, wait_for_port
+from tests.test_simtime import messages
+
+
+def recorded(record: Path) -> dict[str, list[tuple[int, int, int, bytes]]]:
+    """Every message of a recording, per topic: log time, publish time, sequence number and payload."""
+    return {k: [(m.log_time, m.publish_time, m.sequence, m.data) for m in v] for k, v in messages(record).items()}
+
+
+def up_in_virtual_time(record: Path, *extra: str) -> None:
+    argv = ["up", "--clock", "sim", "--duration", "3", "--seed", "3", "--scenario", "circle", "--profile", "default"]
+    result = subprocess.run(
+        hil_command(*argv, "--record", str(record), "--router", f"tcp/127.0.0.1:{free_port()}", *extra),
+        capture_output=True, text=True, timeout=scaled(120), stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_composed_and_separate_runs_in_virtual_time_are_the_same_to_the_byte(tmp_path: Path) -> None:
+    """Every service in one container; and all but the recorder, which then receives the container's
+    traffic from another process: both record what the separate processes publish, every key, every byte,
+    every log time and sequence number."""
+    up_in_virtual_time(tmp_path / "separate.mcap")
+    up_in_virtual_time(tmp_path / "all.mcap", "--compose", "all")
+    up_in_virtual_time(tmp_path / "apart.mcap", "--compose", "trajectory+emulator+controller+clock")
+    separate = recorded(tmp_path / "separate.mcap")
+    assert sum(len(v) for v in separate.values()) > 10_000
+    assert recorded(tmp_path / "all.mcap") == separate
+    assert recorded(tmp_path / "apart.mcap") == separate
+    logs = {p.name for p in (tmp_path / "all-logs").iterdir()}
+    assert logs == {"router.log", "trajectory+emulator+controller+recorder+clock.log"}  # one process, one log
+
+
+@pytest.mark.parametrize(
+    "argv, error",
+    [
+        (["container", "emulator+arm"], "unknown component 'arm' in 'emulator+arm'; the components are trajectory, "),
+        (["container", "emulator+controller+emulator"], "emulator named twice in 'emulator+controller+emulator'"),
+        (["container", "emulator+"], "an empty name in 'emulator+'"),
+        (["container", "emulator+controller", "--recorder.out", "x.mcap"], "'recorder' is a component not in"),
+        (["container", "emulator+controller", "--emulator.profile", "soft"], "component emulator: profile: must be"),
+        (["container", "emulator+controller", "--emulator.bogus", "1"], "emulator: unrecognized arguments: --bogus"),
+        (["up", "--compose", "controller+arm"], "'arm' in 'controller+arm' is not a service; the services are "),
+        (["up", "--compose", "controller+emulator,emulator+recorder"], "emulator in two groups"),
+        (["up", "--compose", "controller", "--compose", "all"], "controller in two groups"),
+        (["up", "--compose", "controller+controller"], "controller named twice"),
+        (["up", "--compose", "controller+clock"], "'clock' in 'controller+clock' is not a service of this run"),
+        (["up", "--arm", "external", "--compose", "emulator"], "'emulator' in 'emulator' is not a service of this"),
+        (["up", "--recorder-standby", "--compose", "all"], "a standby stands in for a recorder of its own"),
+    ],
+)
+def test_a_bad_composition_is_one_error_line_and_starts_nothing(tmp_path: Path, argv: list[str], error: str) -> None:
+    port = free_port()
+    where = ["--record", str(tmp_path / "run.mcap"), "--router", f"tcp/127.0.0.1:{port}"] if argv[0] == "up" else []
+    result = subprocess.run(
+        hil_command(*argv, *where), capture_output=True, text=True, timeout=scaled(60), cwd=tmp_path
+    )
+    assert result.returncode == 2, result.stdout + result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("ERROR: ") and error in lines[0], result.stderr
+    assert not list(tmp_path.iterdir())  # no recording, no logs
+    assert_no_process_left(str(port))
+
+
+def test_a_component_that_fails_stops_its_container_named_and_the_recorder_finalises(
+    tmp_path: Path, processes: Processes
+) -> None:
+    """The emulator loses its state file's folder mid-run: the container stops with one line naming it,
+    and the recorder beside it closes a recording that holds what it received."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    processes.start("router", hil_command("router", "--listen", endpoint))
+    wait_for_port(port)
+    state = tmp_path / "state" / "arm.json"
+    state.parent.mkdir()
+    record = tmp_path / "run.mcap"
+    container = processes.start(
+        "container",
+        hil_command(
+            "container", "emulator+recorder", "--connect", endpoint,
+            "--emulator.state-file", str(state), "--recorder.out", str(record),
+        ),
+    )  # fmt: skip
+    deadline = time.monotonic() + scaled(30.0)
+    while not state.exists() and time.monotonic() < deadline and container.poll() is None:
+        time.sleep(0.05)
+    assert state.exists(), processes.log("container")
+    time.sleep(0.5)  # a few hundred states recorded
+    shutil.rmtree(state.parent)
+    assert container.wait(scaled(30)) == 1, processes.log("container")
+    errors = [ln for ln in processes.log("container").splitlines() if ln.startswith("ERROR")]
+    assert len(errors) == 1 and errors[0].startswith("ERROR: component emulator: FileNotFoundError: "), errors
+    assert message_counts(record)["hil/iiwa14/state/joints"] > 100  # finalised: its summary and index read back
