@@ -13,6 +13,7 @@ import io
 import json
 import os
 import platform
+import re
 import signal
 import socket
 import subprocess
@@ -32,6 +33,7 @@ import zenoh
 
 from hil.bus import Attachment, BusConfig, open_session
 from hil.codec import MsgType, codec, header_stamp_ns
+from hil.container import prefixed
 from hil.echo import ping_key, pong_key
 from hil.errors import ConfigError, HilError
 from hil.keys import Keys
@@ -85,6 +87,8 @@ class BenchOptions:
     scale_rate_hz: float = 1000.0
     relay_s: float = 3.0
     scale_controller: str = DEFAULT_CONTROLLER
+    sim_s: float = 30.0
+    """Virtual seconds of the rectangle in the virtual-time runs."""
 
     @classmethod
     def quick(cls) -> BenchOptions:
@@ -98,6 +102,7 @@ class BenchOptions:
             max_arms=1,
             scale_s=2.0,
             relay_s=0.5,
+            sim_s=3.0,
         )
 
 
@@ -243,9 +248,42 @@ def hil_round_trip(c: Cluster, session: zenoh.Session, options: BenchOptions) ->
     and decoding included: what one arm motion costs the controller beyond its arithmetic."""
     ns = f"{NS}/rtt"
     keys = Keys(ns)
-    arm = ArmSpec.from_urdf(read_urdf())
     c.start("emulator-rtt", "emulator", ns, "--profile", "ideal")
     c.wait_alive(session, ns, ["emulator"])
+    try:
+        return _command_round_trips(session, keys, options)
+    finally:
+        c.stop("emulator-rtt")
+
+
+def composed_round_trip(session: zenoh.Session, bus: BusConfig, options: BenchOptions) -> Vector:
+    """(2) composed: the same round trip with the emulator a component of this process, on its session
+    (`hil.container`), as a controller composed with it sees the arm."""
+    from hil.container import members_of, parse_members
+
+    ns = f"{NS}/composed-rtt"
+    bus = dataclasses.replace(bus, ns=ns)
+    (emulator,) = members_of(
+        ["emulator"], parse_members(["emulator"], prefixed("emulator", ["--profile", "ideal"]))[1], bus
+    )
+    done = threading.Event()
+    codes: list[int] = []
+    thread = threading.Thread(target=lambda: codes.append(emulator.run(session, done)), name="emulator", daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + 20.0
+        alive = Keys(ns).alive("emulator")
+        while not [r for r in session.liveliness().get(alive, timeout=0.5) if r.ok]:
+            if time.monotonic() > deadline or not thread.is_alive():
+                raise HilError("the composed emulator did not come up")
+        return _command_round_trips(session, Keys(ns), options)
+    finally:
+        done.set()
+        thread.join(STOP_WAIT_S)
+
+
+def _command_round_trips(session: zenoh.Session, keys: Keys, options: BenchOptions) -> Vector:
+    arm = ArmSpec.from_urdf(read_urdf())
     command = SeqPublisher(session, keys.command, MsgType.JOINT_STATE)
     layout = joint_state_layout(arm.joint_names, with_velocity=False)  # as the controller sends them
     home, moved = np.zeros(arm.dof), np.full(arm.dof, 0.01)
@@ -258,21 +296,22 @@ def hil_round_trip(c: Cluster, session: zenoh.Session, options: BenchOptions) ->
         att = Attachment.from_bytes(raw.to_bytes() if raw is not None else None)
         return att is not None and att.command_seq == i
 
-    try:
-        return round_trips(session, send, keys.ee_pose, acknowledges, options.round_trips)
-    finally:
-        c.stop("emulator-rtt")
+    return round_trips(session, send, keys.ee_pose, acknowledges, options.round_trips)
 
 
-def baornn_steps(work: Path, profile: str, options: BenchOptions, stop: threading.Event) -> dict[str, Any]:
-    """(3) The faithful controller in a whole `hil up` run: steps per second and motions per step."""
-    record = work / f"steps-{profile}.mcap"
+def baornn_steps(
+    work: Path, profile: str, options: BenchOptions, stop: threading.Event, compose: str | None = None
+) -> dict[str, Any]:
+    """(3) The faithful controller in a whole `hil up` run (`compose`: its services in containers):
+    steps per second and motions per step."""
+    stem = f"steps-{profile}" + ("-composed" if compose else "")
+    record = work / f"{stem}.mcap"
     argv = [
         sys.executable, "-m", "hil", "up", "--controller", "baornn", "--profile", profile,
         "--duration", str(options.step_run_s), "--record", str(record), "--force",
-        "--router", _free_endpoint(),
+        "--router", _free_endpoint(), *(["--compose", compose] if compose else []),
     ]  # fmt: skip
-    log_path = work / f"steps-{profile}.log"
+    log_path = work / f"{stem}.log"
     with open(log_path, "wb") as log:
         up = spawn(argv, stdout=log, stderr=subprocess.STDOUT)
     try:
@@ -410,12 +449,15 @@ def cpu_seconds(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def scale_with(arms: int, work: Path, stop: threading.Event, options: BenchOptions) -> dict[str, Any]:
+def scale_with(
+    arms: int, work: Path, stop: threading.Event, options: BenchOptions, composed: bool = False
+) -> dict[str, Any]:
     """(7) `arms` arms, each an emulator (ideal profile, 1 kHz sensor), a controller capped at the sensor
-    rate and a trajectory under its own namespace, all recorded by one recorder. Command to state is
-    from a command's stamp (the controller's clock, this machine's) to the arrival here of the first
-    pose that acknowledges it."""
-    out = work / f"scale-{arms}.mcap"
+    rate and a trajectory under its own namespace (`composed`: the three components of one container
+    per arm), all recorded by one recorder. Command to state is from a command's stamp (the controller's
+    clock, this machine's) to the arrival here of the first pose that acknowledges it."""
+    stem = f"scale-{arms}" + ("-composed" if composed else "")
+    out = work / f"{stem}.mcap"
     commands: list[tuple[str, int, int]] = []  # (arm, command seq, sent at: its stamp)
     acks: list[tuple[str, int, int]] = []  # (arm, acknowledged command seq, received at)
 
@@ -434,28 +476,28 @@ def scale_with(arms: int, work: Path, stop: threading.Event, options: BenchOptio
         if raw is not None and (att := Attachment.from_bytes(raw.to_bytes())) is not None and att.command_seq >= 0:
             acks.append((arm_of(str(sample.key_expr)), att.command_seq, time.time_ns()))
 
-    with cluster(work / f"scale-{arms}-logs", stop) as c, open_session(c.bus()) as session:
+    with cluster(work / f"{stem}-logs", stop) as c, open_session(c.bus()) as session:
         c.start("recorder", "recorder", NS, "--out", str(out), "--force")
         c.wait_alive(session, NS, ["recorder"])
         names = [f"arm{i}" for i in range(arms)]
-        for arm in names:
-            ns = f"{NS}/{arm}"
-            c.start(f"{arm}-emulator", "emulator", ns, "--profile", "ideal")
-            c.start(
-                f"{arm}-controller",
-                "controller",
-                ns,
-                "--controller",
-                options.scale_controller,
-                "--max-rate",
-                str(options.scale_rate_hz),
-            )
-        for arm in names:
-            c.wait_alive(session, f"{NS}/{arm}", ["emulator", "controller"])
         _commands = session.declare_subscriber(f"{NS}/*/command/joint_position", on_command)
         _poses = session.declare_subscriber(f"{NS}/*/state/ee_pose", on_pose)
+        controller = ["--controller", options.scale_controller, "--max-rate", str(options.scale_rate_hz)]
         for arm in names:
-            c.start(f"{arm}-trajectory", "trajectory", f"{NS}/{arm}", "--scenario", "circle")
+            ns = f"{NS}/{arm}"
+            if composed:
+                own = ["--emulator.profile", "ideal", *prefixed("controller", controller)]
+                own += ["--trajectory.scenario", "circle"]
+                bus = ["--ns", ns, "--connect", c.endpoint]
+                c.run.start(arm, ["container", "emulator+controller+trajectory", *bus, *own])
+            else:
+                c.start(f"{arm}-emulator", "emulator", ns, "--profile", "ideal")
+                c.start(f"{arm}-controller", "controller", ns, *controller)
+        for arm in names:
+            c.wait_alive(session, f"{NS}/{arm}", ["emulator", "controller"])
+        if not composed:
+            for arm in names:
+                c.start(f"{arm}-trajectory", "trajectory", f"{NS}/{arm}", "--scenario", "circle")
         time.sleep(1.0)  # every loop running
         commands.clear()
         acks.clear()
@@ -544,6 +586,9 @@ def measure(options: BenchOptions, work: Path, stop: threading.Event, say: Calla
         hil = hil_round_trip(c, session, options)
         results["hil_rtt_us"] = _stats(hil)
         results["hil_to_bus_ratio"] = results["hil_rtt_us"]["p50"] / results["bus_rtt_us"]["p50"]
+        stage("(2) composed: the emulator a component of this process")
+        results["composed_hil_rtt_us"] = _stats(composed_round_trip(session, c.bus(), options))
+        results["composed_hil_to_bus_ratio"] = results["composed_hil_rtt_us"]["p50"] / results["bus_rtt_us"]["p50"]
         stage("(5) recorder")
         rates = []
         for rate in options.recorder_rates:
@@ -565,6 +610,14 @@ def measure(options: BenchOptions, work: Path, stop: threading.Event, say: Calla
         stage(f"(3) faithful BAORNN steps, {profile} profile")
         steps[profile] = baornn_steps(work, profile, options, stop)
     results["baornn_steps_per_s"] = {p: s["steps_per_s"] for p, s in steps.items()}
+    composed_steps = {}
+    for profile in ("ideal", "default"):
+        stage(f"(3) composed: faithful BAORNN steps, {profile} profile, every service in one process")
+        composed_steps[profile] = baornn_steps(work, profile, options, stop, compose="all")
+    results["composed_baornn_steps_per_s"] = {p: s["steps_per_s"] for p, s in composed_steps.items()}
+    results["composed_baornn_to_separate"] = (
+        results["composed_baornn_steps_per_s"]["ideal"] / results["baornn_steps_per_s"]["ideal"]
+    )
     results["baornn_motions_per_step"] = {p: s["motions_per_step"] for p, s in steps.items()}
     rtt_s = results["bus_rtt_us"]["p50"] * 1e-6
     default = PROFILES["default"]
@@ -580,24 +633,64 @@ def measure(options: BenchOptions, work: Path, stop: threading.Event, say: Calla
         replay = replay_rate(c, session, Path(steps["ideal"]["recording"]), stop)
     results["replay"] = replay
     results["replay_msgs_per_s"] = replay["msgs_per_s"]
-    stage("(7) scale")
-    scale = []
-    for arms in range(1, options.max_arms + 1):
-        r = scale_with(arms, work, stop, options)
-        scale.append(r)
-        latency = r["command_to_state_us"]
-        say(
-            f"    {arms} arms: p99 command to state {latency['p99'] if latency else float('nan'):.0f} us, "
-            f"lost {r['lost']}, {r['commands_per_s_per_arm_min']:.0f} commands/s on the slowest arm"
-        )
-        if not _running(r) or stop.is_set():
-            break
-    results["scale_runs"] = scale
-    carried = [_carried(r) for r in scale]
-    results["max_arms"] = carried.index(False) if False in carried else len(carried)
-    running = [_running(r) for r in scale]
-    results["max_arms_lossless"] = running.index(False) if False in running else len(running)
+    for composed, prefix in ((False, ""), (True, "composed_")):
+        stage("(7) scale" + (", composed: a container per arm" if composed else ""))
+        scale = []
+        for arms in range(1, options.max_arms + 1):
+            r = scale_with(arms, work, stop, options, composed)
+            scale.append(r)
+            latency = r["command_to_state_us"]
+            say(
+                f"    {arms} arms: p99 command to state {latency['p99'] if latency else float('nan'):.0f} us, "
+                f"lost {r['lost']}, {r['commands_per_s_per_arm_min']:.0f} commands/s on the slowest arm"
+            )
+            if not _running(r) or stop.is_set():
+                break
+        results[f"{prefix}scale_runs"] = scale
+        carried = [_carried(r) for r in scale]
+        results[f"{prefix}max_arms"] = carried.index(False) if False in carried else len(carried)
+        running = [_running(r) for r in scale]
+        results[f"{prefix}max_arms_lossless"] = running.index(False) if False in running else len(running)
+    stage("(8) virtual time: the rectangle, separate and composed")
+    separate, composed_run = sim_run(work, options, None, stop), sim_run(work, options, "all", stop)
+    results["sim_rectangle_s"] = {
+        "virtual": options.sim_s,
+        "up": separate["up_s"],
+        "clock": separate["clock_s"],
+        "composed_up": composed_run["up_s"],
+        "composed_clock": composed_run["clock_s"],
+    }
     return results
+
+
+def sim_run(work: Path, options: BenchOptions, compose: str | None, stop: threading.Event) -> dict[str, float]:
+    """(8) `hil up --clock sim` of `options.sim_s` virtual seconds: its whole wall time, and the clock's
+    (from its first grant to its last, from the clock's own log)."""
+    stem = "sim" + ("-composed" if compose else "")
+    record = work / f"{stem}.mcap"
+    argv = [
+        sys.executable, "-m", "hil", "up", "--clock", "sim", "--duration", f"{options.sim_s:g}",
+        "--record", str(record), "--force", "--router", _free_endpoint(),
+        *(["--compose", compose] if compose else []),
+    ]  # fmt: skip
+    started = time.perf_counter()
+    with open(work / f"{stem}.log", "wb") as log:
+        up = spawn(argv, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        while up.poll() is None:
+            if stop.wait(0.1):
+                os.killpg(up.pid, signal.SIGINT)
+                up.wait(STOP_WAIT_S)
+                raise BenchInterruptedError
+    finally:
+        if up.poll() is None:
+            os.killpg(up.pid, signal.SIGKILL)
+            up.wait()
+    wall_s = time.perf_counter() - started
+    if up.returncode != 0:
+        raise HilError(f"hil up --clock sim failed with code {up.returncode} (log: {work / stem}.log)")
+    granted = re.search(r"granted [0-9.]+ s of virtual time in ([0-9.]+) s", (work / f"{stem}.log").read_text())
+    return {"up_s": wall_s, "clock_s": float(granted.group(1)) if granted else float("nan")}
 
 
 ROWS: Final = (
@@ -613,6 +706,12 @@ ROWS: Final = (
     ("replay_msgs_per_s", "(6) replay --rate 0 (msgs/s)"),
     ("max_arms", "(7) arms at 1 kHz, zero loss, p99 < 2 ms (target >= 4)"),
     ("max_arms_lossless", "(7) arms at 1 kHz with zero loss, any latency"),
+    ("composed_hil_rtt_us", "(2) composed: command to state, the emulator in this process, p50 / p99 (us)"),
+    ("composed_hil_to_bus_ratio", "(2) composed over (1), p50 (target <= 0.5)"),
+    ("composed_baornn_steps_per_s", "(3) composed: faithful BAORNN steps/s, ideal / default"),
+    ("composed_baornn_to_separate", "(3) composed over separate, ideal (target >= 4)"),
+    ("composed_max_arms", "(7) composed: arms at 1 kHz, zero loss, p99 < 2 ms"),
+    ("sim_rectangle_s", "(8) virtual time (s): rectangle; hil up / clock separate; hil up / clock composed"),
 )
 
 

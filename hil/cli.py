@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import signal
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -170,6 +171,8 @@ def run(args: argparse.Namespace, members_args: dict[str, argparse.Namespace] | 
 
 def main(argv: Sequence[str] | None = None) -> int:
     follow_parent(os.environ.pop(PARENT_ENV, None))  # a child of `hil up` and the like ends with its launcher
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:  # inherited, as a shell starts a background job
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C and `hil up`'s stop still stop it
     argv = sys.argv[1:] if argv is None else list(argv)
     try:
         members_args = None

@@ -157,6 +157,11 @@ def interrupt(process: subprocess.Popen[str], group: bool = True, timeout_s: flo
             os.killpg(process.pid, signal.SIGKILL)
 
 
+def ignore_interrupts() -> None:
+    """For `preexec_fn`: the child starts ignoring SIGINT, as a shell starts a background job (`cmd &`)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def assert_no_process_left(mark: str | Path) -> None:
     """No process has `mark` (a path of the run) in its command line."""
     leftover = subprocess.run(["pgrep", "-f", str(mark)], capture_output=True, text=True)

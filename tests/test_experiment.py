@@ -12,7 +12,7 @@ from hil.figures import paper_figure
 from hil.keys import Keys
 from hil.recording import message_counts
 from services.controller.registry import CONTROLLERS
-from tests.conftest import assert_no_process_left, hil_command, interrupt, scaled
+from tests.conftest import assert_no_process_left, hil_command, ignore_interrupts, interrupt, scaled
 from tests.test_simtime import payloads
 
 
@@ -89,6 +89,7 @@ def test_an_interrupted_matrix_stops_every_run_and_counts_none_as_finished(tmp_p
             "--seeds", "1", "--duration", "30", "--clock", "sim", "--jobs", "2", "--out", str(out),
         ),
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+        preexec_fn=ignore_interrupts,  # as a shell starts a background job: Ctrl-C must stop it all the same
     )  # fmt: skip
     try:
         deadline = time.monotonic() + 60

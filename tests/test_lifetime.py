@@ -24,6 +24,7 @@ from tests.conftest import (
     Processes,
     free_port,
     hil_command,
+    ignore_interrupts,
     processes_with_env,
     scaled,
     wait_alive,
@@ -115,10 +116,6 @@ def test_a_process_started_under_nohup_outlives_its_terminal(router: str, proces
     assert processes.stop("nohup") == 0
 
 
-def _ignore_interrupts() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
 def test_a_run_started_as_a_background_job_still_stops_its_services(tmp_path: Path) -> None:
     """A shell starts a background job (`cmd &` in a script) ignoring SIGINT, and its children inherit
     that; SIGINT is what `hil up` stops its services with, so a service takes it whatever it inherited."""
@@ -127,7 +124,7 @@ def test_a_run_started_as_a_background_job_still_stops_its_services(tmp_path: Pa
             "up", "--clock", "sim", "--duration", "2", "--record", str(tmp_path / "run.mcap"),
             "--router", f"tcp/127.0.0.1:{free_port()}",
         ),
-        capture_output=True, text=True, timeout=scaled(120.0), preexec_fn=_ignore_interrupts,
+        capture_output=True, text=True, timeout=scaled(120.0), preexec_fn=ignore_interrupts,
     )  # fmt: skip
     assert up.returncode == 0, up.stdout + up.stderr
 
