@@ -47,6 +47,7 @@ from services.recorder.service import STANDBY, RecorderConfig, resolve_output
 from services.recorder.sink import RECORDED_METADATA, KeyStats
 
 __all__ = [
+    "COMPOSED_COMPOSE_PLAN",
     "COMPOSE_PLAN",
     "SECURE_COMPOSE_PLAN",
     "SERVICE_ORDER",
@@ -145,6 +146,10 @@ COMPOSE_PLAN: Final = Plan(
 """The plan docker-compose.yml runs: services reach the router by its service name, recordings go to ./runs
 with their summaries, each container's healthcheck reads its health file, and `HIL_DURATION=S` makes the
 trajectory stop after S seconds (docker compose substitutes it)."""
+
+COMPOSED_COMPOSE_PLAN: Final = dataclasses.replace(COMPOSE_PLAN, compose=(("emulator", "controller"),))
+"""The plan docker-compose.composed.yml runs: the same, with the emulator and the controller the
+components of one container (its service is `arm`)."""
 
 SECURE_COMPOSE_PLAN: Final = dataclasses.replace(
     COMPOSE_PLAN, router_listen="tls/0.0.0.0:7447", connect="tls/router:7447", tls="/certs"

@@ -15,12 +15,13 @@ import yaml
 from hil.keys import Keys
 from hil.recording import message_counts
 from hil.summary import joint_speed_ratio
-from hil.up import COMPOSE_PLAN, SECURE_COMPOSE_PLAN, SERVICE_ORDER, service_argv
+from hil.up import COMPOSE_PLAN, COMPOSED_COMPOSE_PLAN, SECURE_COMPOSE_PLAN, SERVICE_ORDER, container_argv, service_argv
 from tests.conftest import Processes, free_port, hil_command, scaled, wait_for_port
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
 SECURE = yaml.safe_load((ROOT / "docker-compose.secure.yml").read_text())
+COMPOSED = yaml.safe_load((ROOT / "docker-compose.composed.yml").read_text())
 
 
 STARTED = {"condition": "service_healthy"}
@@ -44,6 +45,22 @@ def test_compose_runs_the_commands_hil_up_runs() -> None:
         assert services[name].get("depends_on", {}) == STARTS_AFTER[name], name
         health = services[name]["healthcheck"]
         assert COMPOSE_PLAN.health_file is not None and COMPOSE_PLAN.health_file in health["test"][1], name
+
+
+def test_the_composed_file_runs_the_emulator_and_controller_as_one_container() -> None:
+    services = COMPOSED["services"]
+    assert list(services) == ["router", "recorder", "arm", "trajectory"]
+    (group,) = COMPOSED_COMPOSE_PLAN.compose
+    assert services["arm"]["command"] == container_argv(group, COMPOSED_COMPOSE_PLAN)
+    assert services["arm"]["depends_on"] == {"router": STARTED}
+    assert services["trajectory"]["depends_on"] == {"router": STARTED, "arm": STARTED, "recorder": STARTED}
+    for name in ("router", "recorder", "trajectory"):
+        assert services[name]["command"] == service_argv(name, COMPOSED_COMPOSE_PLAN), name
+    for name, service in services.items():  # everything else as in docker-compose.yml
+        plain = COMPOSE["services"]["controller" if name == "arm" else name]
+        assert {k: v for k, v in service.items() if k not in ("command", "depends_on")} == {
+            k: v for k, v in plain.items() if k not in ("command", "depends_on")
+        }, name
 
 
 def test_the_secure_override_runs_the_secure_plan_after_issuing_certificates() -> None:
@@ -70,6 +87,7 @@ def test_compose_file_is_valid() -> None:
     subprocess.run(["docker-compose", "-f", str(ROOT / "docker-compose.yml"), "config", "-q"], check=True)
     files = ["-f", str(ROOT / "docker-compose.yml"), "-f", str(ROOT / "docker-compose.secure.yml")]
     subprocess.run(["docker-compose", *files, "config", "-q"], check=True)
+    subprocess.run(["docker-compose", "-f", str(ROOT / "docker-compose.composed.yml"), "config", "-q"], check=True)
 
 
 def run_compose_commands(processes: Processes, tmp_path: Path, compose: dict[str, Any], scheme: str) -> None:
@@ -91,15 +109,16 @@ def run_compose_commands(processes: Processes, tmp_path: Path, compose: dict[str
     if "certs" in services:
         certs = subprocess.run(hil_command(*map(localise, services["certs"]["command"])), timeout=scaled(60))
         assert certs.returncode == 0
-    for name in SERVICE_ORDER:
+    names = [name for name in services if name != "certs"]  # in the order they start
+    for name in names:
         processes.start(name, hil_command(*(localise(a, name) for a in services[name]["command"])))
         if name == "router":
             wait_for_port(port)
     time.sleep(6.0)
-    for name in SERVICE_ORDER:  # each healthy, as its container's healthcheck reads it
+    for name in names:  # each healthy, as its container's healthcheck reads it
         age = time.time() - (tmp_path / f"{name}-health").stat().st_mtime
         assert age < 3.0, (name, age)
-    for name in reversed(SERVICE_ORDER):
+    for name in reversed(names):
         assert processes.stop(name) == 0, processes.log(name)
     [recording] = tmp_path.glob("hil-*.mcap")
     assert json.loads(recording.with_suffix(".json").read_text())["recording"] == str(recording)  # --summary
@@ -120,6 +139,10 @@ def run_compose_commands(processes: Processes, tmp_path: Path, compose: dict[str
 
 def test_compose_commands_talk_to_each_other_as_local_processes(processes: Processes, tmp_path: Path) -> None:
     run_compose_commands(processes, tmp_path, COMPOSE, "tcp")
+
+
+def test_composed_compose_commands_talk_to_each_other_as_local_processes(processes: Processes, tmp_path: Path) -> None:
+    run_compose_commands(processes, tmp_path, COMPOSED, "tcp")
 
 
 def test_secure_compose_commands_talk_to_each_other_as_local_processes(processes: Processes, tmp_path: Path) -> None:
