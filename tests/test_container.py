@@ -10,9 +10,28 @@ from pathlib import Path
 
 import pytest
 
+from hil.cli import build_parser
+from hil.container import parse_members, prefixed
 from hil.recording import message_counts
+from hil.up import Plan, service_parts
 from tests.conftest import Processes, assert_no_process_left, free_port, hil_command, scaled, wait_for_port
 from tests.test_simtime import messages
+
+
+@pytest.mark.parametrize(
+    "plan",
+    [Plan(), Plan(replay="/data/run.mcap", profile_config="/p.toml", lead_s=0.01, match="settle", duration_s=5.0)],
+    ids=["default", "replay"],
+)
+def test_a_components_flags_in_a_container_are_the_flags_it_takes_alone(plan: Plan) -> None:
+    """For every service `hil up` runs, its own flags prefixed (`hil.container.prefixed`) and parsed
+    back by the container give the very arguments `hil SERVICE` parses from them."""
+    for service in ("trajectory", "emulator", "controller", "recorder", "clock"):
+        command, bus, own = service_parts(service, plan)
+        alone = vars(build_parser(command).parse_args([command, *bus, *own]))
+        shared, parsed = parse_members([command], prefixed(command, own))
+        assert shared == []
+        assert {k: v for k, v in alone.items() if k in vars(parsed[command])} == vars(parsed[command]), service
 
 
 def recorded(record: Path) -> dict[str, list[tuple[int, int, int, bytes]]]:
