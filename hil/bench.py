@@ -312,26 +312,33 @@ def baornn_steps(
         "--router", _free_endpoint(), *(["--compose", compose] if compose else []),
     ]  # fmt: skip
     log_path = work / f"{stem}.log"
-    with open(log_path, "wb") as log:
-        up = spawn(argv, stdout=log, stderr=subprocess.STDOUT)
-    try:
-        while up.poll() is None:
-            if stop.wait(0.2):
-                os.killpg(up.pid, signal.SIGINT)  # hil up stops its own processes
-                up.wait(STOP_WAIT_S)
-                raise BenchInterruptedError
-    finally:
-        if up.poll() is None:
-            os.killpg(up.pid, signal.SIGKILL)
-            up.wait()
-    if up.returncode != 0:
-        raise HilError(f"hil up --profile {profile} failed with code {up.returncode} (log: {log_path})")
+    code = _run_up(argv, log_path, stop)
+    if code != 0:
+        raise HilError(f"hil up --profile {profile} failed with code {code} (log: {log_path})")
     summary = json.loads(record.with_suffix(".json").read_text())
     return {
         "steps_per_s": summary["iteration_rate_hz"],
         "motions_per_step": summary["motions_per_step"],
         "recording": str(record),
     }
+
+
+def _run_up(argv: list[str], log_path: Path, stop: threading.Event) -> int:
+    """A whole `hil up` to its end, its output in `log_path`; its exit code. Interrupted, it is stopped
+    as Ctrl-C stops it (it stops its own processes)."""
+    with open(log_path, "wb") as log:
+        up = spawn(argv, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        while up.poll() is None:
+            if stop.wait(0.1):
+                os.killpg(up.pid, signal.SIGINT)
+                up.wait(STOP_WAIT_S)
+                raise BenchInterruptedError
+    finally:
+        if up.poll() is None:
+            os.killpg(up.pid, signal.SIGKILL)
+            up.wait()
+    return up.returncode
 
 
 def compute_per_step(options: BenchOptions) -> dict[str, float]:
@@ -674,22 +681,12 @@ def sim_run(work: Path, options: BenchOptions, compose: str | None, stop: thread
         *(["--compose", compose] if compose else []),
     ]  # fmt: skip
     started = time.perf_counter()
-    with open(work / f"{stem}.log", "wb") as log:
-        up = spawn(argv, stdout=log, stderr=subprocess.STDOUT)
-    try:
-        while up.poll() is None:
-            if stop.wait(0.1):
-                os.killpg(up.pid, signal.SIGINT)
-                up.wait(STOP_WAIT_S)
-                raise BenchInterruptedError
-    finally:
-        if up.poll() is None:
-            os.killpg(up.pid, signal.SIGKILL)
-            up.wait()
+    log_path = work / f"{stem}.log"
+    code = _run_up(argv, log_path, stop)
     wall_s = time.perf_counter() - started
-    if up.returncode != 0:
-        raise HilError(f"hil up --clock sim failed with code {up.returncode} (log: {work / stem}.log)")
-    granted = re.search(r"granted [0-9.]+ s of virtual time in ([0-9.]+) s", (work / f"{stem}.log").read_text())
+    if code != 0:
+        raise HilError(f"hil up --clock sim failed with code {code} (log: {log_path})")
+    granted = re.search(r"granted [0-9.]+ s of virtual time in ([0-9.]+) s", log_path.read_text())
     return {"up_s": wall_s, "clock_s": float(granted.group(1)) if granted else float("nan")}
 
 

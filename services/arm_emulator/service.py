@@ -355,13 +355,13 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
             """Everything due at `now`; the next time something is."""
             nonlocal t_tick, t_tf, t_description, t_state
             motion.advance(now)
-            if state_file is not None and now >= t_state:
-                hold_position(state_file, motion.position(now))
-                t_state = now + STATE_PERIOD_NS
             if now >= t_tick:
                 sample(now)
                 pacer.ran(t_tick, now)
                 q = motion.position(now)
+                if state_file is not None and now >= t_state:  # a state it has published: where it was
+                    hold_position(state_file, q)
+                    t_state = now + STATE_PERIOD_NS
                 if tf_period and now >= t_tf:
                     clock.soon(functools.partial(publish_tf, now, q))
                     t_tf = max(t_tf + tf_period, now)
