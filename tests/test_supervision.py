@@ -134,12 +134,16 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(
         assert published is not None
         print(f"recorder killed: {published - recorded} of {published} joint states lost")
         # a standby holds the last 5 s: nothing lost; without one, the chunk in memory and the restart's
-        # time, however long they were on this machine: one run of consecutive samples, and nothing else
+        # time, however long they were on this machine: one outage, and nothing else. In its first second
+        # the new recorder may miss a few more samples while Zenoh moves its route from the router to a
+        # direct link (7 once, beside a CPU-bound process); never any later
         if standby:
             assert published == recorded
         else:
             missing = _missing_runs(record, keys.joints)
-            assert len(missing) == 1 and missing[0][1] - missing[0][0] == published - recorded, missing
+            assert sum(end - first for first, end in missing) == published - recorded, missing
+            back = missing[0][1]  # the first sample the restarted recorder received
+            assert all(first - back < 1000 for first, _ in missing[1:]), f"lost after the restart: {missing}"
     recorded_path = read_by_key(record, [keys.reference_pose, keys.truth_ee_pose, keys.joints])
     if "emulator" in killed:  # the restarted emulator held the arm where it was, from its state file
         joints = recorded_path[keys.joints]
