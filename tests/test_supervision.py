@@ -135,8 +135,8 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(
         print(f"recorder killed: {published - recorded} of {published} joint states lost")
         # a standby holds the last 5 s: nothing lost; without one, the chunk in memory and the restart's
         # time, however long they were on this machine: one outage, and nothing else. In its first second
-        # the new recorder may miss a few more samples while Zenoh moves its route from the router to a
-        # direct link (7 once, beside a CPU-bound process); never any later
+        # the new recorder may miss a few more samples, most likely while Zenoh moves its route from the
+        # router to a direct link (7 once, beside a CPU-bound process); never any later
         if standby:
             assert published == recorded
         else:
