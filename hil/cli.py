@@ -17,10 +17,7 @@ from hil.container import COMPONENTS, ComponentError, members_of, parse_members,
 from hil.errors import ConfigError, HilError
 from hil.lifetime import PARENT_ENV, follow_parent
 
-__all__ = ["COMMANDS", "SERVICES", "main"]
-
-SERVICES = COMPONENTS
-"""`hil` subcommand to the module of the service it runs, a component (`hil.container`)."""
+__all__ = ["COMMANDS", "main"]
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -90,7 +87,7 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None]]] = {
     "router": ("run a Zenoh router", lambda parser: add_bus_arguments(parser, mode="router")),
     "conformance": ("check an arm endpoint against the contract", _conformance_arguments),
     "container": ("run several components in one process, on one Zenoh session", _container_arguments),
-    **{name: (f"run the {name} process", _module_arguments(module, bus=True)) for name, module in SERVICES.items()},
+    **{name: (f"run the {name} process", _module_arguments(module, bus=True)) for name, module in COMPONENTS.items()},
 }
 """Each `hil` subcommand: its help line, and what adds its arguments."""
 

@@ -16,6 +16,7 @@ every remote one alike.
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib
 import logging
 import sys
@@ -95,33 +96,33 @@ class _Parser(argparse.ArgumentParser):
         raise ConfigError(self.prog, message)
 
 
+@functools.cache
+def _parser(name: str) -> tuple[_Parser, tuple[str, ...]]:
+    """Component `name`'s own parser, built once, and the names of its positional arguments."""
+    parser = _Parser(prog=name, add_help=False)
+    module_of(name).add_arguments(parser)
+    return parser, tuple(a.dest for a in parser._actions if not a.option_strings)
+
+
 def prefixed(name: str, argv: Sequence[str]) -> list[str]:
     """A component's own command line (as `hil NAME` takes it) as a container's flags for it:
     `--flag` becomes `--NAME.flag`, a positional argument `--NAME.DEST VALUE`."""
-    parser = _Parser(prog=name, add_help=False)
-    module_of(name).add_arguments(parser)
-    positional = [a.dest for a in parser._actions if not a.option_strings]
-    out, rest = [], list(argv)
+    parser, positional = _parser(name)
+    takes_value = {o for a in parser._actions if a.nargs != 0 for o in a.option_strings}
+    out: list[str] = []
     taken = 0
-    for token in rest:
+    wants_value = False  # the flag just written waits for its value
+    for token in argv:
         if token.startswith("--"):
             out.append(f"--{name}.{token[2:]}")
-        elif out and out[-1].startswith(f"--{name}.") and _takes_value(parser, out[-1]):
+            wants_value = "=" not in token and token in takes_value
+        elif wants_value:
             out.append(token)
+            wants_value = False
         else:
             out += [f"--{name}.{positional[taken]}", token]
             taken += 1
     return out
-
-
-def _takes_value(parser: argparse.ArgumentParser, flag: str) -> bool:
-    option = "--" + flag.split(".", 1)[1].split("=", 1)[0]
-    if "=" in flag:
-        return False
-    for action in parser._actions:
-        if option in action.option_strings:
-            return action.nargs != 0
-    return False
 
 
 def parse_members(names: Sequence[str], argv: Sequence[str]) -> tuple[list[str], dict[str, argparse.Namespace]]:
@@ -146,9 +147,7 @@ def parse_members(names: Sequence[str], argv: Sequence[str]) -> tuple[list[str],
             raise ConfigError("container", f"{token}: {prefix!r} is {what} ({SEPARATOR.join(names)})")
     parsed = {}
     for name in names:
-        parser = _Parser(prog=f"{name}", add_help=False)
-        module_of(name).add_arguments(parser)
-        positional = {a.dest for a in parser._actions if not a.option_strings}
+        parser, positional = _parser(name)
         tokens: list[str] = []
         flags = iter(own[name])
         for token in flags:  # `--DEST VALUE` of a positional argument: the value alone, in its place

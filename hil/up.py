@@ -472,12 +472,14 @@ class Run:
         log_path = self.log_dir / f"{unit}.log"
         log = open(log_path, "ab" if unit in self._argv else "wb")  # a later life's log goes on
         self._logs.append(log)
-        if argv is None:
-            group = self.units.get(unit)
-            command = container_argv(group, self.plan) if group else service_argv(unit, self.plan)
-        process = spawn(
-            [sys.executable, "-m", "hil", *(command if argv is None else argv)], stdout=log, stderr=subprocess.STDOUT
-        )
+        group = self.units.get(unit)
+        if argv is not None:
+            command = argv
+        elif group is not None:
+            command = container_argv(group, self.plan)
+        else:
+            command = service_argv(unit, self.plan)
+        process = spawn([sys.executable, "-m", "hil", *command], stdout=log, stderr=subprocess.STDOUT)
         child = Child(unit, process, log_path)
         self.children[unit] = child
         self._argv[unit] = argv
