@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import io
 import json
 import os
@@ -32,8 +33,9 @@ import numpy.typing as npt
 import zenoh
 
 from hil.bus import Attachment, BusConfig, open_session
+from hil.clock import NEVER_NS, SharedClock
 from hil.codec import MsgType, codec, header_stamp_ns
-from hil.container import prefixed
+from hil.container import Hostable, members_of, parse_members, prefixed
 from hil.echo import ping_key, pong_key
 from hil.errors import ConfigError, HilError
 from hil.keys import Keys
@@ -182,8 +184,10 @@ def round_trips(
     answers: Callable[[zenoh.Sample, int], bool],
     n: int,
     warmup: int = 50,
+    clock: SharedClock | None = None,
 ) -> Vector:
-    """Times (us) from just before `send(i)` to the sample on `answer_key` that `answers` it, one at a time."""
+    """Times (us) from just before `send(i)` to the sample on `answer_key` that `answers` it, one at a time;
+    with `clock`, waited for on that thread's shared clock, the answer taken from a channel."""
     got = threading.Event()
     expected = -1
 
@@ -191,7 +195,21 @@ def round_trips(
         if answers(sample, expected):
             got.set()
 
-    subscriber = session.declare_subscriber(answer_key, on_sample)
+    if clock is None:
+        subscriber: Any = session.declare_subscriber(answer_key, on_sample)
+        wait: Callable[[float], bool] = got.wait
+    else:
+        subscriber = session.declare_subscriber(answer_key, zenoh.handlers.FifoChannel(1024))
+
+        def drain(now: int) -> int:
+            while (sample := subscriber.try_recv()) is not None:
+                on_sample(sample)
+            return NEVER_NS
+
+        clock.share(drain)
+
+        wait = functools.partial(clock.wait_for, got)
+
     times = []
     try:
         for i in range(warmup + n):
@@ -199,12 +217,12 @@ def round_trips(
             expected = i
             t0 = time.perf_counter_ns()
             send(i)
-            if not got.wait(ROUND_TRIP_TIMEOUT_S):
+            if not wait(ROUND_TRIP_TIMEOUT_S):
                 raise HilError(f"no answer on {answer_key} within {ROUND_TRIP_TIMEOUT_S:.0f} s")
             if i >= warmup:
                 times.append((time.perf_counter_ns() - t0) * 1e-3)
     finally:
-        subscriber.undeclare()  # type: ignore[no-untyped-call]
+        subscriber.undeclare()
     return np.array(times)
 
 
@@ -258,31 +276,27 @@ def hil_round_trip(c: Cluster, session: zenoh.Session, options: BenchOptions) ->
 
 def composed_round_trip(session: zenoh.Session, bus: BusConfig, options: BenchOptions) -> Vector:
     """(2) composed: the same round trip with the emulator a component of this process, on its session
-    (`hil.container`), as a controller composed with it sees the arm."""
-    from hil.container import members_of, parse_members
+    and on this thread (`hil.container.HOSTED_BY`), as a controller composed with it sees the arm."""
 
-    ns = f"{NS}/composed-rtt"
-    bus = dataclasses.replace(bus, ns=ns)
+    bus = dataclasses.replace(bus, ns=f"{NS}/composed-rtt")
     (emulator,) = members_of(
         ["emulator"], parse_members(["emulator"], prefixed("emulator", ["--profile", "ideal"]))[1], bus
     )
+    assert isinstance(emulator.run, Hostable)
+    clock = SharedClock()
     done = threading.Event()
-    codes: list[int] = []
-    thread = threading.Thread(target=lambda: codes.append(emulator.run(session, done)), name="emulator", daemon=True)
-    thread.start()
+    guest = emulator.run.start(session, done, clock)
+    clock.share(guest.poll)
     try:
-        deadline = time.monotonic() + 20.0
-        alive = Keys(ns).alive("emulator")
-        while not [r for r in session.liveliness().get(alive, timeout=0.5) if r.ok]:
-            if time.monotonic() > deadline or not thread.is_alive():
-                raise HilError("the composed emulator did not come up")
-        return _command_round_trips(session, Keys(ns), options)
+        return _command_round_trips(session, bus.keys(), options, clock)
     finally:
         done.set()
-        thread.join(STOP_WAIT_S)
+        guest.close()
 
 
-def _command_round_trips(session: zenoh.Session, keys: Keys, options: BenchOptions) -> Vector:
+def _command_round_trips(
+    session: zenoh.Session, keys: Keys, options: BenchOptions, clock: SharedClock | None = None
+) -> Vector:
     arm = ArmSpec.from_urdf(read_urdf())
     command = SeqPublisher(session, keys.command, MsgType.JOINT_STATE)
     layout = joint_state_layout(arm.joint_names, with_velocity=False)  # as the controller sends them
@@ -296,7 +310,7 @@ def _command_round_trips(session: zenoh.Session, keys: Keys, options: BenchOptio
         att = Attachment.from_bytes(raw.to_bytes() if raw is not None else None)
         return att is not None and att.command_seq == i
 
-    return round_trips(session, send, keys.ee_pose, acknowledges, options.round_trips)
+    return round_trips(session, send, keys.ee_pose, acknowledges, options.round_trips, clock=clock)
 
 
 def baornn_steps(

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
-__all__ = ["Clock", "RealClock"]
+__all__ = ["Clock", "Loop", "RealClock", "SharedClock", "on_this_thread", "wall_clock"]
 
 
 class Clock:
@@ -51,3 +52,77 @@ class RealClock(Clock):
 
     def idle(self, stop: threading.Event, poll_s: float) -> bool:
         return stop.wait(poll_s)
+
+
+Loop = Callable[[int], int]
+"""A component's loop as a shared thread runs it: do what is due at `now_ns`; when something next is."""
+
+
+class SharedClock(RealClock):
+    """The wall clock of components that share one thread, as nodes share a ROS 2 executor's thread.
+
+    One of them runs the thread (the controller, in a container that holds the arm too); the others
+    lend it their loops (`share`), and whenever it waits on this clock, for a duration or for an event,
+    their loops run. A command then reaches the arm, and its pose the controller, with no thread
+    hand-off: a put reaches the session's own channel subscribers before it returns.
+    """
+
+    def __init__(self) -> None:
+        self._loops: tuple[Loop, ...] = ()
+
+    def share(self, loop: Loop) -> None:
+        """Run `loop` whenever the thread waits, after the loops shared before it."""
+        self._loops += (loop,)
+
+    def unshare(self, loop: Loop) -> None:
+        self._loops = tuple(f for f in self._loops if f is not loop)
+
+    def run_loops(self) -> int:
+        """Run every loop once; the earliest time one of them is next due."""
+        now = time.time_ns()
+        wake = NEVER_NS
+        for loop in self._loops:
+            wake = min(wake, loop(now))
+        return wake
+
+    def _wait(self, event: threading.Event, deadline_ns: int) -> bool:
+        while True:
+            wake = self.run_loops()
+            if event.is_set():
+                return True
+            now = time.time_ns()
+            if now >= deadline_ns:
+                return False
+            delay = min(wake, deadline_ns) - now
+            if delay > 0 and event.wait(delay * 1e-9):
+                return True
+
+    def sleep_until(self, t_ns: int, stop: threading.Event) -> bool:
+        return self._wait(stop, t_ns)
+
+    def wait_for(self, event: threading.Event, timeout_s: float) -> bool:
+        return self._wait(event, time.time_ns() + round(timeout_s * 1e9))
+
+    def idle(self, stop: threading.Event, poll_s: float) -> bool:
+        return self._wait(stop, time.time_ns() + round(poll_s * 1e9))
+
+
+NEVER_NS = 2**63 - 1
+_this_thread = threading.local()
+
+
+def wall_clock() -> RealClock:
+    """The wall clock of the calling thread: the shared one a container runs it on, or a clock of its own."""
+    clock = getattr(_this_thread, "clock", None)
+    return clock if clock is not None else RealClock()
+
+
+@contextlib.contextmanager
+def on_this_thread(clock: SharedClock) -> Iterator[SharedClock]:
+    """Make `clock` the wall clock of what runs on the calling thread until the block ends."""
+    previous = getattr(_this_thread, "clock", None)
+    _this_thread.clock = clock
+    try:
+        yield clock
+    finally:
+        _this_thread.clock = previous

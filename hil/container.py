@@ -29,12 +29,16 @@ from typing import Final, NoReturn
 import zenoh
 
 from hil.bus import BusConfig, open_session
+from hil.clock import NEVER_NS, Loop, SharedClock, on_this_thread
 from hil.errors import ConfigError, HilError
 
 __all__ = [
     "COMPONENTS",
+    "HOSTED_BY",
     "Component",
     "ComponentError",
+    "Guest",
+    "Hostable",
     "Member",
     "members_of",
     "parse_members",
@@ -56,10 +60,34 @@ COMPONENTS: Final = {
 SEPARATOR: Final = "+"
 Component = Callable[[zenoh.Session, threading.Event], int]
 """A prepared component: run it on an open session until it ends or the event is set; its exit code."""
+HOSTED_BY: Final = {"emulator": "controller"}
+"""On the wall clock, a component that runs on another's thread when one container holds both: the
+arm's loop runs whenever the controller waits (`hil.clock.SharedClock`), so a command and the pose that
+answers it cross no thread. In virtual time each keeps its own thread: the turn passes between them."""
 SWITCH_INTERVAL_S: Final = 0.0002
 """The interpreter's thread switch interval in a container of several: its components share one
 interpreter lock, and at Python's default (5 ms) a component that computes would hold a 1 kHz loop up
 for five of its periods."""
+
+
+@dataclass(frozen=True)
+class Guest:
+    """A component started on another's thread: its loop, which that thread runs, and what ends it."""
+
+    poll: Loop
+    close: Callable[[], int]
+
+
+@dataclass(frozen=True)
+class Hostable:
+    """A prepared component that can also run as a guest on another component's thread (`HOSTED_BY`)."""
+
+    run: Component
+    start: Callable[[zenoh.Session, threading.Event, SharedClock], Guest]
+    """Open it on the session, with `clock` the shared thread's: from then on its loop is shared."""
+
+    def __call__(self, session: zenoh.Session, stop: threading.Event) -> int:
+        return self.run(session, stop)
 
 
 class ComponentError(HilError):
@@ -209,16 +237,52 @@ def run_container(members: Sequence[Member], bus: BusConfig, stop: threading.Eve
 
         threading.Thread(target=pass_stop_on, name="container-stop", daemon=True).start()
 
-        def run(member: Member) -> None:
-            try:
-                codes[member.name] = member.run(session, stops[member.name])
-            except BaseException as exc:  # whatever it is, it stops the container, named
-                if not isinstance(exc, HilError):
-                    logging.getLogger(member.name).exception("failed")
-                failures.append((member.name, exc))
-                stop.set()
+        def failed(name: str, exc: BaseException) -> None:  # whatever it is, it stops the container, named
+            if not isinstance(exc, HilError):
+                logging.getLogger(name).exception("failed")
+            failures.append((name, exc))
+            stop.set()
 
-        threads = [threading.Thread(target=run, args=(m,), name=m.name, daemon=True) for m in members]
+        def guarded(name: str, clock: SharedClock, loop: Loop) -> Loop:
+            def poll(now: int) -> int:
+                if stops[name].is_set():
+                    return NEVER_NS
+                try:
+                    return loop(now)
+                except BaseException as exc:
+                    clock.unshare(poll)
+                    failed(name, exc)
+                    return NEVER_NS
+
+            return poll
+
+        def run(member: Member, guests: Sequence[Member]) -> None:
+            started: list[tuple[str, Guest]] = []
+            clock = SharedClock()
+            try:
+                for guest in guests:
+                    assert isinstance(guest.run, Hostable)
+                    opened = guest.run.start(session, stops[guest.name], clock)
+                    started.append((guest.name, opened))
+                    clock.share(guarded(guest.name, clock, opened.poll))
+                with on_this_thread(clock):
+                    codes[member.name] = member.run(session, stops[member.name])
+                    for name, _ in started:  # the host has ended: its guests run on until they are stopped
+                        clock.sleep_until(NEVER_NS, stops[name])
+            except BaseException as exc:
+                failed(guests[len(started)].name if len(started) < len(guests) else member.name, exc)
+            for name, opened in started:
+                try:
+                    codes[name] = opened.close()
+                except BaseException as exc:
+                    failed(name, exc)
+
+        hosted = hosting(members, bus)
+        threads = [
+            threading.Thread(target=run, args=(m, hosted.get(m.name, [])), name=m.name, daemon=True)
+            for m in members
+            if not any(m in guests for guests in hosted.values())
+        ]
         for thread in threads:
             thread.start()
         for thread in threads:
@@ -227,3 +291,16 @@ def run_container(members: Sequence[Member], bus: BusConfig, stop: threading.Eve
             name, exc = failures[0]
             raise ComponentError(name, exc)
         return next((code for code in (codes.get(m.name, 0) for m in members) if code), 0)
+
+
+def hosting(members: Sequence[Member], bus: BusConfig) -> dict[str, list[Member]]:
+    """The guests each component's thread runs (`HOSTED_BY`), by host name."""
+    names = {m.name for m in members}
+    hosted: dict[str, list[Member]] = {}
+    if bus.clock == "sim":
+        return hosted
+    for member in members:
+        host = HOSTED_BY.get(member.name)
+        if host in names and isinstance(member.run, Hostable):
+            hosted.setdefault(host, []).append(member)
+    return hosted

@@ -16,7 +16,7 @@ from typing import Any, Final
 import zenoh
 
 from hil.bus import Attachment, BusConfig
-from hil.clock import Clock, RealClock
+from hil.clock import Clock, wall_clock
 from hil.codec import MsgType, codec
 from hil.injection import Deliverer, Injection
 from hil.keys import Keys
@@ -325,4 +325,4 @@ def open_clock(
         if peer is not None:
             return PairClock(session, bus.ns, name, peer, stop, round(bus.sim_delay_s * 1e9))
         return SimClock(session, bus.ns, name, stop, observer)
-    return RealClock()
+    return wall_clock()

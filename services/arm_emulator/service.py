@@ -10,6 +10,7 @@ import logging
 import os
 import threading
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -19,8 +20,9 @@ import zenoh
 
 from hil import injection
 from hil.bus import Attachment, BusConfig
+from hil.clock import Clock, Loop, SharedClock
 from hil.codec import MsgType, codec
-from hil.container import Component
+from hil.container import Component, Guest, Hostable
 from hil.errors import ConfigError, DecodeError, MessageError
 from hil.injection import Deliverer, Injection
 from hil.kinematics import Kinematics
@@ -157,6 +159,25 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
 
     def run(session: zenoh.Session, stop: threading.Event) -> int:
         clock = open_clock(bus, session, NAME, stop, peer="controller")
+        poll, run_virtual, close = open_arm(session, stop, clock, hosted=False)
+        if isinstance(clock, PairClock):
+            run_virtual(clock)
+        else:
+            while not stop.is_set():
+                wake = poll(clock.now_ns())
+                clock.sleep_until(wake, arrived if profile.sensor.on_reach else stop)
+                arrived.clear()
+        return close()
+
+    def start(session: zenoh.Session, stop: threading.Event, clock: SharedClock) -> Guest:
+        poll, _, close = open_arm(session, stop, clock, hosted=True)
+        return Guest(poll, close)
+
+    def open_arm(
+        session: zenoh.Session, stop: threading.Event, clock: Clock, hosted: bool
+    ) -> tuple[Loop, Callable[[PairClock], None], Callable[[], int]]:
+        """The arm on the bus: its wall-clock loop, its virtual-time loop, and what ends it. `hosted`: on
+        a thread it shares with the controller, which runs the loop whenever it waits."""
         sim = clock if isinstance(clock, PairClock) else None
         if sim is not None and (config.inject_state.active or config.inject_commands.active):
             raise ConfigError("inject", "bus faults run on the wall clock: not with --clock sim")
@@ -186,18 +207,23 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
         pub_truth = SeqPublisher(session, keys.truth_ee_pose, MsgType.POSE_STAMPED, clock=clock)
         pub_tf = SeqPublisher(session, keys.tf, MsgType.TF, clock=clock)
         pub_description = SeqPublisher(session, keys.robot_description, MsgType.STRING, clock=clock)
-        if sim is None:
-            _subscriber = session.declare_subscriber(keys.command, on_command)
-        else:  # taken in from a channel at the clock's barrier, by the thread that runs the arm
+        channel = subscriber = None
+        if sim is None and not hosted:
+            subscriber = session.declare_subscriber(keys.command, on_command)
+        else:  # taken in from a channel, by the thread that runs the arm: at the clock's barrier, or polled
             channel = session.declare_subscriber(keys.command, zenoh.handlers.FifoChannel(COMMANDS_HELD))
 
-            def drain() -> None:
-                while (sample := channel.try_recv()) is not None:
+        def drain() -> None:
+            while channel is not None and (sample := channel.try_recv()) is not None:
+                if injected is None:
                     receive(payload_of(sample))
+                else:
+                    injected.push(payload_of(sample))
 
+        if sim is not None:
             sim.drained_by(drain)
-        _queryable = session.declare_queryable(keys.robot_description, on_description_query)
-        _alive = declare_alive(session, bus, NAME)
+        declared = (subscriber, session.declare_queryable(keys.robot_description, on_description_query))
+        alive = declare_alive(session, bus, NAME)
         a, s, c = profile.actuation, profile.sensor, profile.calibration
         log.info(
             "profile %s: latency %.2f ms (+- %.2f %s), velocity limits %s, sensor %.0f Hz (+%.1f ms), "
@@ -221,9 +247,9 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
         if sim is not None:
             sim.listen([keys.command])
             sim.join()
-        if (
-            sim is None
-        ):  # the first samples reach those already listening (in lockstep, nothing is sent before the first grant)
+        if sim is None and not hosted:
+            # the first samples reach those already listening (in lockstep, nothing is sent before the first
+            # grant; hosted, the controller has subscribed before its thread first runs the arm)
             wait_for_listeners([pub_joints, pub_pose], stop)
         started = clock.now_ns()
         t_tick = t_tf = t_description = t_state = started
@@ -380,15 +406,14 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
                 wake = min(wake, event) if event is not None else wake
             return wake
 
-        if sim is None:
-            while not stop.is_set():
-                now = clock.now_ns()
-                while inbox:
-                    accept(*inbox.popleft())
-                wake = run_due(now)
-                clock.sleep_until(wake, arrived if on_reach else stop)
-                arrived.clear()
-        else:
+        def poll(now: int) -> int:
+            """The commands that came, then everything due at `now`; when something next is."""
+            drain()
+            while inbox:
+                accept(*inbox.popleft())
+            return run_due(now)
+
+        def run_virtual(sim: PairClock) -> None:
             # Virtual time: the controller hands over the turn with the commands it sent at the time it
             # hands over; the arm runs until the controller wakes up, or until what the controller waits
             # for has been published and has had the bus delay to reach it, and hands the turn back.
@@ -434,14 +459,23 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
                 horizon = until + d + min_latency
                 while (wake := run_due(now)) < horizon:
                     now = wake
-        reporter.close()
-        log.info(
-            "stopping after %d samples, %d commands applied, %d faults", pub_joints.seq, motion.applied, faults.count
-        )
-        for name, deliverer in (("pose", pub_pose.injected), ("commands", injected)):
-            if deliverer is not None:
-                deliverer.close()  # what it still holds is lost, and its counts are final
-                log.info("bus faults on the %s: %s", name, deliverer.injector.stats)
-        return 0
 
-    return run
+        def close() -> int:
+            """Ends the arm: its last report; its declarations last until then (this closure holds them)."""
+            reporter.close()
+            _held = (declared, alive)
+            log.info(
+                "stopping after %d samples, %d commands applied, %d faults",
+                pub_joints.seq,
+                motion.applied,
+                faults.count,
+            )
+            for name, deliverer in (("pose", pub_pose.injected), ("commands", injected)):
+                if deliverer is not None:
+                    deliverer.close()  # what it still holds is lost, and its counts are final
+                    log.info("bus faults on the %s: %s", name, deliverer.injector.stats)
+            return 0
+
+        return poll, run_virtual, close
+
+    return Hostable(run, start)

@@ -21,7 +21,7 @@ import numpy as np
 import zenoh
 
 from hil.bus import Attachment, BusConfig
-from hil.clock import Clock
+from hil.clock import NEVER_NS, Clock, SharedClock
 from hil.codec import MsgType, codec, header_stamp_ns
 from hil.container import Component
 from hil.errors import ConfigError, DecodeError, MessageError
@@ -192,7 +192,23 @@ class RingNewest(Newest):
     ) -> None:
         self._clock = clock
         self._ring = session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
-        self._also = session.declare_subscriber(key, lambda s: also(*payload_of(s))) if also else None
+        self._also: object = None
+        if also is None:
+            return
+        if not isinstance(clock, SharedClock):
+            self._also = session.declare_subscriber(key, lambda s: also(*payload_of(s)))
+            return
+        # on a thread shared with the arm: taken from a channel whenever the thread waits, after the arm's
+        # loop has run, so the pose that answers a command is matched with no thread hand-off
+        channel = session.declare_subscriber(key, zenoh.handlers.FifoChannel(CHANNEL_CAPACITY))
+
+        def drain(now: int) -> int:
+            while (sample := channel.try_recv()) is not None:
+                also(*payload_of(sample))
+            return NEVER_NS
+
+        self._also = channel
+        clock.share(drain)
 
     def poll(self) -> bytes | None:
         sample = self._ring.try_recv()
