@@ -34,14 +34,14 @@ import zenoh
 
 from hil.bus import Attachment, BusConfig, open_session
 from hil.clock import NEVER_NS, SharedClock
-from hil.codec import MsgType, codec, header_stamp_ns
+from hil.codec import MsgType, codec
 from hil.container import Hostable, members_of, parse_members, prefixed
 from hil.echo import ping_key, pong_key
 from hil.errors import ConfigError, HilError
 from hil.keys import Keys
 from hil.lifetime import spawn
-from hil.messages import joint_state_layout, pose_stamped
-from hil.recording import message_counts, metadata
+from hil.messages import FaultCode, diagnostic_values, joint_state_layout, pose_stamped, stamp_ns
+from hil.recording import message_counts, metadata, read_by_key
 from hil.robot import ArmSpec, read_urdf
 from hil.runtime import SeqPublisher, stop_on_signals
 from hil.up import Plan, Run, wait_alive, wait_for_router
@@ -475,34 +475,16 @@ def scale_with(
 ) -> dict[str, Any]:
     """(7) `arms` arms, each an emulator (ideal profile, 1 kHz sensor), a controller capped at the sensor
     rate and a trajectory under its own namespace (`composed`: the three components of one container
-    per arm), all recorded by one recorder. Command to state is from a command's stamp (the controller's
-    clock, this machine's) to the arrival here of the first pose that acknowledges it."""
+    per arm), all recorded by one recorder. Command to state is each arm's own account (its diagnostics,
+    recorded): from sending a command to holding the pose that acknowledges it, as the controller waited
+    for it, over the arm's whole life; the worst arm's. Nothing else subscribes: an observer's callbacks
+    would take the cores the arms run on."""
     stem = f"scale-{arms}" + ("-composed" if composed else "")
     out = work / f"{stem}.mcap"
-    commands: list[tuple[str, int, int]] = []  # (arm, command seq, sent at: its stamp)
-    acks: list[tuple[str, int, int]] = []  # (arm, acknowledged command seq, received at)
-
-    def arm_of(key: str) -> str:
-        return key[len(NS) + 1 :].split("/", 1)[0]
-
-    def on_command(sample: zenoh.Sample) -> None:
-        raw = sample.attachment
-        att = Attachment.from_bytes(raw.to_bytes() if raw is not None else None)
-        sent = header_stamp_ns(sample.payload.to_bytes())  # the controller stamps a command as it sends it
-        if att is not None and sent is not None:
-            commands.append((arm_of(str(sample.key_expr)), att.command_seq, sent))
-
-    def on_pose(sample: zenoh.Sample) -> None:
-        raw = sample.attachment
-        if raw is not None and (att := Attachment.from_bytes(raw.to_bytes())) is not None and att.command_seq >= 0:
-            acks.append((arm_of(str(sample.key_expr)), att.command_seq, time.time_ns()))
-
     with cluster(work / f"{stem}-logs", stop) as c, open_session(c.bus()) as session:
         c.start("recorder", "recorder", NS, "--out", str(out), "--force")
         c.wait_alive(session, NS, ["recorder"])
         names = [f"arm{i}" for i in range(arms)]
-        _commands = session.declare_subscriber(f"{NS}/*/command/joint_position", on_command)
-        _poses = session.declare_subscriber(f"{NS}/*/state/ee_pose", on_pose)
         controller = ["--controller", options.scale_controller, "--max-rate", str(options.scale_rate_hz)]
         for arm in names:
             ns = f"{NS}/{arm}"
@@ -520,37 +502,56 @@ def scale_with(
             for arm in names:
                 c.start(f"{arm}-trajectory", "trajectory", f"{NS}/{arm}", "--scenario", "circle")
         time.sleep(1.0)  # every loop running
-        commands.clear()
-        acks.clear()
+        window = (time.time_ns(), time.time_ns() + round(options.scale_s * 1e9))
         pids = {name: child.process.pid for name, child in c.run.children.items()}
         cpu0 = {name: cpu_seconds(pid) for name, pid in pids.items()}
         stop.wait(options.scale_s)
         cpu = {name: _share(cpu0[name], cpu_seconds(pid), options.scale_s) for name, pid in pids.items()}
-        _commands.undeclare()  # type: ignore[no-untyped-call]
-        _poses.undeclare()  # type: ignore[no-untyped-call]
         rss = {name: rss_mib(child.process.pid) for name, child in c.run.children.items()}
         codes = c.close()
     failed = {name: code for name, code in codes.items() if code != 0}
-    sent = {(arm, seq): t for arm, seq, t in commands}
-    first_ack: dict[tuple[str, int], int] = {}
-    for arm, seq, t in acks:
-        first_ack.setdefault((arm, seq), t)
-    latency = np.array([(first_ack[k] - t) * 1e-3 for k, t in sent.items() if k in first_ack])
     recorded = metadata(out).get(RECORDED_METADATA, {})
     counts = message_counts(out)
     lost = {k: (KeyStats.published_of(v) or 0) - counts.get(k, 0) for k, v in recorded.items()}
-    per_arm = [sum(1 for a, _, _ in commands if a == arm) / options.scale_s for arm in names]
+    accounts = _arm_accounts(out, names, window)
+    p99 = [a["ack_wait_p99_s"] for a in accounts.values() if a["ack_wait_p99_s"] is not None]
+    p50 = [a["ack_wait_p50_s"] for a in accounts.values() if a["ack_wait_p50_s"] is not None]
     return {
         "arms": arms,
-        "command_to_state_us": _stats(latency) if latency.size else None,
+        "command_to_state_us": {"p50": max(p50) * 1e6, "p99": max(p99) * 1e6} if len(p99) == arms else None,
         "lost": sum(max(n, 0) for n in lost.values()),
-        "unanswered_commands": len(sent) - latency.size,
+        "unanswered_commands": sum(a["unanswered_commands"] for a in accounts.values()),
+        "deadline_misses": int(sum(a["deadline_misses"] for a in accounts.values())),
         "recorded_messages": sum(counts.values()),
-        "commands_per_s_per_arm_min": min(per_arm),
+        "commands_per_s_per_arm_min": min(a["commands_per_s"] for a in accounts.values()),
+        "per_arm": accounts,
         "rss_mib": rss,
         "cpu_percent": cpu,
         "failed": failed,
     }
+
+
+def _arm_accounts(path: Path, names: list[str], window: tuple[int, int]) -> dict[str, dict[str, Any]]:
+    """Per arm, from the recording: commands per second sent within `window` (by their stamps), and the
+    controller's and the emulator's last reports of their latencies and missed deadlines."""
+    keys = {arm: Keys(f"{NS}/{arm}") for arm in names}
+    recorded = read_by_key(path, [k for ks in keys.values() for k in (ks.command, ks.diagnostics, ks.faults)])
+    out = {}
+    for arm, k in keys.items():
+        sent = sum(1 for m in recorded[k.command] if window[0] <= stamp_ns(m.msg) < window[1])
+        last: dict[str, dict[str, float]] = {}
+        for m in sorted(recorded[k.diagnostics], key=lambda m: m.log_time_ns):
+            last.update(diagnostic_values(m.msg))
+        controller, emulator = last.get("controller", {}), last.get("emulator", {})
+        out[arm] = {
+            "commands_per_s": sent / ((window[1] - window[0]) * 1e-9),
+            "ack_wait_p50_s": controller.get("ack_wait_p50_s"),
+            "ack_wait_p99_s": controller.get("ack_wait_p99_s"),
+            "command_latency_p99_s": emulator.get("command_latency_p99_s"),
+            "deadline_misses": controller.get("deadline_misses", 0.0),
+            "unanswered_commands": sum(1 for m in recorded[k.faults] if m.msg.code == FaultCode.MEASUREMENT_TIMEOUT),
+        }
+    return out
 
 
 def _share(before: float | None, after: float | None, wall_s: float) -> float | None:
@@ -564,7 +565,12 @@ def _running(result: dict[str, Any]) -> bool:
 
 def _carried(result: dict[str, Any]) -> bool:
     latency = result["command_to_state_us"]
-    return _running(result) and latency is not None and latency["p99"] < SCALE_LATENCY_P99_US
+    return bool(
+        _running(result)
+        and not result["unanswered_commands"]
+        and latency is not None
+        and latency["p99"] < SCALE_LATENCY_P99_US
+    )
 
 
 def machine() -> dict[str, Any]:

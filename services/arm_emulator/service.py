@@ -409,8 +409,10 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
         def poll(now: int) -> int:
             """The commands that came, then everything due at `now`; when something next is."""
             drain()
-            while inbox:
-                accept(*inbox.popleft())
+            if inbox:
+                while inbox:
+                    accept(*inbox.popleft())
+                now = max(now, clock.now_ns())  # they arrived after `now` was read: it is when they act
             return run_due(now)
 
         def run_virtual(sim: PairClock) -> None:
