@@ -286,6 +286,7 @@ def composed_round_trip(session: zenoh.Session, bus: BusConfig, options: BenchOp
     clock = SharedClock()
     done = threading.Event()
     guest = emulator.run.start(session, done, clock)
+    assert guest.poll is not None
     clock.share(guest.poll)
     try:
         return _command_round_trips(session, bus.keys(), options, clock)

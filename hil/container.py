@@ -24,13 +24,14 @@ import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from types import ModuleType
-from typing import Final, NoReturn
+from typing import Final, NoReturn, TypeVar
 
 import zenoh
 
 from hil.bus import BusConfig, open_session
 from hil.clock import NEVER_NS, Loop, SharedClock, on_this_thread
 from hil.errors import ConfigError, HilError
+from hil.simtime import HostedEnd, hosting
 
 __all__ = [
     "COMPONENTS",
@@ -58,12 +59,14 @@ COMPONENTS: Final = {
 }
 """Each component's name (its `hil` subcommand) and module."""
 SEPARATOR: Final = "+"
+T = TypeVar("T")
 Component = Callable[[zenoh.Session, threading.Event], int]
 """A prepared component: run it on an open session until it ends or the event is set; its exit code."""
 HOSTED_BY: Final = {"emulator": "controller"}
-"""On the wall clock, a component that runs on another's thread when one container holds both: the
-arm's loop runs whenever the controller waits (`hil.clock.SharedClock`), so a command and the pose that
-answers it cross no thread. In virtual time each keeps its own thread: the turn passes between them."""
+"""A component that runs on another's thread when one container holds both. On the wall clock the arm's
+loop runs whenever the controller waits (`hil.clock.SharedClock`), so a command and the pose that
+answers it cross no thread; in virtual time the controller hands the arm its turn by a call
+(`hil.simtime.hosting`), not over the bus to another thread."""
 SWITCH_INTERVAL_S: Final = 0.0002
 """The interpreter's thread switch interval in a container of several: its components share one
 interpreter lock, and at Python's default (5 ms) a component that computes would hold a 1 kHz loop up
@@ -72,10 +75,13 @@ for five of its periods."""
 
 @dataclass(frozen=True)
 class Guest:
-    """A component started on another's thread: its loop, which that thread runs, and what ends it."""
+    """A component started on another's thread: what ends it, and its loop, which that thread runs (on
+    the wall clock), or its end of the control loop, which that thread's pair clock calls (in virtual
+    time)."""
 
-    poll: Loop
     close: Callable[[], int]
+    poll: Loop | None = None
+    virtual: HostedEnd | None = None
 
 
 @dataclass(frozen=True)
@@ -256,19 +262,40 @@ def run_container(members: Sequence[Member], bus: BusConfig, stop: threading.Eve
 
             return poll
 
+        def named(name: str, end: HostedEnd) -> HostedEnd:
+            """What a guest raises on its host's thread, raised as its own."""
+
+            def guard(call: Callable[[], T]) -> T:
+                try:
+                    return call()
+                except BaseException as exc:
+                    raise ComponentError(name, exc) from exc
+
+            return HostedEnd(
+                lambda t: guard(lambda: end.turn(t)),
+                lambda: guard(end.end_round),
+                lambda: guard(end.next_round),
+            )
+
         def run(member: Member, guests: Sequence[Member]) -> None:
             started: list[tuple[str, Guest]] = []
             clock = SharedClock()
+            ends: dict[str, HostedEnd] = {}
             try:
                 for guest in guests:
                     assert isinstance(guest.run, Hostable)
                     opened = guest.run.start(session, stops[guest.name], clock)
                     started.append((guest.name, opened))
-                    clock.share(guarded(guest.name, clock, opened.poll))
-                with on_this_thread(clock):
+                    if opened.poll is not None:
+                        clock.share(guarded(guest.name, clock, opened.poll))
+                    if opened.virtual is not None:
+                        ends[guest.name] = named(guest.name, opened.virtual)
+                with on_this_thread(clock), hosting(ends):
                     codes[member.name] = member.run(session, stops[member.name])
                     for name, _ in started:  # the host has ended: its guests run on until they are stopped
                         clock.sleep_until(NEVER_NS, stops[name])
+            except ComponentError as exc:  # a guest's, raised in its turn
+                failed(exc.name, exc.cause)
             except BaseException as exc:
                 failed(guests[len(started)].name if len(started) < len(guests) else member.name, exc)
             for name, opened in started:
@@ -277,7 +304,7 @@ def run_container(members: Sequence[Member], bus: BusConfig, stop: threading.Eve
                 except BaseException as exc:
                     failed(name, exc)
 
-        hosted = hosting(members, bus)
+        hosted = hosts(members)
         threads = [
             threading.Thread(target=run, args=(m, hosted.get(m.name, [])), name=m.name, daemon=True)
             for m in members
@@ -293,12 +320,10 @@ def run_container(members: Sequence[Member], bus: BusConfig, stop: threading.Eve
         return next((code for code in (codes.get(m.name, 0) for m in members) if code), 0)
 
 
-def hosting(members: Sequence[Member], bus: BusConfig) -> dict[str, list[Member]]:
+def hosts(members: Sequence[Member]) -> dict[str, list[Member]]:
     """The guests each component's thread runs (`HOSTED_BY`), by host name."""
     names = {m.name for m in members}
     hosted: dict[str, list[Member]] = {}
-    if bus.clock == "sim":
-        return hosted
     for member in members:
         host = HOSTED_BY.get(member.name)
         if host in names and isinstance(member.run, Hostable):

@@ -23,7 +23,7 @@ import logging
 import struct
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import ClassVar, Final, Protocol
 
@@ -37,12 +37,14 @@ __all__ = [
     "PAIR_WINDOW_NS",
     "SIM_EPOCH_NS",
     "Grant",
+    "HostedEnd",
     "PairClock",
     "Ready",
     "Schedule",
     "SimClock",
     "Turn",
     "grant_key",
+    "hosting",
     "participant_key",
     "ready_key",
     "turn_key",
@@ -306,11 +308,18 @@ class SimClock(Clock):
     def step(self, next_ns: int | None) -> Grant | None:
         """Report this round done, with work next due at `next_ns` (None: only on input), and take the
         next grant once its samples are all here; None when stopped or time has ended."""
+        self._report(next_ns)
+        return self._take_grant()
+
+    def _report(self, next_ns: int | None) -> None:
         with self._lock:
             if self.grant is not None and not self._observer:
                 self._next_ns = next_ns
                 self._reported = self.grant.round
                 self._send_ready()
+
+    def _take_grant(self) -> Grant | None:
+        with self._lock:
             warned = time.monotonic() + BARRIER_WARN_S
             while True:
                 if self._stop.is_set():
@@ -431,6 +440,8 @@ class PairClock(SimClock):
         self._turn_sub = session.declare_subscriber(turn_key(ns, name), zenoh.handlers.FifoChannel(TURNS_HELD))
         self._own_key = turn_key(ns, name)
         self._soon: list[Callable[[], None]] = []
+        self._peer = _hosted.ends.get(peer) if hasattr(_hosted, "ends") else None
+        """The other end, when this thread runs it too (`hosting`): a hand-over is then a call."""
         threading.Thread(target=self._wake_when_stopped, name=f"{name}-stop", daemon=True).start()
 
     def _wake_when_stopped(self) -> None:
@@ -455,10 +466,33 @@ class PairClock(SimClock):
         self._soon.clear()
 
     def _end_round(self) -> bool:
-        """Report the round done once this end has run all of it; False when time has ended."""
+        """Report the round done once this end has run all of it; False when time has ended. A hosted
+        other end has run all of it too, and takes the next grant with this one."""
         assert self.grant is not None
+        if self._peer is not None:
+            self._peer.end_round()
         self._publish_soon()  # every sample of a round is published within it
-        return self.step(self.grant.t_ns + PAIR_WINDOW_NS) is not None
+        ended = self.step(self.grant.t_ns + PAIR_WINDOW_NS) is None
+        if self._peer is not None:
+            self._peer.next_round()
+        return not ended
+
+    def hosted(self, turn: Callable[[Turn], Turn | None], ready: Callable[[], object]) -> HostedEnd:
+        """The arm's end as the controller's thread runs it: `turn` for each turn; `ready` waits until
+        the arm is set up (it has taken the first grant)."""
+
+        def end_round() -> None:
+            ready()
+            if self._begin() is not None:
+                assert self.grant is not None
+                self._publish_soon()
+                self._report(self.grant.t_ns + PAIR_WINDOW_NS)
+
+        def next_round() -> None:
+            ready()
+            self._take_grant()
+
+        return HostedEnd(turn, end_round, next_round)
 
     def _hand_over(self, until_ns: int = 0) -> None:
         assert self.grant is not None
@@ -473,7 +507,12 @@ class PairClock(SimClock):
         payload = self._turn_sub.recv().payload.to_bytes()
         if not payload:
             return None
-        turn = Turn.decode(payload)
+        return self.take(Turn.decode(payload))
+
+    def take(self, turn: Turn) -> Turn | None:
+        """Take `turn` from the other end, once every sample it counts has come; None when stopped."""
+        if self._begin() is None:
+            return None
         with self._lock:
             while self._missing(turn.published):  # they came before it on the same link: rarely waits
                 if self._stop.is_set():
@@ -504,8 +543,16 @@ class PairClock(SimClock):
                 if not self._end_round():
                     return True
                 continue
-            self._hand_over(min(deadline_ns, self.grant.t_ns))
-            if self._take_over() is None:
+            until = min(deadline_ns, self.grant.t_ns)
+            if self._peer is None:
+                self._hand_over(until)
+                if self._take_over() is None:
+                    return True
+                continue
+            turn = Turn(self.grant.round, self.local_ns, self._published(), until, self.acknowledged)
+            self._publish_soon()
+            back = self._peer.turn(turn)  # the arm runs its turn on this thread
+            if back is None or self.take(back) is None:
                 return True
         return False
 
@@ -540,3 +587,37 @@ class PairClock(SimClock):
         """Hand the turn back, having run up to `t_ns`."""
         self.local_ns = t_ns
         self._hand_over()
+
+    def hand_back(self, t_ns: int) -> Turn:
+        """Hosted: the turn to hand back, having run up to `t_ns` (what `give_turn` sends)."""
+        assert self.grant is not None
+        self.local_ns = t_ns
+        turn = Turn(self.grant.round, self.local_ns, self._published())
+        self._publish_soon()
+        return turn
+
+
+@dataclass(frozen=True)
+class HostedEnd:
+    """The arm's end of the control loop, run on the controller's thread (`PairClock.hosted`)."""
+
+    turn: Callable[[Turn], Turn | None]
+    """Take the controller's turn, run, and give the one it hands back; None when stopped."""
+    end_round: Callable[[], None]
+    """Report the round done: the controller has run all of it, so the arm has too."""
+    next_round: Callable[[], None]
+    """Take the next grant, once the controller has taken it."""
+
+
+_hosted = threading.local()
+
+
+@contextlib.contextmanager
+def hosting(ends: dict[str, HostedEnd]) -> Iterator[None]:
+    """Within the block, a pair clock opened on this thread whose peer is in `ends` calls it directly."""
+    previous = getattr(_hosted, "ends", {})
+    _hosted.ends = {**previous, **ends}
+    try:
+        yield
+    finally:
+        _hosted.ends = previous

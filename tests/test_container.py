@@ -94,11 +94,13 @@ def test_a_bad_composition_is_one_error_line_and_starts_nothing(tmp_path: Path, 
     assert_no_process_left(str(port))
 
 
+@pytest.mark.parametrize("spec", ["emulator+recorder", "controller+emulator+recorder"])
 def test_a_component_that_fails_stops_its_container_named_and_the_recorder_finalises(
-    tmp_path: Path, processes: Processes
+    tmp_path: Path, processes: Processes, spec: str
 ) -> None:
     """The emulator loses its state file's folder mid-run: the container stops with one line naming it,
-    and the recorder beside it closes a recording that holds what it received."""
+    and the recorder beside it closes a recording that holds what it received. Beside the controller the
+    emulator runs on the controller's thread (`HOSTED_BY`): what it raises there is still its own."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     processes.start("router", hil_command("router", "--listen", endpoint))
@@ -109,7 +111,7 @@ def test_a_component_that_fails_stops_its_container_named_and_the_recorder_final
     container = processes.start(
         "container",
         hil_command(
-            "container", "emulator+recorder", "--connect", endpoint,
+            "container", spec, "--connect", endpoint,
             "--emulator.state-file", str(state), "--recorder.out", str(record),
         ),
     )  # fmt: skip

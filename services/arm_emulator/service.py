@@ -92,6 +92,19 @@ def config_from_args(args: argparse.Namespace) -> EmulatorConfig:
     )
 
 
+@dataclass(frozen=True)
+class _Arm:
+    """The arm, open on the bus: its loops (one per clock), and what ends it."""
+
+    poll: Loop
+    """On the wall clock: the commands that came, then everything due at a time; when something next is."""
+    run_virtual: Callable[[PairClock], None]
+    """In virtual time, on a thread of its own: every turn until time ends."""
+    hosted_turn: Callable[[Turn], Turn | None]
+    """In virtual time, on the controller's thread: one turn, taken and handed back by a call."""
+    close: Callable[[], int]
+
+
 COMMANDS_HELD = 65_536
 """Commands a virtual-time channel holds until taken in: far more than a controller sends per turn."""
 STATE_PERIOD_NS = 20_000_000
@@ -159,23 +172,50 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
 
     def run(session: zenoh.Session, stop: threading.Event) -> int:
         clock = open_clock(bus, session, NAME, stop, peer="controller")
-        poll, run_virtual, close = open_arm(session, stop, clock, hosted=False)
+        arm = open_arm(session, stop, clock, hosted=False)
         if isinstance(clock, PairClock):
-            run_virtual(clock)
+            arm.run_virtual(clock)
         else:
             while not stop.is_set():
-                wake = poll(clock.now_ns())
+                wake = arm.poll(clock.now_ns())
                 clock.sleep_until(wake, arrived if profile.sensor.on_reach else stop)
                 arrived.clear()
-        return close()
+        return arm.close()
 
-    def start(session: zenoh.Session, stop: threading.Event, clock: SharedClock) -> Guest:
-        poll, _, close = open_arm(session, stop, clock, hosted=True)
-        return Guest(poll, close)
+    def start(session: zenoh.Session, stop: threading.Event, shared: SharedClock) -> Guest:
+        """The arm on the controller's thread: on the wall clock its loop runs whenever the controller
+        waits; in virtual time the controller's turn is a call. Its setup waits for the first grant of
+        virtual time, which comes once the controller has joined too: it runs on a thread of its own."""
+        clock = shared if bus.clock != "sim" else open_clock(bus, session, NAME, stop, peer="controller")
+        if not isinstance(clock, PairClock):
+            arm = open_arm(session, stop, clock, hosted=True)
+            return Guest(arm.close, poll=arm.poll)
+        opened: list[_Arm | BaseException] = []
+        ready = threading.Event()
 
-    def open_arm(
-        session: zenoh.Session, stop: threading.Event, clock: Clock, hosted: bool
-    ) -> tuple[Loop, Callable[[PairClock], None], Callable[[], int]]:
+        def setup() -> None:
+            try:
+                opened.append(open_arm(session, stop, clock, hosted=True))
+            except BaseException as exc:  # raised on the controller's thread, at its first turn
+                opened.append(exc)
+            finally:
+                ready.set()
+
+        threading.Thread(target=setup, name=f"{NAME}-setup", daemon=True).start()
+
+        def opened_arm() -> _Arm:
+            ready.wait()
+            if isinstance(opened[0], BaseException):
+                raise opened[0]
+            return opened[0]
+
+        def close() -> int:
+            ready.wait()
+            return opened_arm().close() if not isinstance(opened[0], BaseException) else 1
+
+        return Guest(close, virtual=clock.hosted(lambda turn: opened_arm().hosted_turn(turn), opened_arm))
+
+    def open_arm(session: zenoh.Session, stop: threading.Event, clock: Clock, hosted: bool) -> _Arm:
         """The arm on the bus: its wall-clock loop, its virtual-time loop, and what ends it. `hosted`: on
         a thread it shares with the controller, which runs the loop whenever it waits."""
         sim = clock if isinstance(clock, PairClock) else None
@@ -415,52 +455,73 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
                 now = max(now, clock.now_ns())  # they arrived after `now` was read: it is when they act
             return run_due(now)
 
+        # Virtual time: the controller hands over the turn with the commands it sent at the time it hands
+        # over; the arm runs until the controller wakes up, or until what the controller waits for has
+        # been published and has had the bus delay to reach it, and hands the turn back.
+        d = sim.delay_ns if sim is not None else 0
+        min_latency = motion.min_latency_ns()
+        at = [started, 0]  # where the arm has run to, and the commands it has accepted
+
+        def waited_for(turn: Turn, latest: int) -> int | None:
+            """When the first sample the controller waits for was published after what it has seen, if
+            one was: the pose acknowledging the latest command, or (not `turn.on_ack`) a joint state."""
+            seen = turn.t_ns - d
+            if turn.on_ack:
+                return acked[1] if latest >= 0 and acked[0] == latest and acked[1] > seen else None
+            unseen = None
+            for t in reversed(state_times):  # from the newest: only the few not seen yet are looked at
+                if t <= seen:
+                    break
+                unseen = t
+            return unseen
+
+        def run_turn(sim: PairClock, turn: Turn) -> int:
+            """The arm's part of the controller's turn; the time it runs to before handing back."""
+            now, accepted = at
+            arrival = turn.t_ns + d  # every command was sent at the turn's time
+            if accepted < sim.visible(keys.command):
+                while (wake := run_due(now)) <= arrival:
+                    now = wake
+            while accepted < sim.visible(keys.command):
+                _, payload, attachment = inbox.popleft()
+                accept(arrival, payload, attachment)
+                accepted += 1
+            latest = motion.reached_at()[0]
+            until = turn.until_ns
+            while True:  # what the controller can see when it wakes up: published `d` before
+                wake = run_due(now)
+                if (published := waited_for(turn, latest)) is not None:
+                    until = min(until, published + d)
+                if wake > until - d:
+                    break
+                now = wake
+            at[:] = [now, accepted]
+            return until
+
+        def run_ahead(until: int) -> None:
+            """Until the earliest a command sent from now on could move the arm, its state does not depend
+            on what the controller does next: run it while the controller computes."""
+            now = at[0]
+            horizon = until + d + min_latency
+            while (wake := run_due(now)) < horizon:
+                now = wake
+            at[0] = now
+
         def run_virtual(sim: PairClock) -> None:
-            # Virtual time: the controller hands over the turn with the commands it sent at the time it
-            # hands over; the arm runs until the controller wakes up, or until what the controller waits
-            # for has been published and has had the bus delay to reach it, and hands the turn back.
-            d = sim.delay_ns
-
-            def waited_for(turn: Turn, latest: int) -> int | None:
-                """When the first sample the controller waits for was published after what it has seen, if
-                one was: the pose acknowledging the latest command, or (not `turn.on_ack`) a joint state."""
-                seen = turn.t_ns - d
-                if turn.on_ack:
-                    return acked[1] if latest >= 0 and acked[0] == latest and acked[1] > seen else None
-                unseen = None
-                for t in reversed(state_times):  # from the newest: only the few not seen yet are looked at
-                    if t <= seen:
-                        break
-                    unseen = t
-                return unseen
-
-            now = started
-            accepted = 0
-            min_latency = motion.min_latency_ns()
             while (turn := sim.take_turn()) is not None:
-                arrival = turn.t_ns + d  # every command was sent at the turn's time
-                if accepted < sim.visible(keys.command):
-                    while (wake := run_due(now)) <= arrival:
-                        now = wake
-                while accepted < sim.visible(keys.command):
-                    _, payload, attachment = inbox.popleft()
-                    accept(arrival, payload, attachment)
-                    accepted += 1
-                latest = motion.reached_at()[0]
-                until = turn.until_ns
-                while True:  # what the controller can see when it wakes up: published `d` before
-                    wake = run_due(now)
-                    if (published := waited_for(turn, latest)) is not None:
-                        until = min(until, published + d)
-                    if wake > until - d:
-                        break
-                    now = wake
+                until = run_turn(sim, turn)
                 sim.give_turn(until)  # which publishes what `soon` held: the truth and TF, read by no one in the loop
-                # Until the earliest a command sent from now on could move the arm, its state does not
-                # depend on what the controller does next: run it while the controller computes.
-                horizon = until + d + min_latency
-                while (wake := run_due(now)) < horizon:
-                    now = wake
+                run_ahead(until)
+
+        def hosted_turn(turn: Turn) -> Turn | None:
+            """The same, on the controller's thread: the turn is handed over and back by a call."""
+            assert sim is not None
+            if (taken := sim.take(turn)) is None:
+                return None
+            until = run_turn(sim, taken)
+            back = sim.hand_back(until)
+            run_ahead(until)
+            return back
 
         def close() -> int:
             """Ends the arm: its last report; its declarations last until then (this closure holds them)."""
@@ -478,6 +539,6 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
                     log.info("bus faults on the %s: %s", name, deliverer.injector.stats)
             return 0
 
-        return poll, run_virtual, close
+        return _Arm(poll, run_virtual, hosted_turn, close)
 
     return Hostable(run, start)

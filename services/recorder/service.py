@@ -35,6 +35,9 @@ DRAIN_PERIOD_S = 0.005
 SWITCH_INTERVAL_S = 0.0005
 """The interpreter's thread switch interval: Zenoh's threads wait at most this long for the writing thread
 to let a sample's callback run, so the recorder never holds the router up for long."""
+SAMPLES_HELD = 1 << 20
+"""Samples a virtual-time subscription's channel holds until the barrier takes them in: a round's worth
+of every key at the rates the arm publishes, many times over (a full channel holds up the publisher)."""
 
 
 @dataclass(frozen=True)
@@ -153,13 +156,22 @@ def prepare(config: RecorderConfig, bus: BusConfig) -> Component:
         def receive(sample: zenoh.Sample) -> None:
             # Zenoh's thread: stamp the receipt and hand the bytes over, nothing more
             raw, key = sample.attachment, str(sample.key_expr)
-            if sim is None:
-                inbox.append((clock.now_ns(), key, sample.payload.to_bytes(), raw.to_bytes() if raw else None))
-            else:  # the log time comes with the sample
-                by_key[key].append((0, key, sample.payload.to_bytes(), raw.to_bytes() if raw else None))
-                sim.received(key)
+            inbox.append((clock.now_ns(), key, sample.payload.to_bytes(), raw.to_bytes() if raw else None))
 
-        _subscribers = [session.declare_subscriber(k, receive) for k in subscriptions]
+        if sim is None:
+            _subscribers = [session.declare_subscriber(k, receive) for k in subscriptions]
+        else:  # held in channels until the clock's barrier takes them in, on the recorder's thread: no
+            # Python runs on the bus's threads per sample (in a container it would wait for the others')
+            channels = [session.declare_subscriber(k, zenoh.handlers.FifoChannel(SAMPLES_HELD)) for k in subscriptions]
+
+            def drain() -> None:
+                for channel in channels:
+                    while (sample := channel.try_recv()) is not None:
+                        raw, key = sample.attachment, str(sample.key_expr)  # the log time comes with the sample
+                        by_key[key].append((0, key, sample.payload.to_bytes(), raw.to_bytes() if raw else None))
+                        sim.received(key)
+
+            sim.drained_by(drain)
         if config.standby:
             standby = session.liveliness().declare_token(keys.alive(STANDBY))
             log.info("standing by, holding the last %.1f s, to record into %s", config.standby_window_s, path)
