@@ -54,6 +54,9 @@ __all__ = ["BenchOptions", "add_arguments", "run"]
 NS: Final = "bench"
 IDENTITY: Final = np.array([0.0, 0.0, 0.0, 1.0])
 ROUND_TRIP_TIMEOUT_S: Final = 1.0
+PAIR: Final = "controller+emulator"
+"""The control loop composed: the controller and the arm on one thread (`hil.container.HOSTED_BY`), the
+recorder and the trajectory in processes of their own."""
 SCALE_LATENCY_P99_US: Final = 2000.0
 """Scale: an arm counts as carried while the p99 command-to-state time stays under this."""
 IN_FLIGHT_S: Final = 0.5
@@ -319,7 +322,7 @@ def baornn_steps(
 ) -> dict[str, Any]:
     """(3) The faithful controller in a whole `hil up` run (`compose`: its services in containers):
     steps per second and motions per step."""
-    stem = f"steps-{profile}" + ("-composed" if compose else "")
+    stem = f"steps-{profile}" + (f"-{compose.replace('+', '-')}" if compose else "")
     record = work / f"{stem}.mcap"
     argv = [
         sys.executable, "-m", "hil", "up", "--controller", "baornn", "--profile", profile,
@@ -640,9 +643,13 @@ def measure(options: BenchOptions, work: Path, stop: threading.Event, say: Calla
     results["baornn_steps_per_s"] = {p: s["steps_per_s"] for p, s in steps.items()}
     composed_steps = {}
     for profile in ("ideal", "default"):
-        stage(f"(3) composed: faithful BAORNN steps, {profile} profile, every service in one process")
-        composed_steps[profile] = baornn_steps(work, profile, options, stop, compose="all")
+        stage(f"(3) composed: faithful BAORNN steps, {profile} profile, the controller and the arm one container")
+        composed_steps[profile] = baornn_steps(work, profile, options, stop, compose=PAIR)
     results["composed_baornn_steps_per_s"] = {p: s["steps_per_s"] for p, s in composed_steps.items()}
+    stage("(3) composed: faithful BAORNN steps, ideal profile, every service in one process")
+    results["composed_all_baornn_steps_per_s"] = baornn_steps(work, "ideal", options, stop, compose="all")[
+        "steps_per_s"
+    ]
     results["composed_baornn_to_separate"] = (
         results["composed_baornn_steps_per_s"]["ideal"] / results["baornn_steps_per_s"]["ideal"]
     )
@@ -681,12 +688,15 @@ def measure(options: BenchOptions, work: Path, stop: threading.Event, say: Calla
         results[f"{prefix}max_arms_lossless"] = running.index(False) if False in running else len(running)
     stage("(8) virtual time: the rectangle, separate and composed")
     separate, composed_run = sim_run(work, options, None, stop), sim_run(work, options, "all", stop)
+    pair = sim_run(work, options, PAIR, stop)
     results["sim_rectangle_s"] = {
         "virtual": options.sim_s,
         "up": separate["up_s"],
         "clock": separate["clock_s"],
         "composed_up": composed_run["up_s"],
         "composed_clock": composed_run["clock_s"],
+        "composed_pair_up": pair["up_s"],
+        "composed_pair_clock": pair["clock_s"],
     }
     return results
 
@@ -694,7 +704,7 @@ def measure(options: BenchOptions, work: Path, stop: threading.Event, say: Calla
 def sim_run(work: Path, options: BenchOptions, compose: str | None, stop: threading.Event) -> dict[str, float]:
     """(8) `hil up --clock sim` of `options.sim_s` virtual seconds: its whole wall time, and the clock's
     (from its first grant to its last, from the clock's own log)."""
-    stem = "sim" + ("-composed" if compose else "")
+    stem = "sim" + (f"-{compose.replace('+', '-')}" if compose else "")
     record = work / f"{stem}.mcap"
     argv = [
         sys.executable, "-m", "hil", "up", "--clock", "sim", "--duration", f"{options.sim_s:g}",
@@ -726,10 +736,14 @@ ROWS: Final = (
     ("max_arms_lossless", "(7) arms at 1 kHz with zero loss, any latency"),
     ("composed_hil_rtt_us", "(2) composed: command to state, the emulator in this process, p50 / p99 (us)"),
     ("composed_hil_to_bus_ratio", "(2) composed over (1), p50 (target <= 0.5)"),
-    ("composed_baornn_steps_per_s", "(3) composed: faithful BAORNN steps/s, ideal / default"),
+    ("composed_baornn_steps_per_s", "(3) composed controller+emulator: faithful BAORNN steps/s, ideal / default"),
+    ("composed_all_baornn_steps_per_s", "(3) composed all: faithful BAORNN steps/s, ideal"),
     ("composed_baornn_to_separate", "(3) composed over separate, ideal (target >= 4)"),
     ("composed_max_arms", "(7) composed: arms at 1 kHz, zero loss, p99 < 2 ms"),
-    ("sim_rectangle_s", "(8) virtual time (s): rectangle; hil up / clock separate; hil up / clock composed"),
+    (
+        "sim_rectangle_s",
+        "(8) virtual time (s): rectangle; hil up / clock separate, composed all, composed controller+emulator",
+    ),
 )
 
 

@@ -36,7 +36,7 @@ def test_the_quick_bench_measures_every_figure(processes: Processes, tmp_path: P
     assert r["replay"]["received"] == r["replay"]["messages"] > 0
     assert r["replay_msgs_per_s"] > 0
     (scale,) = r["scale_runs"]
-    assert scale["lost"] == 0 and scale["failed"] == {}
+    assert scale["lost"] == 0 and scale["failed"] == {} and set(scale["per_arm"]) == {"arm0"}
     assert 0 < scale["commands_per_s_per_arm_min"] <= 1000 * 1.05  # the controller's --max-rate holds
     assert r["max_arms"] in (0, 1)
     # composed: the same measurements with the services as components, beside the separate ones
@@ -45,11 +45,13 @@ def test_the_quick_bench_measures_every_figure(processes: Processes, tmp_path: P
     )
     assert r["composed_hil_to_bus_ratio"] == r["composed_hil_rtt_us"]["p50"] / r["bus_rtt_us"]["p50"]
     assert set(r["composed_baornn_steps_per_s"]) == {"ideal", "default"}
-    assert all(v > 0 for v in r["composed_baornn_steps_per_s"].values())
+    assert all(v > 0 for v in r["composed_baornn_steps_per_s"].values()) and r["composed_all_baornn_steps_per_s"] > 0
     (scale,) = r["composed_scale_runs"]
     assert scale["lost"] == 0 and scale["failed"] == {} and r["composed_max_arms"] in (0, 1)
     sim = r["sim_rectangle_s"]
-    assert sim["virtual"] == 3.0 and 0 < sim["clock"] < sim["up"] and 0 < sim["composed_clock"] < sim["composed_up"]
+    assert sim["virtual"] == 3.0 and all(
+        0 < sim[f"{k}clock"] < sim[f"{k}up"] for k in ("", "composed_", "composed_pair_")
+    )
     assert "| (1) bare Zenoh round trip" in processes.log("bench")
 
 
