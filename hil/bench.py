@@ -334,9 +334,13 @@ def baornn_steps(
     if code != 0:
         raise HilError(f"hil up --profile {profile} failed with code {code} (log: {log_path})")
     summary = json.loads(record.with_suffix(".json").read_text())
+    realtime = summary.get("realtime") or {}
     return {
         "steps_per_s": summary["iteration_rate_hz"],
         "motions_per_step": summary["motions_per_step"],
+        "command_latency_us": {  # as the emulator measured it: a command's stamp to its acknowledgement
+            q: realtime[f"command_latency_{q}_s"] * 1e6 for q in ("p50", "p99") if f"command_latency_{q}_s" in realtime
+        },
         "recording": str(record),
     }
 
@@ -646,6 +650,8 @@ def measure(options: BenchOptions, work: Path, stop: threading.Event, say: Calla
         stage(f"(3) composed: faithful BAORNN steps, {profile} profile, the controller and the arm one container")
         composed_steps[profile] = baornn_steps(work, profile, options, stop, compose=PAIR)
     results["composed_baornn_steps_per_s"] = {p: s["steps_per_s"] for p, s in composed_steps.items()}
+    results["command_latency_us"] = {p: s["command_latency_us"] for p, s in steps.items()}
+    results["composed_command_latency_us"] = {p: s["command_latency_us"] for p, s in composed_steps.items()}
     stage("(3) composed: faithful BAORNN steps, ideal profile, every service in one process")
     results["composed_all_baornn_steps_per_s"] = baornn_steps(work, "ideal", options, stop, compose="all")[
         "steps_per_s"
@@ -739,6 +745,7 @@ ROWS: Final = (
     ("composed_baornn_steps_per_s", "(3) composed controller+emulator: faithful BAORNN steps/s, ideal / default"),
     ("composed_all_baornn_steps_per_s", "(3) composed all: faithful BAORNN steps/s, ideal"),
     ("composed_baornn_to_separate", "(3) composed over separate, ideal (target >= 4)"),
+    ("composed_command_latency_us", "(3) composed: command to acknowledgement in that run, ideal / default (us)"),
     ("composed_max_arms", "(7) composed: arms at 1 kHz, zero loss, p99 < 2 ms"),
     (
         "sim_rectangle_s",
@@ -751,7 +758,7 @@ def _value(v: Any) -> str:
     if isinstance(v, dict) and "p50" in v:
         return f"{v['p50']:.0f} / {v['p99']:.0f}"
     if isinstance(v, dict):
-        return " / ".join(f"{x:.3g}" if isinstance(x, float) else str(x) for x in v.values())
+        return " / ".join(_value(x) for x in v.values())
     if isinstance(v, float):
         return f"{v:.3g}"
     return str(v)

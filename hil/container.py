@@ -11,6 +11,12 @@ takes alone, prefixed with its name (`--emulator.profile ideal`, `--replay.recor
 positional argument); the bus flags are the container's, shared by all. The key expressions and the
 bytes on the wire do not change: Zenoh delivers a put to the subscribers of its own session and to
 every remote one alike.
+
+Each component runs on a thread of its own, except the emulator beside the controller (`HOSTED_BY`):
+it runs on the controller's thread, so that the control loop crosses no thread per probe. On the wall
+clock its loop runs whenever the controller waits (`hil.clock.SharedClock`); in virtual time the
+controller hands it the turn by a call (`hil.simtime.hosting`). Either way it publishes every sample as
+it does alone.
 """
 
 from __future__ import annotations
