@@ -69,6 +69,18 @@ class SharedClock(RealClock):
 
     def __init__(self) -> None:
         self._loops: tuple[Loop, ...] = ()
+        self._soon: list[Callable[[], None]] = []
+
+    def soon(self, publish: Callable[[], None]) -> None:
+        """Held until the thread next waits with nothing to do: the pose that answers a command is not
+        held up by the samples no one in the loop reads."""
+        self._soon.append(publish)
+
+    def _publish_soon(self) -> None:
+        while self._soon:
+            held, self._soon = self._soon, []
+            for publish in held:
+                publish()
 
     def share(self, loop: Loop) -> None:
         """Run `loop` whenever the thread waits, after the loops shared before it."""
@@ -86,10 +98,12 @@ class SharedClock(RealClock):
         return wake
 
     def _wait(self, event: threading.Event, deadline_ns: int) -> bool:
+        self._publish_soon()  # what the last wait's loops held: the thread has done its work since
         while True:
             wake = self.run_loops()
             if event.is_set():
                 return True
+            self._publish_soon()
             now = time.time_ns()
             if now >= deadline_ns:
                 return False
