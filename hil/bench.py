@@ -288,7 +288,8 @@ def composed_round_trip(session: zenoh.Session, bus: BusConfig, options: BenchOp
     assert isinstance(emulator.run, Hostable)
     clock = SharedClock()
     done = threading.Event()
-    guest = emulator.run.start(session, done, clock)
+    failures: list[BaseException] = []
+    guest = emulator.run.start(session, done, clock, failures.append)
     assert guest.poll is not None
     clock.share(guest.poll)
     try:

@@ -95,8 +95,9 @@ class Hostable:
     """A prepared component that can also run as a guest on another component's thread (`HOSTED_BY`)."""
 
     run: Component
-    start: Callable[[zenoh.Session, threading.Event, SharedClock], Guest]
-    """Open it on the session, with `clock` the shared thread's: from then on its loop is shared."""
+    start: Callable[[zenoh.Session, threading.Event, SharedClock, Callable[[BaseException], None]], Guest]
+    """Open it on the session, with the shared thread's clock: from then on its loop is shared. What it
+    raises later off that thread (setting itself up) it hands to the last argument."""
 
     def __call__(self, session: zenoh.Session, stop: threading.Event) -> int:
         return self.run(session, stop)
@@ -290,7 +291,7 @@ def run_container(members: Sequence[Member], bus: BusConfig, stop: threading.Eve
             try:
                 for guest in guests:
                     assert isinstance(guest.run, Hostable)
-                    opened = guest.run.start(session, stops[guest.name], clock)
+                    opened = guest.run.start(session, stops[guest.name], clock, functools.partial(failed, guest.name))
                     started.append((guest.name, opened))
                     if opened.poll is not None:
                         clock.share(guarded(guest.name, clock, opened.poll))

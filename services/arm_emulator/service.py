@@ -150,6 +150,13 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
     if held is not None:
         log.info("holding the arm where it was: %s", np.array2string(held, precision=4))
     motion = Motion(arm, np.zeros(arm.dof) if held is None else held, profile.actuation, rng)
+    if bus.clock == "sim" and (config.inject_state.active or config.inject_commands.active):
+        raise ConfigError("inject", "bus faults run on the wall clock: not with --clock sim")
+    if bus.clock == "sim" and round(bus.sim_delay_s * 1e9) == 0 and motion.min_latency_ns() == 0:
+        raise ConfigError(
+            "sim_delay", f"the {profile.name} profile has no actuation latency: with no bus delay either, "
+            "a probe would take no virtual time (give --sim-delay above 0)"
+        )  # fmt: skip
     sensor = PoseSensor(profile.sensor, rng)
     keys = bus.keys()
     command_in = joint_state_layout(arm.joint_names, with_velocity=False)  # as controllers send them: read in place
@@ -182,7 +189,9 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
                 arrived.clear()
         return arm.close()
 
-    def start(session: zenoh.Session, stop: threading.Event, shared: SharedClock) -> Guest:
+    def start(
+        session: zenoh.Session, stop: threading.Event, shared: SharedClock, fail: Callable[[BaseException], None]
+    ) -> Guest:
         """The arm on the controller's thread: on the wall clock its loop runs whenever the controller
         waits; in virtual time the controller's turn is a call. Its setup waits for the first grant of
         virtual time, which comes once the controller has joined too: it runs on a thread of its own."""
@@ -196,8 +205,9 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
         def setup() -> None:
             try:
                 opened.append(open_arm(session, stop, clock, hosted=True))
-            except BaseException as exc:  # raised on the controller's thread, at its first turn
+            except BaseException as exc:  # stops the container, and is raised again at the controller's turn
                 opened.append(exc)
+                fail(exc)
             finally:
                 ready.set()
 
@@ -219,13 +229,6 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
         """The arm on the bus: its wall-clock loop, its virtual-time loop, and what ends it. `hosted`: on
         a thread it shares with the controller, which runs the loop whenever it waits."""
         sim = clock if isinstance(clock, PairClock) else None
-        if sim is not None and (config.inject_state.active or config.inject_commands.active):
-            raise ConfigError("inject", "bus faults run on the wall clock: not with --clock sim")
-        if sim is not None and sim.delay_ns == 0 and motion.min_latency_ns() == 0:
-            raise ConfigError(
-                "sim_delay", f"the {profile.name} profile has no actuation latency: with no bus delay either, "
-                "a probe would take no virtual time (give --sim-delay above 0)"
-            )  # fmt: skip
 
         def receive(command: tuple[bytes, bytes | None]) -> None:
             inbox.append((clock.now_ns() if sim is None else 0, *command))  # in virtual time, the round says when
