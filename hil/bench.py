@@ -293,10 +293,13 @@ def composed_round_trip(session: zenoh.Session, bus: BusConfig, options: BenchOp
     assert guest.poll is not None
     clock.share(guest.poll)
     try:
-        return _command_round_trips(session, bus.keys(), options, clock)
+        rtt = _command_round_trips(session, bus.keys(), options, clock)
     finally:
         done.set()
         guest.close()
+    if failures:
+        raise HilError(f"the composed emulator failed: {failures[0]}")
+    return rtt
 
 
 def _command_round_trips(

@@ -440,7 +440,7 @@ class PairClock(SimClock):
         self._turn_sub = session.declare_subscriber(turn_key(ns, name), zenoh.handlers.FifoChannel(TURNS_HELD))
         self._own_key = turn_key(ns, name)
         self._soon: list[Callable[[], None]] = []
-        self._peer = _hosted.ends.get(peer) if hasattr(_hosted, "ends") else None
+        self._peer = getattr(_hosted, "ends", {}).get(peer)
         """The other end, when this thread runs it too (`hosting`): a hand-over is then a call."""
         threading.Thread(target=self._wake_when_stopped, name=f"{name}-stop", daemon=True).start()
 
@@ -494,10 +494,13 @@ class PairClock(SimClock):
 
         return HostedEnd(turn, end_round, next_round)
 
-    def _hand_over(self, until_ns: int = 0) -> None:
+    def _turn(self, until_ns: int = 0) -> Turn:
+        """The turn this end hands over, having run to `local_ns`: what it has published by then."""
         assert self.grant is not None
-        turn = Turn(self.grant.round, self.local_ns, self._published(), until_ns, self.acknowledged)
-        self._turn_pub.put(turn.encode())
+        return Turn(self.grant.round, self.local_ns, self._published(), until_ns, self.acknowledged)
+
+    def _hand_over(self, until_ns: int = 0) -> None:
+        self._turn_pub.put(self._turn(until_ns).encode())
         self._publish_soon()
 
     def _take_over(self) -> Turn | None:
@@ -549,7 +552,7 @@ class PairClock(SimClock):
                 if self._take_over() is None:
                     return True
                 continue
-            turn = Turn(self.grant.round, self.local_ns, self._published(), until, self.acknowledged)
+            turn = self._turn(until)
             self._publish_soon()
             back = self._peer.turn(turn)  # the arm runs its turn on this thread
             if back is None or self.take(back) is None:
@@ -590,9 +593,8 @@ class PairClock(SimClock):
 
     def hand_back(self, t_ns: int) -> Turn:
         """Hosted: the turn to hand back, having run up to `t_ns` (what `give_turn` sends)."""
-        assert self.grant is not None
         self.local_ns = t_ns
-        turn = Turn(self.grant.round, self.local_ns, self._published())
+        turn = self._turn()
         self._publish_soon()
         return turn
 

@@ -221,7 +221,8 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
 
         def close() -> int:
             ready.wait()
-            return opened_arm().close() if not isinstance(opened[0], BaseException) else 1
+            arm = opened[0]
+            return 1 if isinstance(arm, BaseException) else arm.close()
 
         return Guest(close, virtual=clock.hosted(lambda turn: opened_arm().hosted_turn(turn), opened_arm))
 
@@ -238,7 +239,8 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
 
         injected = Deliverer(config.inject_commands, receive) if config.inject_commands.active else None
 
-        def on_command(sample: zenoh.Sample) -> None:
+        def take_in(sample: zenoh.Sample) -> None:
+            """A command from the bus: through the bus faults, if any, to the inbox."""
             if injected is None:
                 receive(payload_of(sample))
             else:
@@ -252,16 +254,13 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
         pub_description = SeqPublisher(session, keys.robot_description, MsgType.STRING, clock=clock)
         channel = subscriber = None
         if sim is None and not hosted:
-            subscriber = session.declare_subscriber(keys.command, on_command)
+            subscriber = session.declare_subscriber(keys.command, take_in)
         else:  # taken in from a channel, by the thread that runs the arm: at the clock's barrier, or polled
             channel = session.declare_subscriber(keys.command, zenoh.handlers.FifoChannel(COMMANDS_HELD))
 
         def drain() -> None:
             while channel is not None and (sample := channel.try_recv()) is not None:
-                if injected is None:
-                    receive(payload_of(sample))
-                else:
-                    injected.push(payload_of(sample))
+                take_in(sample)
 
         if sim is not None:
             sim.drained_by(drain)

@@ -21,7 +21,7 @@ from hil.bus import Attachment, BusConfig
 from hil.container import Component
 from hil.errors import ConfigError
 from hil.keys import Keys
-from hil.runtime import declare_alive, open_clock, set_on_signal
+from hil.runtime import declare_alive, open_clock, payload_of, set_on_signal
 from hil.simtime import SimClock
 from services.recorder.sink import McapSink
 
@@ -155,8 +155,7 @@ def prepare(config: RecorderConfig, bus: BusConfig) -> Component:
 
         def receive(sample: zenoh.Sample) -> None:
             # Zenoh's thread: stamp the receipt and hand the bytes over, nothing more
-            raw, key = sample.attachment, str(sample.key_expr)
-            inbox.append((clock.now_ns(), key, sample.payload.to_bytes(), raw.to_bytes() if raw else None))
+            inbox.append((clock.now_ns(), str(sample.key_expr), *payload_of(sample)))
 
         if sim is None:
             _subscribers = [session.declare_subscriber(k, receive) for k in subscriptions]
@@ -167,8 +166,8 @@ def prepare(config: RecorderConfig, bus: BusConfig) -> Component:
             def drain() -> None:
                 for channel in channels:
                     while (sample := channel.try_recv()) is not None:
-                        raw, key = sample.attachment, str(sample.key_expr)  # the log time comes with the sample
-                        by_key[key].append((0, key, sample.payload.to_bytes(), raw.to_bytes() if raw else None))
+                        key = str(sample.key_expr)  # the log time comes with the sample
+                        by_key[key].append((0, key, *payload_of(sample)))
                         sim.received(key)
 
             sim.drained_by(drain)
