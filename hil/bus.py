@@ -19,6 +19,7 @@ import zenoh
 
 from hil.errors import BusError, ConfigError
 from hil.keys import DEFAULT_NS, KEY_MAPS, Keys
+from hil.rmw import WIRES, RmwAttachment, RosNames, close_graph, open_graph, read_remap
 from hil.security import access_control, default_identity, tls_files
 
 __all__ = [
@@ -27,9 +28,11 @@ __all__ = [
     "Attachment",
     "BusConfig",
     "add_bus_arguments",
+    "add_ros_arguments",
     "bus_config_from_args",
     "close_session",
     "open_session",
+    "ros_from_args",
     "sessions_left_open",
     "sim_delay_from_args",
     "zenoh_config",
@@ -72,6 +75,12 @@ class BusConfig:
     health_file: str | None = None
     """A file the process rewrites every second while it is on the bus (`hil.runtime.declare_alive`):
     a container's healthcheck looks at its age."""
+    wire: str = "hil"
+    """`hil` (the project's keys and attachment) or `rmw_zenoh` (ROS 2's, see `hil.rmw`)."""
+    ros_domain: int = 0
+    ros_namespace: str = "/"
+    ros_remap: tuple[tuple[str, str], ...] = field(default=())
+    """On the rmw_zenoh wire: the ROS 2 domain, the nodes' namespace and the topic remaps."""
 
     def __post_init__(self) -> None:
         if self.clock not in CLOCKS:
@@ -86,6 +95,12 @@ class BusConfig:
             raise ConfigError("listen", "a router needs at least one listen endpoint")
         if not self.connect_timeout_s > 0:
             raise ConfigError("connect_timeout", "must be positive")
+        if self.wire not in WIRES:
+            raise ConfigError("wire", f"must be one of {', '.join(WIRES)}, got {self.wire!r}")
+        if self.wire == "rmw_zenoh" and self.key_map != "hil":
+            raise ConfigError("keys", "is the hil wire's key map: on the rmw_zenoh wire rename topics with --ros-remap")
+        if self.wire == "hil" and (self.ros_namespace != "/" or self.ros_remap):
+            raise ConfigError("wire", "--ros-namespace and --ros-remap need --wire rmw_zenoh")
         self.keys()  # refuse a bad key map before joining the bus
         if self.health_file is not None and not os.path.isdir(os.path.dirname(os.path.abspath(self.health_file))):
             raise ConfigError("health_file", f"{self.health_file}: its folder does not exist")
@@ -101,7 +116,12 @@ class BusConfig:
             tls_files(self.tls, self.identity)
 
     def keys(self) -> Keys:
+        if self.wire == "rmw_zenoh":
+            return Keys(self.ns, tuple(sorted(self.ros_names().keys_by_role().items())), ros=self.ros_names())
         return Keys.mapped(self.ns, self.key_map)
+
+    def ros_names(self) -> RosNames:
+        return RosNames(self.ros_domain, self.ros_namespace, self.ros_remap)
 
 
 def zenoh_config(bus: BusConfig) -> zenoh.Config:
@@ -145,9 +165,12 @@ def open_session(bus: BusConfig) -> Iterator[zenoh.Session]:
         session = zenoh.open(zenoh_config(bus))
     except zenoh.ZError as exc:
         raise BusError(f"cannot join the bus: {_clean(exc)}") from None
+    if bus.wire == "rmw_zenoh":
+        open_graph(session, bus.ros_names())
     try:
         yield session
     finally:
+        close_graph(session)
         close_session(session)
 
 
@@ -240,6 +263,7 @@ def add_bus_arguments(parser: argparse.ArgumentParser, mode: str = "peer") -> No
         metavar="PATH",
         help="rewrite PATH every second once this process is on the bus (for a container's healthcheck)",
     )
+    add_ros_arguments(group)
     group.add_argument(
         "--connect-timeout",
         type=float,
@@ -247,6 +271,52 @@ def add_bus_arguments(parser: argparse.ArgumentParser, mode: str = "peer") -> No
         metavar="S",
         help="give up if no connect endpoint answers within this time, s (default %(default)s)",
     )
+
+
+def add_ros_arguments(group: argparse._ActionsContainer) -> None:
+    """--wire and the ROS 2 names of the rmw_zenoh wire: every service command and `hil up` take them."""
+    group.add_argument(
+        "--wire",
+        choices=WIRES,
+        default="hil",
+        help="the project's keys and attachment, or ROS 2's own (rmw_zenoh: ROS 2 nodes join the run) "
+        "(default %(default)s)",
+    )
+    group.add_argument(
+        "--ros-domain",
+        type=int,
+        default=_env_domain(),
+        metavar="N",
+        help="with --wire rmw_zenoh: the ROS 2 domain (default ROS_DOMAIN_ID, or 0)",
+    )
+    group.add_argument(
+        "--ros-namespace",
+        default="/",
+        metavar="NS",
+        help="with --wire rmw_zenoh: the namespace of the nodes and their relative topics (default %(default)s)",
+    )
+    group.add_argument(
+        "--ros-remap",
+        metavar="FILE",
+        help="with --wire rmw_zenoh: topic remaps, one from:=to per line",
+    )
+
+
+def ros_from_args(args: argparse.Namespace) -> dict[str, object]:
+    """The BusConfig fields of the ROS 2 flags."""
+    return {
+        "wire": args.wire,
+        "ros_domain": args.ros_domain,
+        "ros_namespace": args.ros_namespace,
+        "ros_remap": read_remap(args.ros_remap) if args.ros_remap else (),
+    }
+
+
+def _env_domain() -> int:
+    """ROS_DOMAIN_ID, as ROS 2 reads it; 0 when unset or not a number (a bad value is then refused by
+    --ros-domain's own check only if given)."""
+    value = os.environ.get("ROS_DOMAIN_ID", "")
+    return int(value) if value.isdigit() else 0
 
 
 def sim_delay_from_args(args: argparse.Namespace) -> float:
@@ -272,6 +342,7 @@ def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
         clock=args.clock,
         sim_delay_s=sim_delay_from_args(args),
         health_file=args.health_file,
+        **ros_from_args(args),  # type: ignore[arg-type]
     )
 
 
@@ -293,6 +364,9 @@ class Attachment:
     seq: int
     command_seq: int = -1
     time_ns: int | None = None
+    gid: bytes | None = None
+    """On the rmw_zenoh wire: the publisher's gid (the attachment is rmw_zenoh's, `hil.rmw.RmwAttachment`:
+    `seq` is its sequence number, `time_ns` its source timestamp, and no command is acknowledged)."""
 
     def to_bytes(self) -> bytes:
         if self.time_ns is None:
@@ -307,4 +381,7 @@ class Attachment:
             return cls(*_ATTACHMENT.unpack(data))
         if len(data) == _TIMED_ATTACHMENT.size:
             return cls(*_TIMED_ATTACHMENT.unpack(data))
+        rmw = RmwAttachment.from_bytes(data)
+        if rmw is not None:
+            return cls(rmw.sequence_number, -1, rmw.source_timestamp, rmw.source_gid)
         return None

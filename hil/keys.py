@@ -10,10 +10,13 @@ from __future__ import annotations
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Final
+from typing import TYPE_CHECKING, Final
 
 from hil.codec import MsgType
 from hil.errors import ConfigError
+
+if TYPE_CHECKING:
+    from hil.rmw import RosNames
 
 __all__ = ["DEFAULT_NS", "KEY_MAPS", "SERVICE_ROLES", "TOPICS", "Keys", "Role", "Topic"]
 
@@ -96,6 +99,8 @@ class Keys:
     ns: str = DEFAULT_NS
     remap: tuple[tuple[str, str], ...] = field(default=())
     """(role, key) pairs that replace the namespaced default."""
+    ros: RosNames | None = field(default=None, compare=False)
+    """On the rmw_zenoh wire: the names the keys were made from (each key is then a topic's data key)."""
 
     @classmethod
     def mapped(cls, ns: str, key_map: str) -> Keys:
@@ -117,6 +122,21 @@ class Keys:
         """Key expressions that together cover every key of the arm."""
         outside = sorted({key for _, key in self.remap if not key.startswith(self.ns + "/")})
         return [f"{self.ns}/**", *outside]
+
+    def topic_of(self, key: str) -> str:
+        """The name a recording gives `key`: the key itself, or on the rmw_zenoh wire its ROS 2 topic."""
+        if self.ros is not None:
+            for role, k in self.remap:
+                if k == key:
+                    return self.ros.topic(role)
+        return key
+
+    def recorded(self) -> Keys:
+        """The keys as a recording names them (its topics without the leading slash): these keys on the
+        hil wire; on the rmw_zenoh wire the ROS 2 topics, as `ros2 bag record` names them."""
+        if self.ros is None:
+            return self
+        return Keys(self.ns, tuple((role, self.ros.topic(role)[1:]) for role, _ in self.remap))
 
     def type_of(self, key: str) -> str | None:
         """The ROS 2 type carried on `key`, or None for a key outside the contract. Under the `hil` map a

@@ -14,7 +14,9 @@ from collections.abc import Callable, Iterable
 from typing import Any, Final
 
 import zenoh
+import zenoh.ext
 
+from hil import rmw
 from hil.bus import Attachment, BusConfig
 from hil.clock import Clock, wall_clock
 from hil.codec import MsgType, codec
@@ -125,11 +127,29 @@ class SeqPublisher:
         typename: str | None,
         inject: Injection | None = None,
         clock: Clock | None = None,
+        node: str | None = None,
     ) -> None:
-        """`typename`: the type `put` encodes; None for a publisher of raw payloads only (`put_raw`)."""
+        """`typename`: the type `put` encodes; None for a publisher of raw payloads only (`put_raw`).
+        `node`: on the rmw_zenoh wire, the service whose node publishes (default: the key's owner)."""
         self.key = key
         self._codec = codec(typename) if typename is not None else None
-        self._pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        graph = rmw.graph_of(session)
+        self._gid: bytes | None = None
+        """On the rmw_zenoh wire: the publisher's gid, and every sample carries rmw_zenoh's attachment."""
+        self._pub: Any
+        if graph is not None and graph.latched(key):  # transient local, as rmw_zenoh declares it
+            self._pub = zenoh.ext.declare_advanced_publisher(
+                session,
+                key,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                cache=zenoh.ext.CacheConfig(rmw.LATCHED_QOS.depth),
+                publisher_detection=True,
+                sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=0.5),
+            )
+        else:
+            self._pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+        if graph is not None:
+            self._gid = graph.endpoint(rmw.EntityKind.PUBLISHER, node, key).gid
         self.seq = 0
         self._clock = clock if clock is not None and clock.virtual else None
         """In virtual time: the samples are counted for the clock's rounds and carry their time."""
@@ -142,7 +162,7 @@ class SeqPublisher:
 
     def matched(self) -> bool:
         """Whether this session knows of a subscriber to the key."""
-        status = self._pub.matching_status  # a MatchingStatus, though the stubs say bool
+        status = getattr(self._pub, "matching_status", None)  # a MatchingStatus, though the stubs say bool
         return bool(getattr(status, "matching", status))
 
     def _put(self, sample: tuple[bytes, bytes]) -> None:
@@ -156,7 +176,10 @@ class SeqPublisher:
     def put_raw(self, payload: bytes, command_seq: int = -1, at_ns: int | None = None) -> None:
         """Publish `payload`; in virtual time stamped as published at `at_ns` (default: now)."""
         at = None if self._clock is None else (self._clock.now_ns() if at_ns is None else at_ns)
-        attachment = Attachment(self.seq, command_seq, at).to_bytes()
+        if self._gid is None:
+            attachment = Attachment(self.seq, command_seq, at).to_bytes()
+        else:  # rmw_zenoh counts from 1; the source timestamp is the publish time (virtual, in virtual time)
+            attachment = rmw.RmwAttachment(self.seq + 1, time.time_ns() if at is None else at, self._gid).to_bytes()
         if self.injected is None:
             self._pub.put(payload, attachment=attachment)
         else:
@@ -186,7 +209,7 @@ class FaultReporter:
         self, session: zenoh.Session, keys: Keys, source: str, log: logging.Logger, clock: Clock | None = None
     ) -> None:
         self.source = source
-        self._pub = SeqPublisher(session, keys.faults, MsgType.FAULT, clock=clock)
+        self._pub = SeqPublisher(session, keys.faults, MsgType.FAULT, clock=clock, node=source)
         self._log = log
         self._last_logged: dict[str, float] = {}
         self._suppressed: dict[str, int] = {}
@@ -232,7 +255,7 @@ class HealthReporter:
         self._pub: SeqPublisher | None = None
         self._thread: threading.Thread | None = None
         if not clock.virtual:
-            self._pub = SeqPublisher(session, keys.diagnostics, MsgType.DIAGNOSTICS)
+            self._pub = SeqPublisher(session, keys.diagnostics, MsgType.DIAGNOSTICS, node=source)
             self._thread = threading.Thread(target=self._run, name=f"{source}-health", daemon=True)
             self._thread.start()
 
@@ -301,7 +324,11 @@ def _heartbeat(path: str) -> None:
 
 
 def declare_alive(session: zenoh.Session, bus: BusConfig, name: str) -> Alive:
-    """Declare service `name` on the bus (its liveliness token) and start its heartbeat, if any."""
+    """Declare service `name` on the bus (its liveliness token; on the rmw_zenoh wire its ROS 2 node
+    too) and start its heartbeat, if any."""
+    graph = rmw.graph_of(session)
+    if graph is not None:
+        graph.node(name)
     return Alive(session, bus, bus.keys().alive(name))
 
 

@@ -24,7 +24,15 @@ from typing import IO, Final
 import zenoh
 
 from hil import __version__, injection
-from hil.bus import DEFAULT_ROUTER, SIM_DELAY_S, BusConfig, open_session, sim_delay_from_args
+from hil.bus import (
+    DEFAULT_ROUTER,
+    SIM_DELAY_S,
+    BusConfig,
+    add_ros_arguments,
+    open_session,
+    ros_from_args,
+    sim_delay_from_args,
+)
 from hil.codec import MsgType, codec, header_stamp_ns
 from hil.container import SEPARATOR, prefixed
 from hil.errors import ConfigError, DecodeError, HilError
@@ -100,7 +108,8 @@ class Plan:
     arm: str = "emulator"
     """`emulator`, or `external` when something else serves the arm-endpoint contract."""
     key_map: str = "hil"
-    match: str = "ack"
+    match: str | None = None
+    """`ack` or `settle`; None for the wire's own (see the controller)."""
     controller: str = DEFAULT_CONTROLLER
     controller_config: str | None = None
     lead_s: float = 0.0
@@ -131,6 +140,12 @@ class Plan:
     """The recorder writes the run's summary beside the recording as it stops."""
     compose: tuple[tuple[str, ...], ...] = ()
     """Groups of services each run as the components of one container (`hil container`), on one session."""
+    wire: str = "hil"
+    """`hil`, or `rmw_zenoh`: ROS 2's keys, attachment and graph (`hil.rmw`)."""
+    ros_domain: int = 0
+    ros_namespace: str = "/"
+    ros_remap: str | None = None
+    """On the rmw_zenoh wire: the ROS 2 domain, the nodes' namespace and a remap file."""
 
 
 COMPOSE_PLAN: Final = Plan(
@@ -183,6 +198,9 @@ def service_parts(name: str, plan: Plan) -> tuple[str, list[str], list[str]]:
     elif plan.peer_listen:
         bus += ["--listen", plan.peer_listen]
     bus += ["--keys", plan.key_map] if plan.key_map != "hil" else []
+    if plan.wire != "hil":
+        bus += ["--wire", plan.wire, "--ros-domain", str(plan.ros_domain), "--ros-namespace", plan.ros_namespace]
+        bus += ["--ros-remap", plan.ros_remap] if plan.ros_remap else []
     if plan.clock != "real":
         bus += ["--clock", plan.clock, "--sim-delay", f"{plan.sim_delay_s:g}"]
     if name == "clock":
@@ -200,7 +218,7 @@ def service_parts(name: str, plan: Plan) -> tuple[str, list[str], list[str]]:
         config += ["--inject-commands", plan.inject_commands] if plan.inject_commands else []
         return "emulator", bus, ["--profile", plan.profile, *config, "--seed", str(plan.seed)]
     if name == "controller":
-        extra = ["--match", plan.match] if plan.match != "ack" else []
+        extra = ["--match", plan.match] if plan.match else []
         extra += ["--controller-config", plan.controller_config] if plan.controller_config else []
         extra += ["--lead", str(plan.lead_s)] if plan.lead_s else []
         return "controller", bus, ["--controller", plan.controller, "--seed", str(plan.seed), *extra]
@@ -271,9 +289,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--match",
         choices=MATCHING,
-        default="ack",
-        help="pair poses with commands by acknowledgement or by the joint state settling (default ack)",
+        help="pair poses with commands by acknowledgement or by the joint state settling "
+        "(default: ack, or settle with --wire rmw_zenoh)",
     )
+    add_ros_arguments(parser)
     parser.add_argument(
         "--clock",
         choices=("real", "sim"),
@@ -877,6 +896,10 @@ def run(args: argparse.Namespace) -> int:
         duration_s=args.duration,
         sim_delay_s=sim_delay_from_args(args),
         compose=compose_groups(args.compose, args.clock == "sim", args.arm),
+        wire=args.wire,
+        ros_domain=args.ros_domain,
+        ros_namespace=args.ros_namespace,
+        ros_remap=str(Path(args.ros_remap).resolve()) if args.ros_remap else None,
     )
     virtual = plan.clock == "sim"
     composed = {name for group in plan.compose if len(group) > 1 for name in group}
@@ -897,6 +920,7 @@ def run(args: argparse.Namespace) -> int:
         tls=plan.tls,
         identity=default_identity("up"),
         sim_delay_s=plan.sim_delay_s,
+        **ros_from_args(args),  # type: ignore[arg-type]
     )
     if plan.tls is not None:
         for service in ("router", "controller", "emulator", "trajectory", "recorder"):
@@ -948,7 +972,7 @@ def run(args: argparse.Namespace) -> int:
         joined = join(parts, record)
         names = ", ".join(p.name for p in parts)
         joined_line = f"recorder restarted: {names} joined into {record.name} ({joined.messages} messages)"
-    summary = summarize(record, keys)
+    summary = summarize(record, keys.recorded())
     report = {
         **summary.to_json(),
         "recording": str(record),
@@ -959,7 +983,7 @@ def run(args: argparse.Namespace) -> int:
     summary_json.write_text(json.dumps(report, indent=2) + "\n")  # before anything is printed: see `say`
     if joined_line:
         say(joined_line)
-    say(_format(summary, record, keys))
+    say(_format(summary, record, keys.recorded()))
     if processes.restarts:
         say("restarts: " + ", ".join(f"{name} {n}" for name, n in sorted(processes.restarts.items())))
     say(f"summary: {summary_json}")

@@ -13,12 +13,13 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pinocchio as pin
 import zenoh
 
-from hil import injection
+from hil import injection, rmw
 from hil.bus import Attachment, BusConfig
 from hil.clock import Clock, Loop, SharedClock
 from hil.codec import MsgType, codec
@@ -160,6 +161,7 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
     sensor = PoseSensor(profile.sensor, rng)
     keys = bus.keys()
     command_in = joint_state_layout(arm.joint_names, with_velocity=False)  # as controllers send them: read in place
+    array_codec = codec(rmw.EXTRA_TOPICS[rmw.COMMAND_ARRAY][1])
     description = codec(MsgType.STRING).encode(string(urdf))  # the nominal model: the true one stays here
     pose_out = pose_layout()  # the state is encoded in place, the same bytes without per-sample objects
     joints_out = joint_state_layout(arm.joint_names, with_velocity=True)
@@ -241,10 +243,33 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
 
         def take_in(sample: zenoh.Sample) -> None:
             """A command from the bus: through the bus faults, if any, to the inbox."""
+            take(payload_of(sample))
+
+        def take(command: tuple[bytes, bytes | None]) -> None:
             if injected is None:
-                receive(payload_of(sample))
+                receive(command)
             else:
-                injected.push(payload_of(sample))
+                injected.push(command)
+
+        graph = rmw.graph_of(session)
+        array_key = graph.names.key(rmw.COMMAND_ARRAY) if graph is not None else None
+
+        def take_array(sample: zenoh.Sample) -> None:
+            """A command as a ros2_control forward_position_controller takes it (Float64MultiArray, joint
+            order), stamped on arrival: the same command from then on."""
+            assert array_key is not None
+            payload, attachment = payload_of(sample)
+            now = clock.now_ns()
+            try:
+                positions = np.asarray(array_codec.decode(payload, array_key).data, dtype=np.float64)
+            except DecodeError as exc:
+                faults.report(now, array_key, FaultCode.UNDECODABLE, str(exc))
+                return
+            if positions.shape != (arm.dof,):
+                reason = f"expected {arm.dof} joint positions in joint order, got {positions.size}"
+                faults.report(now, array_key, FaultCode.WRONG_JOINT_COUNT, reason)
+                return
+            take((command_in.encode(now, positions), attachment))
 
         faults = FaultReporter(session, keys, NAME, log, clock)
         pub_joints = SeqPublisher(session, keys.joints, MsgType.JOINT_STATE, config.inject_state, clock)
@@ -252,19 +277,24 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
         pub_truth = SeqPublisher(session, keys.truth_ee_pose, MsgType.POSE_STAMPED, clock=clock)
         pub_tf = SeqPublisher(session, keys.tf, MsgType.TF, clock=clock)
         pub_description = SeqPublisher(session, keys.robot_description, MsgType.STRING, clock=clock)
-        channel = subscriber = None
-        if sim is None and not hosted:
-            subscriber = session.declare_subscriber(keys.command, take_in)
-        else:  # taken in from a channel, by the thread that runs the arm: at the clock's barrier, or polled
-            channel = session.declare_subscriber(keys.command, zenoh.handlers.FifoChannel(COMMANDS_HELD))
+        pub_tf_static = None if graph is None else SeqPublisher(session, graph.names.key(rmw.TF_STATIC), MsgType.TF)
+        inputs = [(keys.command, take_in)] + ([] if array_key is None else [(array_key, take_array)])
+        subscribers: list[Any] = []
+        channels: list[tuple[Any, Callable[[zenoh.Sample], None]]] = []
+        for key, handle in inputs:
+            if sim is None and not hosted:
+                subscribers.append(session.declare_subscriber(key, handle))
+            else:  # taken in from a channel, by the thread that runs the arm: at the clock's barrier, or polled
+                channels.append((session.declare_subscriber(key, zenoh.handlers.FifoChannel(COMMANDS_HELD)), handle))
 
         def drain() -> None:
-            while channel is not None and (sample := channel.try_recv()) is not None:
-                take_in(sample)
+            for channel, handle in channels:
+                while (sample := channel.try_recv()) is not None:
+                    handle(sample)
 
         if sim is not None:
             sim.drained_by(drain)
-        declared = (subscriber, session.declare_queryable(keys.robot_description, on_description_query))
+        declared = (subscribers, channels, session.declare_queryable(keys.robot_description, on_description_query))
         alive = declare_alive(session, bus, NAME)
         a, s, c = profile.actuation, profile.sensor, profile.calibration
         log.info(
@@ -294,6 +324,8 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
             # grant; hosted, the controller has subscribed before its thread first runs the arm)
             wait_for_listeners([pub_joints, pub_pose], stop)
         started = clock.now_ns()
+        if pub_tf_static is not None:  # the world -> base transform, latched
+            pub_tf_static.put(tf_message(started, links[:1], nominal.link_poses(np.zeros(arm.dof))[:1]), -1, started)
         t_tick = t_tf = t_description = t_state = started
         pacer = Pacer(period, started)  # the sensor's schedule, kept or not
         command_latency = Lateness()  # from a command's stamp to its first acknowledgement, motion aside
@@ -317,7 +349,7 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
 
         def accept(t_arrival: int, payload: bytes, attachment: bytes | None) -> None:
             att = Attachment.from_bytes(attachment)
-            seq = att.command_seq if att is not None else -1
+            seq = -1 if att is None else (att.command_seq if att.gid is None else att.seq)  # rmw_zenoh: its own
             try:
                 stamp, q_cmd = read_joint_positions(payload, keys.command, command_in, arm.joint_names)
             except DecodeError as exc:

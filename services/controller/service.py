@@ -8,6 +8,7 @@ arm that gives none, by waiting for its joint state to settle at the target (`--
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import logging
 import math
@@ -61,8 +62,9 @@ class ControllerConfig:
     seed: int = 0
     urdf: str | None = None
     """URDF to read joint names and limits from (never the kinematics); None for the project's iiwa 14."""
-    match: str = "ack"
-    """How a pose is paired with the command before it: `ack` or `settle`."""
+    match: str | None = None
+    """How a pose is paired with the command before it: `ack` or `settle`; None for the wire's own (`ack`
+    on the hil wire, `settle` on rmw_zenoh's, which carries no acknowledgement)."""
     settle_tolerance_rad: float = 1e-3
     """With `settle`: the joint state is at the target when every joint is this close, rad."""
     measurement_timeout_s: float = 0.1
@@ -82,7 +84,7 @@ class ControllerConfig:
             raise ConfigError("lead", f"must be within [0, 1] s, got {self.lead_s}")
         if not (math.isfinite(self.max_rate_hz) and 0.0 <= self.max_rate_hz <= 100_000.0):
             raise ConfigError("max_rate", f"must be within [0, 100000] Hz, got {self.max_rate_hz}")
-        if self.match not in MATCHING:
+        if self.match is not None and self.match not in MATCHING:
             raise ConfigError("match", f"must be one of {', '.join(MATCHING)}, got {self.match!r}")
         for name in ("settle_tolerance_rad", "measurement_timeout_s"):
             value = getattr(self, name)
@@ -116,7 +118,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--match",
         choices=MATCHING,
         default=d.match,
-        help="pair a pose with its command by acknowledgement or by the joint state settling (default %(default)s)",
+        help="pair a pose with its command by acknowledgement or by the joint state settling "
+        "(default: ack, or settle with --wire rmw_zenoh)",
     )
     parser.add_argument(
         "--settle-tolerance",
@@ -330,6 +333,10 @@ def make_matcher(config: ControllerConfig, arm: ArmSpec) -> Matcher:
 
 def prepare(config: ControllerConfig, bus: BusConfig) -> Component:
     log = logging.getLogger(NAME)
+    if config.match is None:
+        config = dataclasses.replace(config, match="settle" if bus.wire == "rmw_zenoh" else "ack")
+    elif config.match == "ack" and bus.wire == "rmw_zenoh":
+        raise ConfigError("match", "the rmw_zenoh wire carries no acknowledgement of commands: use --match settle")
     urdf = read_urdf(config.urdf)
     arm = ArmSpec.from_urdf(urdf)
     virtual = bus.clock == "sim"

@@ -219,7 +219,15 @@ def write_summary(path: Path, keys: Keys, metadata: dict[str, str]) -> None:
 
 def _sink(config: RecorderConfig, keys: Keys, subscriptions: list[str], stream: BinaryIO) -> McapSink:
     selected = [zenoh.KeyExpr(k) for k in subscriptions]
-    return McapSink(stream, keys, config.metadata, include=lambda k: any(e.intersects(k) for e in selected))
+    metadata = dict(config.metadata)
+    if keys.ros is not None:  # how to read it back: the ROS 2 names its topics were made from
+        metadata |= {
+            "wire": "rmw_zenoh",
+            "ros_domain": str(keys.ros.domain),
+            "ros_namespace": keys.ros.namespace,
+            "ros_remap": " ".join(f"{a}:={b}" for a, b in keys.ros.remap),
+        }
+    return McapSink(stream, keys, metadata, include=lambda k: any(e.intersects(k) for e in selected))
 
 
 def _sync(stream: BinaryIO, synced: int) -> int:

@@ -141,6 +141,7 @@ class McapSink:
         self._writer.add_metadata("hil_run", {"project_version": hil.__version__, **self.metadata})
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, tuple[int, bool]] = {}
+        self._names: dict[str, str] = {}
         for topic in TOPICS:  # every key of the contract recorded has its channel, even one that stays silent
             if self.include(self.keys.of(topic.role)):
                 self._channel(self.keys.of(topic.role))
@@ -155,9 +156,11 @@ class McapSink:
                     typename, SCHEMA_ENCODING, msgdef(typename).encode()
                 )
             schema_id, stamped = self._schemas[typename], _has_header(typename)
-        channel = (self._writer.register_channel("/" + key, MESSAGE_ENCODING, schema_id), stamped)
+        topic = self.keys.topic_of(key)  # on the rmw_zenoh wire, the ROS 2 topic rather than its data key
+        channel = (self._writer.register_channel("/" + topic.lstrip("/"), MESSAGE_ENCODING, schema_id), stamped)
         self._channels[key] = channel
-        self.stats[key] = KeyStats()
+        self._names[key] = topic.lstrip("/")
+        self.stats[self._names[key]] = KeyStats()
         return channel
 
     def write(self, key: str, log_time_ns: int, payload: bytes, seq: int | None) -> None:
@@ -166,7 +169,7 @@ class McapSink:
         self._writer.add_message(
             channel_id, log_time=log_time_ns, data=payload, publish_time=publish_time, sequence=max(seq or 0, 0)
         )
-        self.stats[key].add(seq)
+        self.stats[self._names[key]].add(seq)
 
     def close(self) -> None:
         """The per-key counts as the metadata record `hil_recorded`, then the summary and indexes."""
