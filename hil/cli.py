@@ -86,6 +86,10 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None]]] = {
     "echo": ("send every bench ping straight back (for hil bench)", add_bus_arguments),
     "router": ("run a Zenoh router", lambda parser: add_bus_arguments(parser, mode="router")),
     "conformance": ("check an arm endpoint against the contract", _conformance_arguments),
+    "graph": (
+        "list the ROS 2 nodes and topics on the bus (rmw_zenoh's graph)",
+        _module_arguments("hil.graph", bus=True),
+    ),
     "container": ("run several components in one process, on one Zenoh session", _container_arguments),
     **{name: (f"run the {name} process", _module_arguments(module, bus=True)) for name, module in COMPONENTS.items()},
 }
@@ -150,6 +154,10 @@ def run(args: argparse.Namespace, members_args: dict[str, argparse.Namespace] | 
         from hil import echo
 
         return echo.main(bus, stop_on_signals())
+    if args.command == "graph":
+        from hil import graph
+
+        return graph.main(bus, args.wait, args.json)
     if args.command == "conformance":
         from hil import conformance
 

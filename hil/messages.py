@@ -70,6 +70,12 @@ class FaultCode:
     STALE_COMMAND: Final = "stale_command"
     MEASUREMENT_TIMEOUT: Final = "measurement_timeout"
     STEP_LIMITED: Final = "step_limited"
+    WRONG_TYPE: Final = "wrong_type"
+    """On the rmw_zenoh wire: a sample of another type name or hash than the topic's (another distro)."""
+    BAD_ATTACHMENT: Final = "bad_attachment"
+    """On the rmw_zenoh wire: a sample without rmw_zenoh's attachment, or with one of another layout."""
+    SEQUENCE_BACKWARDS: Final = "sequence_backwards"
+    """On the rmw_zenoh wire: a publisher's sequence number at or below one it sent before."""
 
 
 def _header(t_ns: int, frame_id: str = "") -> Any:

@@ -51,6 +51,7 @@ __all__ = [
     "RmwAttachment",
     "RosGraph",
     "RosNames",
+    "SampleCheck",
     "dds_type_name",
     "graph_of",
     "read_remap",
@@ -355,6 +356,42 @@ class RmwAttachment:
         if len(gid) != GID_SIZE:
             return None
         return cls(int(seq), int(stamp), bytes(gid))
+
+
+class SampleCheck:
+    """What rmw_zenoh's wire promises of every sample on one topic: its type name and hash, its attachment,
+    and sequence numbers that only go up per publisher. `refusal` says which promise a sample breaks."""
+
+    WRONG_TYPE: Final = "wrong_type"
+    BAD_ATTACHMENT: Final = "bad_attachment"
+    SEQUENCE_BACKWARDS: Final = "sequence_backwards"
+    """The codes, as `hil.messages.FaultCode` names them."""
+
+    def __init__(self, key: str) -> None:
+        self.key = key
+        parsed = parse_data_key(key)
+        assert parsed is not None, key
+        self.topic, self.typename, self.hash = parsed[1:]
+        self.pattern = f"{key.rsplit('/', 2)[0]}/*/*"
+        """Every type and hash on the topic: subscribed to, so that a sample of another is seen and refused."""
+        self._last: dict[bytes, int] = {}
+
+    def refusal(self, key: str, attachment: bytes | None) -> tuple[str, str] | None:
+        """(code, one-line reason) if the sample on `key` with `attachment` is to be refused; None if it is good."""
+        if key != self.key:
+            parsed = parse_data_key(key)
+            theirs = f"{parsed[2]} {parsed[3]}" if parsed else key.rsplit("/", 2)[-2]
+            return self.WRONG_TYPE, f"{self.topic}: got {theirs}, expected {self.typename} {self.hash}"
+        att = RmwAttachment.from_bytes(attachment)
+        if att is None:
+            what = "none" if attachment is None else f"{len(attachment)} bytes"
+            return self.BAD_ATTACHMENT, f"{self.topic}: expected rmw_zenoh's 33-byte attachment, got {what}"
+        last = self._last.get(att.source_gid)
+        self._last[att.source_gid] = att.sequence_number if last is None else max(last, att.sequence_number)
+        if last is not None and att.sequence_number <= last:
+            gid = att.source_gid.hex()
+            return self.SEQUENCE_BACKWARDS, (f"{self.topic}: publisher {gid} sent {att.sequence_number} after {last}")
+        return None
 
 
 @dataclass(frozen=True)

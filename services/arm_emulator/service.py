@@ -277,8 +277,26 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
         pub_truth = SeqPublisher(session, keys.truth_ee_pose, MsgType.POSE_STAMPED, clock=clock)
         pub_tf = SeqPublisher(session, keys.tf, MsgType.TF, clock=clock)
         pub_description = SeqPublisher(session, keys.robot_description, MsgType.STRING, clock=clock)
+
+        def checked(check: rmw.SampleCheck, handle: Callable[[zenoh.Sample], None]) -> Callable[[zenoh.Sample], None]:
+            def on_sample(sample: zenoh.Sample) -> None:
+                key, attachment = str(sample.key_expr), sample.attachment
+                refusal = check.refusal(key, None if attachment is None else attachment.to_bytes())
+                if refusal is None:
+                    handle(sample)
+                else:
+                    faults.report(clock.now_ns(), key, *refusal)
+
+            return on_sample
+
         pub_tf_static = None if graph is None else SeqPublisher(session, graph.names.key(rmw.TF_STATIC), MsgType.TF)
-        inputs = [(keys.command, take_in)] + ([] if array_key is None else [(array_key, take_array)])
+        inputs: list[tuple[str, Callable[[zenoh.Sample], None]]] = [(keys.command, take_in)]
+        inputs += [] if array_key is None else [(array_key, take_array)]
+        if graph is not None:  # every type on the topic, so that a sample of another is seen and refused
+            inputs = [
+                (check.pattern, checked(check, handle))
+                for check, handle in ((rmw.SampleCheck(k), h) for k, h in inputs)
+            ]
         subscribers: list[Any] = []
         channels: list[tuple[Any, Callable[[zenoh.Sample], None]]] = []
         for key, handle in inputs:
@@ -294,7 +312,8 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
 
         if sim is not None:
             sim.drained_by(drain)
-        declared = (subscribers, channels, session.declare_queryable(keys.robot_description, on_description_query))
+        queryable = session.declare_queryable(keys.robot_description, on_description_query)
+        declared = (subscribers, channels, queryable, pub_tf_static)  # kept for as long as the arm runs
         alive = declare_alive(session, bus, NAME)
         a, s, c = profile.actuation, profile.sensor, profile.calibration
         log.info(

@@ -17,6 +17,9 @@ string OUT_OF_LIMITS=out_of_limits
 string STALE_COMMAND=stale_command
 string MEASUREMENT_TIMEOUT=measurement_timeout
 string STEP_LIMITED=step_limited
+string WRONG_TYPE=wrong_type
+string BAD_ATTACHMENT=bad_attachment
+string SEQUENCE_BACKWARDS=sequence_backwards
 
 # Human-readable explanation, one line.
 string reason
