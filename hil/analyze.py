@@ -9,6 +9,7 @@ from typing import Any, Final
 
 import numpy as np
 
+from hil.contents import contents, recorded_keys
 from hil.errors import ConfigError, RecordingError
 from hil.keys import SERVICE_ROLES, Keys
 from hil.recording import Recorded, metadata, read_by_key, read_summary
@@ -33,6 +34,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recordings", nargs="+", metavar="REC.mcap", help="recordings to analyse")
     parser.add_argument("--out", required=True, help="directory for the summaries, figures and report.md")
     parser.add_argument("--ns", default=None, help="namespace of the arm in the recordings (default: hil/iiwa14)")
+    parser.add_argument(
+        "--ros-namespace",
+        metavar="NS",
+        help="read the recordings by ROS 2 topic names under NS (e.g. /lbr for /lbr/joint_states), as "
+        "`ros2 bag record` writes them (default: when a recording holds ROS 2 topics, the default names)",
+    )
+    parser.add_argument("--ros-remap", metavar="FILE", help="with ROS 2 topic names: remaps, one from:=to per line")
     parser.add_argument("--no-figures", action="store_true", help="summaries and the table only")
 
 
@@ -122,6 +130,10 @@ def report(summaries: list[dict[str, Any]], figures: dict[str, list[str]], out: 
         lines.append(
             f"| {name} | {s.get('controller') or ''} | {s.get('profile') or ''} | {kept} | " + " | ".join(cells) + " |"
         )
+    for s in summaries:
+        held = s.get("contents", {}).get("lines")
+        if held:
+            lines += ["", f"## {Path(s['recording']).name}: what it holds", "", *(f"- {line}" for line in held)]
     for name, pngs in figures.items():
         lines += ["", f"## {name}", "", *(f"![{png}]({png})" for png in pngs)]
     path = out / "report.md"
@@ -130,7 +142,6 @@ def report(summaries: list[dict[str, Any]], figures: dict[str, list[str]], out: 
 
 
 def run(args: argparse.Namespace) -> int:
-    keys = Keys(args.ns) if args.ns else Keys()
     paths = [Path(r) for r in args.recordings]
     for path in paths:  # every file is checked before anything is written
         if not path.is_file():
@@ -146,8 +157,12 @@ def run(args: argparse.Namespace) -> int:
     stems = [p.stem if [q.stem for q in paths].count(p.stem) == 1 else f"{p.parent.name}-{p.stem}" for p in paths]
     for i, (path, stem) in enumerate(zip(paths, stems, strict=True), start=1):
         print(f"[{i}/{len(paths)}] {path}", flush=True)
-        recorded = read_by_key(path, analysis_keys(path, keys), progress=True)
+        keys = recorded_keys(path, args.ns, args.ros_namespace, args.ros_remap)
+        recorded = read_by_key(path, dict.fromkeys([*analysis_keys(path, keys), keys.ee_pose]), progress=True)
         summary = _run_summary(path, keys, recorded)
+        held = contents(path, keys, recorded)
+        summary["contents"] = held.to_json() | {"lines": [line.strip() for line in held.lines()]}
+        print("\n".join(held.lines()), flush=True)
         (out / f"{stem}.json").write_text(json.dumps(summary, indent=2) + "\n")
         realtime = summary.get("realtime")
         if realtime is not None and not realtime["kept"]:

@@ -39,6 +39,9 @@ __all__ = [
 ]
 
 DEFAULT_ROUTER: Final = "tcp/127.0.0.1:7447"
+RMW_ZENOHD_LISTEN: Final = "tcp/[::]:7447"
+"""Where ROS 2's router (`ros2 run rmw_zenoh_cpp rmw_zenohd`) listens, and ROS 2 nodes look for one
+(tcp/localhost:7447): `hil router --wire rmw_zenoh` stands in for it."""
 MODES: Final = ("peer", "client", "router")
 CLOCKS: Final = ("real", "sim")
 SIM_DELAY_S: Final = 1e-3
@@ -137,6 +140,8 @@ def zenoh_config(bus: BusConfig) -> zenoh.Config:
         conf.insert_json5("connect/endpoints", json.dumps(list(bus.connect)))
         listen = list(bus.listen) or (["tcp/127.0.0.1:0"] if bus.mode == "peer" else [])
         conf.insert_json5("listen/endpoints", json.dumps(listen))
+        if bus.wire == "rmw_zenoh":  # as rmw_zenoh configures every session, rmw_zenohd's included
+            conf.insert_json5("timestamping/enabled", "true")
         if bus.clock == "sim":  # time waits for everyone: a slow subscriber is waited for, never cut off
             conf.insert_json5(
                 "transport/link/tx/queue/congestion_control/block/wait_before_close", str(SIM_WAIT_BEFORE_CLOSE_US)
@@ -330,10 +335,11 @@ def sim_delay_from_args(args: argparse.Namespace) -> float:
 
 def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
     connect = args.connect if args.connect is not None else ([] if args.mode == "router" else [DEFAULT_ROUTER])
+    listen = args.listen or ([RMW_ZENOHD_LISTEN] if args.mode == "router" and args.wire == "rmw_zenoh" else [])
     return BusConfig(
         mode=args.mode,
         connect=tuple(connect),
-        listen=tuple(args.listen or ()),
+        listen=tuple(listen),
         ns=args.ns,
         connect_timeout_s=args.connect_timeout,
         key_map=args.keys,

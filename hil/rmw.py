@@ -22,7 +22,7 @@ from __future__ import annotations
 import functools
 import itertools
 import threading
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Final
@@ -74,7 +74,7 @@ ROS_TOPICS: Final[dict[str, tuple[str, str]]] = {
     Role.REFERENCE: ("reference_pose", MsgType.POSE_STAMPED),
     Role.COMMAND: ("joint_command", MsgType.JOINT_STATE),
     Role.JOINTS: ("joint_states", MsgType.JOINT_STATE),
-    Role.EE_POSE: ("vrpn_mocap/iiwa_ee/pose", MsgType.POSE_STAMPED),
+    Role.EE_POSE: ("/vrpn_mocap/iiwa_ee/pose", MsgType.POSE_STAMPED),  # the motion capture's, not the arm's
     Role.TRUTH: ("emulator/true_ee_pose", MsgType.POSE_STAMPED),
     Role.STATUS: ("controller/status", MsgType.CONTROLLER_STATUS),
     Role.FAULTS: ("hil/faults", MsgType.FAULT),
@@ -470,6 +470,12 @@ class RosGraph:
         self._lock = threading.Lock()
         self._nodes: dict[str, Entity] = {}
         self._tokens: list[Any] = []
+        self._subscribed: dict[str, tuple[str, str, str]] = {}
+        """Data key -> (topic, type, hash) of each subscription declared."""
+        self._reports: list[Callable[[str, str], None]] = []
+        self._watch: Any = None
+        self._publishers: list[Entity] = []
+        """Every publisher the graph has shown, once types are watched."""
         self._role_of = {key: role for role, key in names.keys_by_role().items()} | {
             names.key(role): role for role in EXTRA_TOPICS
         }
@@ -506,7 +512,47 @@ class RosGraph:
                 type=dds_type_name(typename), type_hash=hash_, qos=qos,
             )  # fmt: skip
             self._declare(entity)
+            if kind == EntityKind.SUBSCRIPTION:
+                self._subscribed[key] = (topic, typename, hash_)
+            seen = list(self._publishers)
+        if kind == EntityKind.SUBSCRIPTION:  # against the publishers already known
+            self._compare(seen, [(key, (topic, typename, hash_))])
         return entity
+
+    def watch_types(self, report: Callable[[str, str], None]) -> None:
+        """Call `report(key, reason)` once for each publisher the graph shows on a topic this session's
+        nodes subscribe to, with another type or hash than theirs (a node built against another distro):
+        such samples never reach an exact subscription, so without this nothing would say why none come."""
+        with self._lock:
+            self._reports.append(report)
+            if self._watch is not None:
+                return
+            self._watch = self.session.liveliness().declare_subscriber(
+                f"{ADMIN_SPACE}/{self.names.domain}/**", self._on_token, history=True
+            )
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.PUT:
+            return
+        try:
+            entity = Entity.parse(str(sample.key_expr))
+        except ValueError:
+            return
+        if entity.kind == EntityKind.PUBLISHER and entity.topic is not None:
+            with self._lock:
+                self._publishers.append(entity)
+                subscribed = list(self._subscribed.items())
+            self._compare([entity], subscribed)
+
+    def _compare(self, publishers: list[Entity], subscribed: list[tuple[str, tuple[str, str, str]]]) -> None:
+        for entity in publishers:
+            theirs = (ros_type_name(entity.type or "") or entity.type, entity.type_hash)
+            for key, (topic, typename, hash_) in subscribed:
+                if topic == entity.topic and (typename, hash_) != theirs:
+                    reason = f"{topic}: {entity.node_name} publishes {theirs[0]} {theirs[1]}"
+                    reason += f", expected {typename} {hash_}"
+                    for report in list(self._reports):
+                        report(key, reason)
 
     def latched(self, key: str) -> bool:
         return self._role_of.get(key) in TRANSIENT_LOCAL
@@ -515,6 +561,9 @@ class RosGraph:
         self._tokens.append(self.session.liveliness().declare_token(entity.keyexpr))
 
     def close(self) -> None:
+        if self._watch is not None:
+            self._watch.undeclare()
+            self._watch = None
         for token in self._tokens:
             try:
                 token.undeclare()

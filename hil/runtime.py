@@ -22,7 +22,7 @@ from hil.clock import Clock, wall_clock
 from hil.codec import MsgType, codec
 from hil.injection import Deliverer, Injection
 from hil.keys import Keys
-from hil.messages import diagnostics, fault
+from hil.messages import FaultCode, diagnostics, fault
 from hil.realtime import START, assess
 from hil.simtime import PairClock, SimClock
 
@@ -213,11 +213,27 @@ class FaultReporter:
         self._log = log
         self._last_logged: dict[str, float] = {}
         self._suppressed: dict[str, int] = {}
+        self._lock = threading.Lock()
         self.count = 0
 
+    def watch_types(self, session: zenoh.Session, clock: Clock) -> None:
+        """On the rmw_zenoh wire, on the wall clock: a fault for each publisher the graph shows on a topic
+        this session subscribes to, with another type or hash (its samples never arrive; this says why).
+        Reported from a thread of its own, not Zenoh's."""
+        graph = rmw.graph_of(session)
+        if graph is None or clock.virtual:
+            return
+
+        def report(key: str, reason: str) -> None:
+            args = (clock.now_ns(), key, FaultCode.WRONG_TYPE, reason)
+            threading.Thread(target=self.report, args=args, name="type-fault", daemon=True).start()
+
+        graph.watch_types(report)
+
     def report(self, t_ns: int, key: str, code: str, reason: str, command_seq: int = -1) -> None:
-        self.count += 1
-        self._pub.put(fault(t_ns, self.source, key, code, reason, command_seq), at_ns=t_ns)
+        with self._lock:  # also from the threads that watch the bus (`watch_types`)
+            self.count += 1
+            self._pub.put(fault(t_ns, self.source, key, code, reason, command_seq), at_ns=t_ns)
         now = time.monotonic()
         if now - self._last_logged.get(code, -1.0) >= 1.0:
             more = self._suppressed.pop(code, 0)

@@ -139,6 +139,24 @@ def test_bad_ros_flags_get_one_line(argv: list[str], error: str) -> None:
     assert result.stderr.count("\n") == 1 and result.stderr.startswith("ERROR:") and error in result.stderr
 
 
+def test_hil_router_stands_in_for_rmw_zenohd() -> None:
+    """Where ROS 2 nodes look for their router with rmw_zenoh's default session config."""
+    from hil.bus import bus_config_from_args
+    from hil.cli import build_parser
+
+    bus = bus_config_from_args(build_parser("router").parse_args(["router", "--wire", "rmw_zenoh"]))
+    assert (bus.mode, bus.listen) == ("router", ("tcp/[::]:7447",))
+    conf = json.loads(zenoh_config_json(bus))
+    assert conf["scouting"]["multicast"]["enabled"] is False
+    assert conf["timestamping"]["enabled"] is True  # as rmw_zenohd's, for transient-local caches
+
+
+def zenoh_config_json(bus: BusConfig) -> str:
+    from hil.bus import zenoh_config
+
+    return str(zenoh_config(bus))
+
+
 def _emulator(processes: Processes, router: str, *extra: str) -> None:
     processes.start(
         "emulator", hil_command("emulator", "--wire", "rmw_zenoh", "--connect", router, "--profile", "ideal", *extra)
@@ -245,6 +263,25 @@ def test_bad_input_on_the_ros2_wire_is_a_fault_and_the_arm_runs_on(
     assert np.allclose(joints.messages()[-1].position, target, atol=1e-6)
     assert len(joints.samples) - before >= 100  # publishing on throughout
     assert processes.children["emulator"].poll() is None
+    node.close()
+
+
+def test_the_controller_says_why_an_arm_of_another_distro_is_never_heard(
+    router: str, session: zenoh.Session, processes: Processes
+) -> None:
+    """Samples of another type hash never reach its subscription; the graph shows their publisher."""
+    node = Ros2Node(session, "humble_driver")
+    faults = node.subscribe("/hil/faults", "hil_msgs/msg/Fault")
+    stale = node.publisher("/joint_states", "sensor_msgs/msg/JointState", type_hash="RIHS01_" + "1" * 64)
+    processes.start("controller", hil_command("controller", "--wire", "rmw_zenoh", "--connect", router))
+    deadline = time.monotonic() + scaled(20)
+    while time.monotonic() < deadline and not any(f.code == "wrong_type" for f in faults.messages()):
+        time.sleep(0.05)
+    wrong = [f for f in faults.messages() if f.code == "wrong_type"]
+    assert wrong and "/humble_driver publishes" in wrong[0].reason and "RIHS01_1111" in wrong[0].reason
+    assert wrong[0].source == "controller"
+    assert processes.children["controller"].poll() is None
+    del stale
     node.close()
 
 
@@ -365,6 +402,94 @@ def test_virtual_time_gives_the_same_run_on_either_wire(tmp_path: Path) -> None:
     assert ros2["rms_error_m"] == hil["rms_error_m"]
     renamed = {rmw.RosNames().topic(t.role)[1:]: f"hil/iiwa14/{t.suffix}" for t in TOPICS}
     assert {renamed[k]: n for k, n in ros2["recorded_messages"].items()} == hil["recorded_messages"]
+
+
+def _write_bag(path: Path, names: list[str], seconds: float = 3.0) -> Path:
+    """A `ros2 bag record -s mcap` of a real arm, as rosbags' rosbag2 writer makes it: its joint states
+    under /lbr at 100 Hz and a motion-capture pose of its flange."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    cls = STORE.types
+    kinematics = Kinematics(read_urdf(None))
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        joints = writer.add_connection("/lbr/joint_states", "sensor_msgs/msg/JointState", typestore=STORE)
+        pose = writer.add_connection("/vrpn_mocap/iiwa_ee/pose", "geometry_msgs/msg/PoseStamped", typestore=STORE)
+        t0 = time.time_ns()
+        for i in range(int(seconds * 100)):
+            t = t0 + i * 10_000_000
+            header = cls["std_msgs/msg/Header"](
+                stamp=cls["builtin_interfaces/msg/Time"](sec=t // 10**9, nanosec=t % 10**9), frame_id="world"
+            )
+            q = 0.3 * np.sin(np.arange(7) + i * 0.02)
+            state = cls["sensor_msgs/msg/JointState"](
+                header=header, name=names, position=q, velocity=np.zeros(7), effort=np.zeros(7)
+            )
+            writer.write(joints, t, STORE.serialize_cdr(state, "sensor_msgs/msg/JointState"))
+            p = kinematics.ee_pose(q).translation
+            msg = cls["geometry_msgs/msg/PoseStamped"](
+                header=header,
+                pose=cls["geometry_msgs/msg/Pose"](
+                    position=cls["geometry_msgs/msg/Point"](x=p[0], y=p[1], z=p[2]),
+                    orientation=cls["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+                ),
+            )
+            writer.write(pose, t, STORE.serialize_cdr(msg, "geometry_msgs/msg/PoseStamped"))
+    return next(path.glob("*.mcap"))
+
+
+def test_analyze_reads_a_ros2_bag_of_a_real_arm_and_says_what_it_lacks(tmp_path: Path) -> None:
+    bag = _write_bag(tmp_path / "bag", [f"lbr_A{i}" for i in range(1, 8)])
+    result = subprocess.run(
+        hil_command("analyze", str(bag), "--out", str(tmp_path / "out"), "--no-figures", "--ros-namespace", "/lbr"),
+        capture_output=True, text=True, timeout=scaled(120),
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    out = result.stdout
+    assert "/lbr/joint_states: 300 messages, 100.0 Hz (joints)" in out
+    assert "/vrpn_mocap/iiwa_ee/pose: 300 messages, 100.0 Hz (ee_pose)" in out
+    assert "joints: 300 samples, 0 beyond the position limits" in out
+    assert "names lbr_A1" in out  # the driver's own names, taken in joint order
+    assert "tracking error: not given, the recording has no /lbr/reference_pose (reference)" in out
+    assert "control steps: not given, the recording has no /lbr/controller/status (status)" in out
+    summary = json.loads((tmp_path / "out" / "bag.json").read_text())
+    assert summary["contents"]["joints"]["max_speed_ratio"] > 0
+    assert summary["contents"]["pose_path"]["length_m"] > 0.01
+    # without the namespace, it says the joint states are what it lacks
+    result = subprocess.run(
+        hil_command("analyze", str(bag), "--out", str(tmp_path / "out2"), "--no-figures"),
+        capture_output=True, text=True, timeout=scaled(120),
+    )  # fmt: skip
+    assert result.returncode == 0 and "joint positions and speeds: not given, the recording has no /joint_states" in (
+        result.stdout
+    )
+
+
+@pytest.mark.parametrize("wire", ["hil", "rmw_zenoh"])
+def test_a_ros2_bag_of_a_real_arm_stands_in_for_the_emulator(
+    wire: str, router: str, session: zenoh.Session, processes: Processes, tmp_path: Path
+) -> None:
+    bag = _write_bag(tmp_path / "bag", NAMES, seconds=2.0)
+    node = Ros2Node(session, "watcher")
+    seen: list[str] = []
+    if wire == "rmw_zenoh":
+        joints = node.subscribe("/joint_states", "sensor_msgs/msg/JointState")
+    else:
+        _sub = session.declare_subscriber("hil/iiwa14/state/joints", lambda s: seen.append(str(s.key_expr)))
+    processes.start(
+        "replay",
+        hil_command(
+            "replay", str(bag), "--replace", "emulator", "--from-ros-namespace", "/lbr", "--no-progress",
+            "--connect", router, "--wire", wire,
+        ),
+    )  # fmt: skip
+    assert processes.children["replay"].wait(timeout=scaled(60)) == 0, processes.log("replay")
+    if wire == "rmw_zenoh":
+        received = joints.wait(150, timeout_s=scaled(5))
+        assert [read_attachment(r.attachment)[0] for r in received[:3]] == [1, 2, 3]  # type: ignore[arg-type]
+        assert list(joints.messages()[0].name) == NAMES
+    else:
+        assert len(seen) >= 150
+    node.close()
 
 
 if __name__ == "__main__":

@@ -352,6 +352,7 @@ def prepare(config: ControllerConfig, bus: BusConfig) -> Component:
         if isinstance(clock, PairClock):
             clock.acknowledged = config.match == "ack"
         faults = FaultReporter(session, keys, NAME, log, clock)
+        faults.watch_types(session, clock)
         pub_command = SeqPublisher(session, keys.command, MsgType.JOINT_STATE, clock=clock)
         command_out = joint_state_layout(arm.joint_names, with_velocity=False)
         pub_status = SeqPublisher(session, keys.status, MsgType.CONTROLLER_STATUS, clock=clock)

@@ -51,6 +51,10 @@ class ReplayPlan:
     """Replay only this service's keys, for the rest of the system to run live."""
     keys: Keys = field(default_factory=Keys)
     """The recording's keys, to find a service's."""
+    roles: tuple[tuple[str, str], ...] = ()
+    """(recorded key, bus key) of each role, when the recording and the bus name them differently (a
+    ROS 2 bag replayed on the hil wire, a recording replayed on the rmw_zenoh wire): only those keys are
+    replayed, each on its role's key."""
     restamp: bool = False
     """Shift header stamps into the replay's time (on the replay's clock, scaled by the rate), so that
     live services take the messages as current; payloads otherwise stay byte-identical."""
@@ -72,11 +76,15 @@ class ReplayPlan:
             raise ConfigError("replace", f"unknown service {self.replace!r}; expected one of {known}")
 
     def wanted(self, key: str) -> bool:
+        if self.roles and key not in dict(self.roles):
+            return False
         if self.replace is not None and key not in {self.keys.of(r) for r in SERVICE_ROLES[self.replace]}:
             return False
         return not self.key_globs or any(fnmatch.fnmatchcase(key, g) for g in self.key_globs)
 
     def rename(self, key: str) -> str:
+        if self.roles:
+            return dict(self.roles).get(key, key)
         if self.to_ns is not None and key.startswith(self.from_ns + "/"):
             return self.to_ns + key[len(self.from_ns) :]
         return key

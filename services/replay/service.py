@@ -24,6 +24,7 @@ from mcap.reader import make_reader
 from hil.bus import Attachment, BusConfig
 from hil.codec import header_stamp_ns, with_header_stamp
 from hil.container import Component
+from hil.contents import recorded_keys
 from hil.errors import ConfigError, RecordingError
 from hil.keys import DEFAULT_NS, TOPICS, Keys
 from hil.progress import ProgressBar
@@ -50,6 +51,9 @@ class ReplayConfig:
     plan: ReplayPlan
     loop: bool = False
     progress: bool = True
+    ros_namespace: str | None = None
+    ros_remap: str | None = None
+    """How the recording names its ROS 2 topics, if it does (see `hil.contents.recorded_keys`)."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -75,6 +79,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="move header stamps into the replay's time (implied by --replace, for live services)",
     )
+    parser.add_argument(
+        "--from-ros-namespace",
+        metavar="NS",
+        help="the recording names its topics as ROS 2 does, under NS (a `ros2 bag record` of a real arm: "
+        "/lbr for /lbr/joint_states); default: as its recorder says, or the default ROS 2 names",
+    )
+    parser.add_argument(
+        "--from-ros-remap", metavar="FILE", help="the recording's ROS 2 topic remaps, from:=to per line"
+    )
     parser.add_argument("--no-progress", action="store_true", help="do not print progress")
 
 
@@ -87,7 +100,14 @@ def config_from_args(args: argparse.Namespace) -> ReplayConfig:
         replace=args.replace,
         restamp=args.restamp or args.replace is not None,
     )
-    return ReplayConfig(args.recording, plan, loop=args.loop, progress=not args.no_progress)
+    return ReplayConfig(
+        args.recording,
+        plan,
+        loop=args.loop,
+        progress=not args.no_progress,
+        ros_namespace=args.from_ros_namespace,
+        ros_remap=args.from_ros_remap,
+    )
 
 
 def _span(path: str) -> tuple[list[str], int, int]:
@@ -210,6 +230,26 @@ def _replay_virtual(
     return 0
 
 
+class _Recorded:
+    """On the hil wire: a sample goes out with the sequence number it was recorded with."""
+
+    def __init__(self, publisher: zenoh.Publisher) -> None:
+        self._publisher = publisher
+
+    def put(self, payload: bytes, sequence: int) -> None:
+        self._publisher.put(payload, attachment=Attachment(sequence).to_bytes())
+
+
+class _Numbered:
+    """On the rmw_zenoh wire: the replay's own numbers, in rmw_zenoh's attachment."""
+
+    def __init__(self, publisher: SeqPublisher) -> None:
+        self._publisher = publisher
+
+    def put(self, payload: bytes, sequence: int) -> None:
+        self._publisher.put_raw(payload)
+
+
 def prepare(config: ReplayConfig, bus: BusConfig) -> Component:
     log = logging.getLogger(NAME)
     sys.setswitchinterval(SWITCH_INTERVAL_S)
@@ -220,6 +260,11 @@ def prepare(config: ReplayConfig, bus: BusConfig) -> Component:
     plan = dataclasses.replace(
         config.plan, from_ns=from_ns, to_ns=bus.ns if bus.ns != from_ns else None, keys=Keys(from_ns)
     )
+    named = recorded_keys(config.recording, from_ns, config.ros_namespace, config.ros_remap)
+    if named.remap or bus.wire != "hil":  # from ROS 2 names or onto them: role by role
+        onto = bus.keys()
+        roles = tuple((named.of(t.role), onto.of(t.role)) for t in TOPICS if named.of(t.role) in recorded)
+        plan = dataclasses.replace(plan, keys=named, roles=roles)
     end_s = (last_ns - first_ns) * 1e-9 if plan.end_s is None else min(plan.end_s, (last_ns - first_ns) * 1e-9)
     total_s = (end_s - plan.start_s) / plan.rate if plan.rate else 0.0
     selected = [k for k in recorded if plan.wanted(k)]
@@ -236,10 +281,16 @@ def prepare(config: ReplayConfig, bus: BusConfig) -> Component:
         clock = open_clock(bus, session, name, stop)
         if isinstance(clock, SimClock):
             return _replay_virtual(config, plan, selected, first_ns, session, bus, clock, stop, log)
-        publishers = {
-            plan.rename(k): session.declare_publisher(plan.rename(k), congestion_control=zenoh.CongestionControl.BLOCK)
-            for k in selected
-        }
+        if bus.wire == "rmw_zenoh":  # a publisher of the replaying node, numbering from 1 as rmw_zenoh does
+            sequenced = {plan.rename(k): SeqPublisher(session, plan.rename(k), None, node=name) for k in selected}
+            publishers: dict[str, _Numbered | _Recorded] = {k: _Numbered(p) for k, p in sequenced.items()}
+        else:
+            publishers = {
+                plan.rename(k): _Recorded(
+                    session.declare_publisher(plan.rename(k), congestion_control=zenoh.CongestionControl.BLOCK)
+                )
+                for k in selected
+            }
         messages = _read_ahead(_messages(config.recording, selected), stop)
         _alive = Alive(session, bus, Keys(bus.ns).alive(name))  # once ready
         log.info("replaying %s: %d keys at rate %g", config.recording, len(publishers), plan.rate)
@@ -256,7 +307,7 @@ def prepare(config: ReplayConfig, bus: BusConfig) -> Component:
                 payload = m.payload
                 if plan.restamp and (stamp := header_stamp_ns(payload)) is not None:
                     payload = with_header_stamp(payload, plan.restamped(stamp, recording_start_ns, replay_start_ns))
-                publishers[m.key].put(payload, attachment=Attachment(m.sequence).to_bytes())
+                publishers[m.key].put(payload, m.sequence)
                 lateness.append(time.monotonic() - started - m.due_s)
                 count += 1
                 progress.show(m.due_s, f"{m.due_s:6.1f}/{total_s:.1f} s  {count} messages")
