@@ -94,7 +94,7 @@ TRANSIENT_LOCAL: Final = frozenset({Role.DESCRIPTION, TF_STATIC})
 SERVICE_SUBSCRIPTIONS: Final[dict[str, tuple[str, ...]]] = {
     "controller": (Role.REFERENCE, Role.JOINTS, Role.EE_POSE),
     "emulator": (Role.COMMAND, COMMAND_ARRAY),
-    "recorder": tuple(ROS_TOPICS),
+    "recorder": (*ROS_TOPICS, *EXTRA_TOPICS),
 }
 """The topics each service's node subscribes to, for its `MS` tokens."""
 _OWNERS: Final = {
@@ -431,7 +431,8 @@ class RosNames:
         return data_key(self.domain, self.topic(role), self.typename(role))
 
     def keys_by_role(self) -> dict[str, str]:
-        return {role: self.key(role) for role in ROS_TOPICS}
+        """Every role's data key, those of this wire only (`EXTRA_TOPICS`) included."""
+        return {role: self.key(role) for role in (*ROS_TOPICS, *EXTRA_TOPICS)}
 
 
 def _valid_name(name: str) -> bool:
@@ -476,9 +477,7 @@ class RosGraph:
         self._watch: Any = None
         self._publishers: list[Entity] = []
         """Every publisher the graph has shown, once types are watched."""
-        self._role_of = {key: role for role, key in names.keys_by_role().items()} | {
-            names.key(role): role for role in EXTRA_TOPICS
-        }
+        self._role_of = {key: role for role, key in names.keys_by_role().items()}
 
     def node(self, name: str) -> Entity:
         """The node of service `name`, declared once (`NN`), with its subscriptions (`MS`)."""

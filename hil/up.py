@@ -146,6 +146,8 @@ class Plan:
     ros_namespace: str = "/"
     ros_remap: str | None = None
     """On the rmw_zenoh wire: the ROS 2 domain, the nodes' namespace and a remap file."""
+    command_as: str = "joint_state"
+    """How the controller sends commands: JointState, or ros2_control's Float64MultiArray (`array`)."""
 
 
 COMPOSE_PLAN: Final = Plan(
@@ -219,6 +221,7 @@ def service_parts(name: str, plan: Plan) -> tuple[str, list[str], list[str]]:
         return "emulator", bus, ["--profile", plan.profile, *config, "--seed", str(plan.seed)]
     if name == "controller":
         extra = ["--match", plan.match] if plan.match else []
+        extra += ["--command-as", plan.command_as] if plan.command_as != "joint_state" else []
         extra += ["--controller-config", plan.controller_config] if plan.controller_config else []
         extra += ["--lead", str(plan.lead_s)] if plan.lead_s else []
         return "controller", bus, ["--controller", plan.controller, "--seed", str(plan.seed), *extra]
@@ -293,6 +296,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(default: ack, or settle with --wire rmw_zenoh)",
     )
     add_ros_arguments(parser)
+    parser.add_argument(
+        "--command-as",
+        choices=("joint_state", "array"),
+        default="joint_state",
+        help="the controller's commands as JointState, or (with --wire rmw_zenoh) as the Float64MultiArray a "
+        "ros2_control forward_position_controller takes (default %(default)s)",
+    )
     parser.add_argument(
         "--clock",
         choices=("real", "sim"),
@@ -900,6 +910,7 @@ def run(args: argparse.Namespace) -> int:
         ros_domain=args.ros_domain,
         ros_namespace=args.ros_namespace,
         ros_remap=str(Path(args.ros_remap).resolve()) if args.ros_remap else None,
+        command_as=args.command_as,
     )
     virtual = plan.clock == "sim"
     composed = {name for group in plan.compose if len(group) > 1 for name in group}

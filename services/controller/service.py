@@ -17,13 +17,16 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Final, Protocol
 
 import numpy as np
+import numpy.typing as npt
 import zenoh
 
+from hil import rmw
 from hil.bus import Attachment, BusConfig
 from hil.clock import NEVER_NS, Clock, SharedClock
-from hil.codec import MsgType, codec, header_stamp_ns
+from hil.codec import MsgType, codec, header_stamp_ns, typestore
 from hil.container import Component
 from hil.errors import ConfigError, DecodeError, MessageError
 from hil.messages import (
@@ -55,6 +58,9 @@ __all__ = ["ControllerConfig", "add_arguments", "config_from_args", "prepare"]
 NAME = "controller"
 
 
+COMMAND_FORMS: Final = ("joint_state", "array")
+
+
 @dataclass(frozen=True)
 class ControllerConfig:
     controller: str = DEFAULT_CONTROLLER
@@ -76,6 +82,10 @@ class ControllerConfig:
     max_rate_hz: float = 0.0
     """Start control steps at most this often, as a fixed-period interface does (KUKA FRI: 1 to 10 ms);
     0: each step starts as soon as the one before it ends."""
+    command_as: str = "joint_state"
+    """`joint_state` (sensor_msgs/JointState with the joint names), or on the rmw_zenoh wire `array`: a
+    std_msgs/Float64MultiArray in joint order on `/forward_position_controller/commands`, as a
+    ros2_control forward_position_controller takes it."""
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -84,6 +94,8 @@ class ControllerConfig:
             raise ConfigError("lead", f"must be within [0, 1] s, got {self.lead_s}")
         if not (math.isfinite(self.max_rate_hz) and 0.0 <= self.max_rate_hz <= 100_000.0):
             raise ConfigError("max_rate", f"must be within [0, 100000] Hz, got {self.max_rate_hz}")
+        if self.command_as not in COMMAND_FORMS:
+            raise ConfigError("command_as", f"must be one of {', '.join(COMMAND_FORMS)}, got {self.command_as!r}")
         if self.match is not None and self.match not in MATCHING:
             raise ConfigError("match", f"must be one of {', '.join(MATCHING)}, got {self.match!r}")
         for name in ("settle_tolerance_rad", "measurement_timeout_s"):
@@ -122,6 +134,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(default: ack, or settle with --wire rmw_zenoh)",
     )
     parser.add_argument(
+        "--command-as",
+        choices=COMMAND_FORMS,
+        default=d.command_as,
+        help="send commands as JointState, or (with --wire rmw_zenoh) as the Float64MultiArray a ros2_control "
+        "forward_position_controller takes (default %(default)s)",
+    )
+    parser.add_argument(
         "--settle-tolerance",
         type=float,
         default=d.settle_tolerance_rad,
@@ -150,6 +169,7 @@ def config_from_args(args: argparse.Namespace) -> ControllerConfig:
         seed=args.seed,
         urdf=args.urdf,
         match=args.match,
+        command_as=args.command_as,
         settle_tolerance_rad=args.settle_tolerance,
         measurement_timeout_s=args.measurement_timeout,
     )
@@ -331,12 +351,30 @@ def make_matcher(config: ControllerConfig, arm: ArmSpec) -> Matcher:
     return AckMatcher()
 
 
+class CommandEncoder(Protocol):
+    def encode(self, t_ns: int, values: npt.ArrayLike) -> bytes: ...
+
+
+class PositionArray:
+    """A command as a ros2_control forward_position_controller takes it: the positions in joint order,
+    with no stamp (the arm takes it as it comes)."""
+
+    def __init__(self) -> None:
+        self._codec = codec(rmw.EXTRA_TOPICS[rmw.COMMAND_ARRAY][1])
+        self._layout = typestore().types["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0)
+
+    def encode(self, t_ns: int, values: npt.ArrayLike) -> bytes:
+        return self._codec.encode(self._codec.cls(layout=self._layout, data=np.asarray(values, dtype=np.float64)))
+
+
 def prepare(config: ControllerConfig, bus: BusConfig) -> Component:
     log = logging.getLogger(NAME)
     if config.match is None:
         config = dataclasses.replace(config, match="settle" if bus.wire == "rmw_zenoh" else "ack")
     elif config.match == "ack" and bus.wire == "rmw_zenoh":
         raise ConfigError("match", "the rmw_zenoh wire carries no acknowledgement of commands: use --match settle")
+    if config.command_as == "array" and bus.wire != "rmw_zenoh":
+        raise ConfigError("command_as", "array commands are ros2_control's: give --wire rmw_zenoh")
     urdf = read_urdf(config.urdf)
     arm = ArmSpec.from_urdf(urdf)
     virtual = bus.clock == "sim"
@@ -353,8 +391,13 @@ def prepare(config: ControllerConfig, bus: BusConfig) -> Component:
             clock.acknowledged = config.match == "ack"
         faults = FaultReporter(session, keys, NAME, log, clock)
         faults.watch_types(session, clock)
-        pub_command = SeqPublisher(session, keys.command, MsgType.JOINT_STATE, clock=clock)
-        command_out = joint_state_layout(arm.joint_names, with_velocity=False)
+        if config.command_as == "array":
+            array_key = bus.ros_names().key(rmw.COMMAND_ARRAY)
+            pub_command = SeqPublisher(session, array_key, None, clock=clock, node=NAME)
+            command_out: CommandEncoder = PositionArray()
+        else:
+            pub_command = SeqPublisher(session, keys.command, MsgType.JOINT_STATE, clock=clock)
+            command_out = joint_state_layout(arm.joint_names, with_velocity=False)
         pub_status = SeqPublisher(session, keys.status, MsgType.CONTROLLER_STATUS, clock=clock)
         reference = newest(session, keys.reference_pose, clock)
         joints = newest(session, keys.joints, clock, matcher.on_joints if config.match == "settle" else None)
