@@ -102,6 +102,8 @@ class BusConfig:
             raise ConfigError("wire", f"must be one of {', '.join(WIRES)}, got {self.wire!r}")
         if self.wire == "rmw_zenoh" and self.key_map != "hil":
             raise ConfigError("keys", "is the hil wire's key map: on the rmw_zenoh wire rename topics with --ros-remap")
+        if self.wire == "rmw_zenoh" and self.tls is not None:
+            raise ConfigError("tls", "access control grants the hil wire's keys: --tls is not yet for --wire rmw_zenoh")
         if self.wire == "hil" and (self.ros_namespace != "/" or self.ros_remap):
             raise ConfigError("wire", "--ros-namespace and --ros-remap need --wire rmw_zenoh")
         self.keys()  # refuse a bad key map before joining the bus

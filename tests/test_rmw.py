@@ -131,6 +131,7 @@ def test_graph_lists_nodes_topics_and_type_mismatches() -> None:
         (["emulator", "--wire", "rmw_zenoh", "--ros-domain", "300"], "ros_domain"),
         (["controller", "--wire", "rmw_zenoh", "--match", "ack"], "no acknowledgement"),
         (["emulator", "--wire", "rmw_zenoh", "--ros-remap", "/nonexistent/file"], "cannot read"),
+        (["controller", "--command-as", "array"], "give --wire rmw_zenoh"),
     ],
 )
 def test_bad_ros_flags_get_one_line(argv: list[str], error: str) -> None:
@@ -384,24 +385,27 @@ def test_a_ros2_arm_replaces_the_emulator_and_the_run_records_as_ros2_bag_does(t
 
 
 def test_virtual_time_gives_the_same_run_on_either_wire(tmp_path: Path) -> None:
-    """Settling, as a ROS 2 arm needs, in lockstep: the same steps, errors and counts on both wires."""
+    """Settling, as a ROS 2 arm needs, in lockstep: the same steps, errors and counts on both wires, and
+    composed in one container as in separate processes."""
     summaries = []
-    for wire, match in (("rmw_zenoh", "settle"), ("hil", "settle")):
-        record = tmp_path / f"{wire}.mcap"
+    for wire, compose in (("rmw_zenoh", []), ("rmw_zenoh", ["--compose", "all"]), ("hil", [])):
+        record = tmp_path / f"{wire}{len(compose)}.mcap"
         result = subprocess.run(
             hil_command(
-                "up", "--wire", wire, "--match", match, "--clock", "sim", "--duration", "2", "--record", str(record),
-                "--router", f"tcp/127.0.0.1:{free_port()}",
+                "up", "--wire", wire, "--match", "settle", "--clock", "sim", "--duration", "2",
+                "--record", str(record), "--router", f"tcp/127.0.0.1:{free_port()}", *compose,
             ),
             capture_output=True, text=True, timeout=scaled(180),
         )  # fmt: skip
         assert result.returncode == 0, result.stdout + result.stderr
         summaries.append(json.loads(record.with_suffix(".json").read_text()))
-    ros2, hil = summaries
-    assert ros2["iterations"] == hil["iterations"] > 5
-    assert ros2["rms_error_m"] == hil["rms_error_m"]
+    ros2, composed, hil = summaries
+    assert ros2["iterations"] == composed["iterations"] == hil["iterations"] > 5
+    assert ros2["rms_error_m"] == composed["rms_error_m"] == hil["rms_error_m"]
     renamed = {rmw.RosNames().topic(t.role)[1:]: f"hil/iiwa14/{t.suffix}" for t in TOPICS}
-    assert {renamed[k]: n for k, n in ros2["recorded_messages"].items()} == hil["recorded_messages"]
+    for run in (ros2, composed):
+        counts = {k: n for k, n in run["recorded_messages"].items() if k in renamed}
+        assert {renamed[k]: n for k, n in counts.items()} == hil["recorded_messages"]
 
 
 def _write_bag(path: Path, names: list[str], seconds: float = 3.0) -> Path:
