@@ -1,8 +1,11 @@
-"""The project's exceptions: one root, subclasses that format their own one-line message."""
+"""The project's exceptions (one root, subclasses that format their own one-line message), and the codes
+of the faults a refused input is reported with."""
 
 from __future__ import annotations
 
-__all__ = ["BusError", "ConfigError", "DecodeError", "HilError", "MessageError", "RecordingError"]
+from typing import Final
+
+__all__ = ["BusError", "ConfigError", "DecodeError", "FaultCode", "HilError", "MessageError", "RecordingError"]
 
 
 class HilError(Exception):
@@ -42,3 +45,22 @@ class BusError(HilError):
 
 class RecordingError(HilError):
     """A recording could not be written or read."""
+
+
+class FaultCode:
+    """Values of `hil_msgs/msg/Fault.code` (the constants of Fault.msg)."""
+
+    UNDECODABLE: Final = "undecodable"
+    WRONG_JOINT_COUNT: Final = "wrong_joint_count"
+    WRONG_JOINT_NAMES: Final = "wrong_joint_names"
+    NOT_FINITE: Final = "not_finite"
+    OUT_OF_LIMITS: Final = "out_of_limits"
+    STALE_COMMAND: Final = "stale_command"
+    MEASUREMENT_TIMEOUT: Final = "measurement_timeout"
+    STEP_LIMITED: Final = "step_limited"
+    WRONG_TYPE: Final = "wrong_type"
+    """On the rmw_zenoh wire: a sample of another type name or hash than the topic's (another distro)."""
+    BAD_ATTACHMENT: Final = "bad_attachment"
+    """On the rmw_zenoh wire: a sample without rmw_zenoh's attachment, or with one of another layout."""
+    SEQUENCE_BACKWARDS: Final = "sequence_backwards"
+    """On the rmw_zenoh wire: a publisher's sequence number at or below one it sent before."""

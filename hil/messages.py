@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, Final
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
 from hil.codec import FixedLayout, MsgType, codec, typestore
-from hil.errors import MessageError
+from hil.errors import FaultCode, MessageError
 
 __all__ = [
     "WORLD_FRAME",
@@ -57,25 +57,6 @@ _EMPTY = np.zeros(0, dtype=np.float64)
 def quat_xyzw(R: npt.NDArray[np.float64]) -> Vector:
     """Unit quaternion (x, y, z, w) of a rotation matrix."""
     return np.asarray(pin.Quaternion(R).coeffs(), dtype=np.float64)  # Eigen's order is x, y, z, w
-
-
-class FaultCode:
-    """Values of `hil_msgs/msg/Fault.code` (the constants of Fault.msg)."""
-
-    UNDECODABLE: Final = "undecodable"
-    WRONG_JOINT_COUNT: Final = "wrong_joint_count"
-    WRONG_JOINT_NAMES: Final = "wrong_joint_names"
-    NOT_FINITE: Final = "not_finite"
-    OUT_OF_LIMITS: Final = "out_of_limits"
-    STALE_COMMAND: Final = "stale_command"
-    MEASUREMENT_TIMEOUT: Final = "measurement_timeout"
-    STEP_LIMITED: Final = "step_limited"
-    WRONG_TYPE: Final = "wrong_type"
-    """On the rmw_zenoh wire: a sample of another type name or hash than the topic's (another distro)."""
-    BAD_ATTACHMENT: Final = "bad_attachment"
-    """On the rmw_zenoh wire: a sample without rmw_zenoh's attachment, or with one of another layout."""
-    SEQUENCE_BACKWARDS: Final = "sequence_backwards"
-    """On the rmw_zenoh wire: a publisher's sequence number at or below one it sent before."""
 
 
 def _header(t_ns: int, frame_id: str = "") -> Any:

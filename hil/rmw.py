@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import re
 import threading
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field, replace
@@ -32,7 +33,7 @@ import zenoh
 from zenoh.ext import Int64, z_deserialize, z_serialize
 
 from hil.codec import MsgType, typestore
-from hil.errors import ConfigError
+from hil.errors import ConfigError, FaultCode
 from hil.keys import Role
 
 __all__ = [
@@ -362,11 +363,6 @@ class SampleCheck:
     """What rmw_zenoh's wire promises of every sample on one topic: its type name and hash, its attachment,
     and sequence numbers that only go up per publisher. `refusal` says which promise a sample breaks."""
 
-    WRONG_TYPE: Final = "wrong_type"
-    BAD_ATTACHMENT: Final = "bad_attachment"
-    SEQUENCE_BACKWARDS: Final = "sequence_backwards"
-    """The codes, as `hil.messages.FaultCode` names them."""
-
     def __init__(self, key: str) -> None:
         self.key = key
         parsed = parse_data_key(key)
@@ -381,16 +377,19 @@ class SampleCheck:
         if key != self.key:
             parsed = parse_data_key(key)
             theirs = f"{parsed[2]} {parsed[3]}" if parsed else key.rsplit("/", 2)[-2]
-            return self.WRONG_TYPE, f"{self.topic}: got {theirs}, expected {self.typename} {self.hash}"
+            return FaultCode.WRONG_TYPE, f"{self.topic}: got {theirs}, expected {self.typename} {self.hash}"
         att = RmwAttachment.from_bytes(attachment)
         if att is None:
             what = "none" if attachment is None else f"{len(attachment)} bytes"
-            return self.BAD_ATTACHMENT, f"{self.topic}: expected rmw_zenoh's 33-byte attachment, got {what}"
+            return FaultCode.BAD_ATTACHMENT, f"{self.topic}: expected rmw_zenoh's 33-byte attachment, got {what}"
         last = self._last.get(att.source_gid)
         self._last[att.source_gid] = att.sequence_number if last is None else max(last, att.sequence_number)
         if last is not None and att.sequence_number <= last:
             gid = att.source_gid.hex()
-            return self.SEQUENCE_BACKWARDS, (f"{self.topic}: publisher {gid} sent {att.sequence_number} after {last}")
+            return (
+                FaultCode.SEQUENCE_BACKWARDS,
+                f"{self.topic}: publisher {gid} sent {att.sequence_number} after {last}",
+            )
         return None
 
 
@@ -420,7 +419,7 @@ class RosNames:
         relative = (ROS_TOPICS | EXTRA_TOPICS)[role][0]
         resolved = self.resolve(relative)
         for source, target in self.remap:
-            if source in (relative, resolved) or self.resolve(source) == resolved:
+            if self.resolve(source) == resolved:
                 return self.resolve(target)
         return resolved
 
@@ -435,10 +434,15 @@ class RosNames:
         return {role: self.key(role) for role in (*ROS_TOPICS, *EXTRA_TOPICS)}
 
 
+_NAME_TOKEN: Final = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+
+
 def _valid_name(name: str) -> bool:
-    body = name.strip("/")
-    return all(part and (part[0].isalpha() or part[0] == "_") and part.replace("_", "a").isalnum() for part in
-               body.split("/")) if body else name == "/"  # fmt: skip
+    """A ROS 2 topic or namespace name: `/`-separated tokens of letters, digits and underscores, none
+    starting with a digit (`/` alone is the root namespace)."""
+    if name == "/":
+        return True
+    return all(_NAME_TOKEN.fullmatch(part) for part in name.removeprefix("/").split("/"))
 
 
 def read_remap(path: str) -> tuple[tuple[str, str], ...]:
