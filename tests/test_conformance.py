@@ -96,6 +96,19 @@ def test_the_ros2_relay_conforms_without_acknowledgements(
     assert code == 1 and failed(checks) == {"acknowledges"} | late(checks), output  # a ROS 2 arm cannot acknowledge
 
 
+def test_the_emulator_on_the_ros2_wire_conforms_without_acknowledgements(
+    router: str, session: zenoh.Session, processes: Processes, tmp_path: Path
+) -> None:
+    """What a ROS 2 driver is checked with before it stands in for the emulator: the same rules, on
+    rmw_zenoh's keys and attachment."""
+    processes.start("emulator", hil_command("emulator", "--connect", router, "--wire", "rmw_zenoh"))
+    wait_alive(session, Keys().alive("emulator"))
+    code, checks, output = conformance(router, tmp_path, "--wire", "rmw_zenoh", "--match", "settle")
+    assert code == (1 if late(checks) else 0) and failed(checks) == late(checks), output
+    assert checks["acknowledges"]["status"] == "SKIP"
+    assert checks["bad_commands"]["status"] == "PASS"
+
+
 @pytest.mark.parametrize(
     "breaker_args, broken",
     [(["--ignore-limits"], "position_limits"), (["--rate", "50"], "state_rates")],
