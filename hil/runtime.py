@@ -179,7 +179,8 @@ class SeqPublisher:
         if self._gid is None:
             attachment = Attachment(self.seq, command_seq, at).to_bytes()
         else:  # rmw_zenoh counts from 1; the source timestamp is the publish time (virtual, in virtual time)
-            attachment = rmw.RmwAttachment(self.seq + 1, time.time_ns() if at is None else at, self._gid).to_bytes()
+            stamp = at if at is not None else (at_ns if at_ns is not None else time.time_ns())
+            attachment = rmw.RmwAttachment(self.seq + 1, stamp, self._gid).to_bytes()
         if self.injected is None:
             self._pub.put(payload, attachment=attachment)
         else:

@@ -289,7 +289,9 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
 
             return on_sample
 
-        pub_tf_static = None if graph is None else SeqPublisher(session, graph.names.key(rmw.TF_STATIC), MsgType.TF)
+        pub_tf_static = (
+            None if graph is None else SeqPublisher(session, graph.names.key(rmw.TF_STATIC), MsgType.TF, clock=clock)
+        )
         inputs: list[tuple[str, Callable[[zenoh.Sample], None]]] = [(keys.command, take_in)]
         inputs += [] if array_key is None else [(array_key, take_array)]
         if graph is not None:  # every type on the topic, so that a sample of another is seen and refused

@@ -15,6 +15,7 @@ from hil.bus import BusConfig
 from hil.codec import MsgType, codec
 from hil.container import Component
 from hil.errors import ConfigError, HilError
+from hil.runtime import SeqPublisher
 from hil.simtime import SIM_EPOCH_NS, Grant, Ready, Schedule, grant_key, participant_key, ready_key
 
 __all__ = ["ClockConfig", "add_arguments", "config_from_args", "prepare"]
@@ -91,11 +92,20 @@ def prepare(config: ClockConfig, bus: BusConfig) -> Component:
     def run(session: zenoh.Session, stop: threading.Event) -> int:
         block = zenoh.CongestionControl.BLOCK
         pub_grant = session.declare_publisher(grant_key(bus.ns), congestion_control=block)
-        pub_clock = session.declare_publisher(keys.clock, congestion_control=block)
+        if bus.wire == "rmw_zenoh":  # a ROS 2 publisher, whose samples say the virtual time they are for
+            ros_clock = SeqPublisher(session, keys.clock, None, node=NAME)
+
+            def put_clock(payload: bytes, t_ns: int) -> None:
+                ros_clock.put_raw(payload, at_ns=t_ns)
+        else:
+            pub_clock = session.declare_publisher(keys.clock, congestion_control=block)
+
+            def put_clock(payload: bytes, t_ns: int) -> None:
+                pub_clock.put(payload)
 
         def send(grant: Grant) -> None:
             if grant.t_ns != last.clock_time and not grant.end:  # /clock, as ROS 2 has it, once per instant
-                pub_clock.put(_clock_payload(*divmod(grant.t_ns, 1_000_000_000)))
+                put_clock(_clock_payload(*divmod(grant.t_ns, 1_000_000_000)), grant.t_ns)
                 last.clock_samples += 1
                 last.clock_time = grant.t_ns
             last.grant = Grant(grant.round, grant.t_ns, {**grant.expected, keys.clock: last.clock_samples}, grant.end)
