@@ -303,7 +303,6 @@ class Ros2Arm:
         self.thread.start()
 
     def _run(self) -> None:
-        cls = STORE.types
         taken = 0
         while not self.stop.wait(self.period_s):
             with self.commands.lock:
@@ -312,31 +311,64 @@ class Ros2Arm:
             if new:
                 msg = STORE.deserialize_cdr(new[-1].payload, "sensor_msgs/msg/JointState")
                 self.q = np.array(msg.position, dtype=np.float64)
-            now = time.time_ns()
-            header = cls["std_msgs/msg/Header"](
-                stamp=cls["builtin_interfaces/msg/Time"](sec=now // 10**9, nanosec=now % 10**9), frame_id="world"
-            )
-            self.joints.publish(
-                cls["sensor_msgs/msg/JointState"](
-                    header=header, name=NAMES, position=self.q, velocity=np.zeros(0), effort=np.zeros(0)
-                )
-            )
-            oMee = self.kinematics.ee_pose(self.q)
-            p, quat = oMee.translation, quat_xyzw(oMee.rotation)
-            self.pose.publish(
-                cls["geometry_msgs/msg/PoseStamped"](
-                    header=header,
-                    pose=cls["geometry_msgs/msg/Pose"](
-                        position=cls["geometry_msgs/msg/Point"](x=p[0], y=p[1], z=p[2]),
-                        orientation=cls["geometry_msgs/msg/Quaternion"](x=quat[0], y=quat[1], z=quat[2], w=quat[3]),
-                    ),
-                )
-            )
+            self.joints.publish_raw(self.joints_payload())
+            self.pose.publish_raw(self.pose_payload())
+
+    def _header(self) -> object:
+        cls, now = STORE.types, time.time_ns()
+        stamp = cls["builtin_interfaces/msg/Time"](sec=now // 10**9, nanosec=now % 10**9)
+        return cls["std_msgs/msg/Header"](stamp=stamp, frame_id="world")
+
+    def joints_payload(self) -> bytes:
+        msg = STORE.types["sensor_msgs/msg/JointState"](
+            header=self._header(), name=NAMES, position=self.q, velocity=np.zeros(0), effort=np.zeros(0)
+        )
+        return bytes(STORE.serialize_cdr(msg, "sensor_msgs/msg/JointState"))
+
+    def pose_payload(self) -> bytes:
+        cls = STORE.types
+        oMee = self.kinematics.ee_pose(self.q)
+        p, quat = oMee.translation, quat_xyzw(oMee.rotation)
+        msg = cls["geometry_msgs/msg/PoseStamped"](
+            header=self._header(),
+            pose=cls["geometry_msgs/msg/Pose"](
+                position=cls["geometry_msgs/msg/Point"](x=p[0], y=p[1], z=p[2]),
+                orientation=cls["geometry_msgs/msg/Quaternion"](x=quat[0], y=quat[1], z=quat[2], w=quat[3]),
+            ),
+        )
+        return bytes(STORE.serialize_cdr(msg, "geometry_msgs/msg/PoseStamped"))
 
     def close(self) -> None:
         self.stop.set()
         self.thread.join()
         self.node.close()
+
+
+def test_the_controller_refuses_an_arms_samples_that_break_the_wire(
+    router: str, session: zenoh.Session, processes: Processes
+) -> None:
+    arm = Ros2Arm(session)
+    try:
+        faults = arm.node.subscribe("/hil/faults", "hil_msgs/msg/Fault")
+        status = arm.node.subscribe("/controller/status", "hil_msgs/msg/ControllerStatus")
+        for name in ("controller", "trajectory"):
+            processes.start(name, hil_command(name, "--wire", "rmw_zenoh", "--connect", router))
+        status.wait(10, timeout_s=scaled(30))  # running against the arm
+        payload = arm.joints_payload()
+        arm.pose.publish_raw(arm.pose_payload(), attach=None)
+        arm.joints.publish_raw(payload, attach=b"\x00" * 33)
+        arm.joints.publish_raw(payload, attach=attachment(1, time.time_ns(), arm.joints.gid))  # long since sent
+        expected = {"bad_attachment", "sequence_backwards"}
+        deadline = time.monotonic() + scaled(10)
+        while time.monotonic() < deadline and not expected <= {f.code for f in faults.messages()}:
+            time.sleep(0.05)
+        codes = [f.code for f in faults.messages() if f.source == "controller"]
+        assert expected <= set(codes) and codes.count("bad_attachment") == 2, codes
+        before = len(status.samples)
+        time.sleep(scaled(1.0))
+        assert len(status.samples) > before  # stepping on
+    finally:
+        arm.close()
 
 
 def test_a_ros2_arm_replaces_the_emulator_and_the_run_records_as_ros2_bag_does(tmp_path: Path) -> None:

@@ -259,17 +259,24 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
             order), stamped on arrival: the same command from then on."""
             assert array_key is not None
             payload, attachment = payload_of(sample)
-            now = clock.now_ns()
             try:
                 positions = np.asarray(array_codec.decode(payload, array_key).data, dtype=np.float64)
             except DecodeError as exc:
-                faults.report(now, array_key, FaultCode.UNDECODABLE, str(exc))
+                refused.append((array_key, FaultCode.UNDECODABLE, str(exc)))
                 return
             if positions.shape != (arm.dof,):
                 reason = f"expected {arm.dof} joint positions in joint order, got {positions.size}"
-                faults.report(now, array_key, FaultCode.WRONG_JOINT_COUNT, reason)
+                refused.append((array_key, FaultCode.WRONG_JOINT_COUNT, reason))
                 return
-            take((command_in.encode(now, positions), attachment))
+            take((command_in.encode(clock.now_ns(), positions), attachment))
+
+        refused: deque[tuple[str, str, str]] = deque()
+        """(key, code, reason) of what the callbacks refused: reported by the thread that runs the arm,
+        never from Zenoh's (a put there can block it)."""
+
+        def report_refused(now: int) -> None:
+            while refused:
+                faults.report(now, *refused.popleft())
 
         faults = FaultReporter(session, keys, NAME, log, clock)
         pub_joints = SeqPublisher(session, keys.joints, MsgType.JOINT_STATE, config.inject_state, clock)
@@ -285,7 +292,7 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
                 if refusal is None:
                     handle(sample)
                 else:
-                    faults.report(clock.now_ns(), key, *refusal)
+                    refused.append((key, *refusal))
 
             return on_sample
 
@@ -504,6 +511,7 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
         def poll(now: int) -> int:
             """The commands that came, then everything due at `now`; when something next is."""
             drain()
+            report_refused(now)
             if inbox:
                 while inbox:
                     accept(*inbox.popleft())
@@ -534,6 +542,7 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
             """The arm's part of the controller's turn; the time it runs to before handing back."""
             now, accepted = at
             arrival = turn.t_ns + d  # every command was sent at the turn's time
+            report_refused(arrival)
             if accepted < sim.visible(keys.command):
                 while (wake := run_due(now)) <= arrival:
                     now = wake

@@ -320,6 +320,23 @@ def newest(
     return RingNewest(session, key, clock, also)
 
 
+def checked(
+    check: rmw.SampleCheck,
+    take: Callable[[bytes, bytes | None], None],
+    refused: deque[tuple[str, str, str]],
+) -> Callable[[bytes, bytes | None], None]:
+    """`take`, for the samples `check` finds good; (key, code, reason) of the others into `refused`."""
+
+    def on_sample(payload: bytes, attachment: bytes | None) -> None:
+        refusal = check.refusal(check.key, attachment)
+        if refusal is None:
+            take(payload, attachment)
+        else:
+            refused.append((check.key, *refusal))
+
+    return on_sample
+
+
 HELD = 4096
 """Samples a virtual-time subscription keeps: more than the trajectory publishes ahead."""
 CHANNEL_CAPACITY = 65_536
@@ -400,8 +417,16 @@ def prepare(config: ControllerConfig, bus: BusConfig) -> Component:
             command_out = joint_state_layout(arm.joint_names, with_velocity=False)
         pub_status = SeqPublisher(session, keys.status, MsgType.CONTROLLER_STATUS, clock=clock)
         reference = newest(session, keys.reference_pose, clock)
-        joints = newest(session, keys.joints, clock, matcher.on_joints if config.match == "settle" else None)
-        pose = newest(session, keys.ee_pose, clock, matcher.on_pose)
+        on_joints: Callable[[bytes, bytes | None], None] | None = (
+            matcher.on_joints if config.match == "settle" else None
+        )
+        on_pose: Callable[[bytes, bytes | None], None] = matcher.on_pose
+        refused: deque[tuple[str, str, str]] = deque()
+        if rmw.graph_of(session) is not None:  # the arm's samples as rmw_zenoh promises them, or a fault
+            on_joints = on_joints and checked(rmw.SampleCheck(keys.joints), on_joints, refused)
+            on_pose = checked(rmw.SampleCheck(keys.ee_pose), on_pose, refused)
+        joints = newest(session, keys.joints, clock, on_joints)
+        pose = newest(session, keys.ee_pose, clock, on_pose)
         _alive = declare_alive(session, bus, NAME)
         if isinstance(clock, SimClock):
             clock.listen([keys.reference_pose, keys.joints, keys.ee_pose])
@@ -489,6 +514,8 @@ def prepare(config: ControllerConfig, bus: BusConfig) -> Component:
         period_ns = round(1e9 / config.max_rate_hz) if config.max_rate_hz else 0
         next_step_ns = clock.now_ns()
         while not stop.is_set():
+            while refused:  # from this thread, not Zenoh's
+                faults.report(clock.now_ns(), *refused.popleft())
             if period_ns:
                 if clock.sleep_until(next_step_ns, stop):
                     break
