@@ -13,9 +13,19 @@ from typing import NoReturn
 
 from hil import __version__
 from hil.bus import add_bus_arguments, bus_config_from_args, sessions_left_open
-from hil.container import COMPONENTS, ComponentError, members_of, parse_members, run_container, split_spec
+from hil.container import (
+    COMPONENTS,
+    ComponentError,
+    Member,
+    alongside,
+    members_of,
+    parse_members,
+    run_container,
+    split_spec,
+)
 from hil.errors import ConfigError, HilError
 from hil.lifetime import PARENT_ENV, follow_parent
+from hil.ports import listen_conflict
 
 __all__ = ["COMMANDS", "main"]
 
@@ -76,6 +86,16 @@ def _module_arguments(module: str, bus: bool = False) -> Callable[[argparse.Argu
     return add
 
 
+def _replay_arguments(parser: argparse.ArgumentParser) -> None:
+    _module_arguments(COMPONENTS["replay"], bus=True)(parser)
+    parser.add_argument(
+        "--view",
+        type=int,
+        metavar="PORT",
+        help="serve the replay live to Foxglove on ws://127.0.0.1:PORT as it goes (`hil view`)",
+    )
+
+
 COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None]]] = {
     "up": ("run the whole system locally and summarise the run", _module_arguments("hil.up")),
     "analyze": ("summaries, figures and a report from recordings", _module_arguments("hil.analyze")),
@@ -92,6 +112,7 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None]]] = {
     ),
     "container": ("run several components in one process, on one Zenoh session", _container_arguments),
     **{name: (f"run the {name} process", _module_arguments(module, bus=True)) for name, module in COMPONENTS.items()},
+    "replay": ("run the replay process (with --view, its live view too)", _replay_arguments),
 }
 """Each `hil` subcommand: its help line, and what adds its arguments."""
 
@@ -171,6 +192,14 @@ def run(args: argparse.Namespace, members_args: dict[str, argparse.Namespace] | 
         members = members_of(names, members_args if members_args is not None else parse_members(names, [])[1], bus)
     else:
         members = members_of([args.command], {args.command: args}, bus)
+    if args.command == "replay" and args.view is not None:
+        from services.view.service import ViewConfig
+        from services.view.service import prepare as prepare_view
+
+        taken = listen_conflict(f"tcp/127.0.0.1:{args.view}")
+        if taken is not None:
+            raise ConfigError("view", f"cannot serve on port {args.view}: {taken}; choose another with --view")
+        members = [alongside(members[0], Member("view", prepare_view(ViewConfig(port=args.view), bus)))]
     return run_container(members, bus, stop_on_signals())
 
 

@@ -47,6 +47,7 @@ __all__ = [
     "Guest",
     "Hostable",
     "Member",
+    "alongside",
     "members_of",
     "parse_members",
     "prefixed",
@@ -62,6 +63,7 @@ COMPONENTS: Final = {
     "relay": "services.relay.service",
     "replay": "services.replay.service",
     "clock": "services.clock.service",
+    "view": "services.view.service",
 }
 """Each component's name (its `hil` subcommand) and module."""
 SEPARATOR: Final = "+"
@@ -226,6 +228,38 @@ def members_of(names: Sequence[str], args: dict[str, argparse.Namespace], bus: B
                 raise
             raise ComponentError(name, exc) from None
     return members
+
+
+def alongside(main: Member, side: Member) -> Member:
+    """`main`, with `side` on a thread of its own for as long as `main` runs (a replay and its live view):
+    the two end together, and a failure of either ends both, naming the component."""
+
+    def run(session: zenoh.Session, stop: threading.Event) -> int:
+        side_stop = threading.Event()
+        failed: list[BaseException] = []
+
+        def run_side() -> None:
+            try:
+                side.run(session, side_stop)
+            except BaseException as exc:  # ends the main one too, and is raised once it has
+                failed.append(exc)
+                stop.set()
+
+        thread = threading.Thread(target=run_side, name=side.name, daemon=True)
+        thread.start()
+        try:
+            code = main.run(session, stop)
+        except HilError as exc:
+            raise ComponentError(main.name, exc) from None
+        finally:
+            side_stop.set()
+            thread.join(timeout=5.0)
+        if failed:
+            cause = failed[0]
+            raise ComponentError(side.name, cause if isinstance(cause, HilError) else HilError(repr(cause)))
+        return code
+
+    return Member(main.name, run)
 
 
 def run_container(members: Sequence[Member], bus: BusConfig, stop: threading.Event) -> int:

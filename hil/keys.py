@@ -142,6 +142,10 @@ class Keys:
         """The ROS 2 type carried on `key`, or None for a key outside the contract. Under the `hil` map a
         key of another arm below this namespace (`<ns>/<arm>/state/joints`) has its contract type too,
         so one recorder can keep several arms."""
+        if self.ros is not None:  # every role of the rmw_zenoh wire, its own (tf_static, ...) included
+            for role, k in self.remap:
+                if k == key:
+                    return self.ros.typename(role)
         for topic in TOPICS:
             if self.of(topic.role) == key:
                 return topic.typename

@@ -148,6 +148,8 @@ class Plan:
     """On the rmw_zenoh wire: the ROS 2 domain, the nodes' namespace and a remap file."""
     command_as: str = "joint_state"
     """How the controller sends commands: JointState, or ros2_control's Float64MultiArray (`array`)."""
+    view_port: int | None = None
+    """With a port: the live view (`hil view`) runs beside the run, for Foxglove on ws://127.0.0.1:PORT."""
 
 
 COMPOSE_PLAN: Final = Plan(
@@ -225,6 +227,9 @@ def service_parts(name: str, plan: Plan) -> tuple[str, list[str], list[str]]:
         extra += ["--controller-config", plan.controller_config] if plan.controller_config else []
         extra += ["--lead", str(plan.lead_s)] if plan.lead_s else []
         return "controller", bus, ["--controller", plan.controller, "--seed", str(plan.seed), *extra]
+    if name == "view":
+        assert plan.view_port is not None
+        return "view", bus, ["--port", str(plan.view_port)]
     if name == "trajectory":
         if plan.replay:
             return "replay", bus, [plan.replay, "--replace", "trajectory", "--no-progress"]
@@ -327,6 +332,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="DIR",
         help="mutual TLS and access control with the certificates in DIR (`hil certs DIR`); "
         "--router must then be a tls/ endpoint",
+    )
+    parser.add_argument(
+        "--view",
+        type=int,
+        metavar="PORT",
+        help="serve the run live to Foxglove on ws://127.0.0.1:PORT (`hil view`), from before it starts",
     )
     parser.add_argument(
         "--require-realtime",
@@ -911,6 +922,7 @@ def run(args: argparse.Namespace) -> int:
         ros_namespace=args.ros_namespace,
         ros_remap=str(Path(args.ros_remap).resolve()) if args.ros_remap else None,
         command_as=args.command_as,
+        view_port=args.view,
     )
     virtual = plan.clock == "sim"
     composed = {name for group in plan.compose if len(group) > 1 for name in group}
@@ -936,6 +948,8 @@ def run(args: argparse.Namespace) -> int:
     if plan.tls is not None:
         for service in ("router", "controller", "emulator", "trajectory", "recorder"):
             tls_files(plan.tls, service)
+    if plan.view_port is not None and (taken := listen_conflict(f"tcp/127.0.0.1:{plan.view_port}")) is not None:
+        raise ConfigError("view", f"cannot serve on port {plan.view_port}: {taken}; choose another with --view")
     conflict = listen_conflict(plan.router_listen)  # before anything starts: another run's router, say
     if conflict is not None:
         raise ConfigError(
@@ -963,6 +977,10 @@ def run(args: argparse.Namespace) -> int:
             processes.start("recorder")
             if not virtual:
                 wait_alive(session, keys, ["recorder"], processes, stop)
+            if plan.view_port is not None:  # before the arm, so that it shows the whole run
+                processes.start("view")
+                wait_alive(session, keys, ["view"], processes, stop)
+                say(f"hil up: live view for Foxglove on ws://127.0.0.1:{plan.view_port} (docs/foxglove-layout.json)")
             progress = Progress()
             _status = session.declare_subscriber(keys.status, progress)
             if virtual:  # no one publishes before the clock's first grant, and the clock waits for everyone

@@ -9,14 +9,13 @@ from typing import IO, Final
 from mcap.writer import CompressionType, Writer
 
 import hil
-from hil.codec import header_stamp_ns, msgdef, typestore
+from hil.channels import MESSAGE_ENCODING, SCHEMA_ENCODING, channel_spec
+from hil.codec import header_stamp_ns, typestore
 from hil.keys import TOPICS, Keys
 
 __all__ = ["RECORDED_METADATA", "KeyStats", "McapSink"]
 
 PROFILE: Final = "ros2"
-MESSAGE_ENCODING: Final = "cdr"
-SCHEMA_ENCODING: Final = "ros2msg"
 RECORDED_METADATA: Final = "hil_recorded"
 """Metadata record of messages recorded and published per key."""
 CHUNK_SIZE: Final = 256 * 1024
@@ -147,19 +146,17 @@ class McapSink:
                 self._channel(self.keys.of(topic.role))
 
     def _channel(self, key: str) -> tuple[int, bool]:
-        typename = self.keys.type_of(key)
+        spec = channel_spec(self.keys, key)  # on the rmw_zenoh wire, the ROS 2 topic rather than its data key
+        typename = spec.typename
         if typename is None:
             schema_id, stamped = 0, False  # outside the contract: kept, but without a schema
         else:
             if typename not in self._schemas:
-                self._schemas[typename] = self._writer.register_schema(
-                    typename, SCHEMA_ENCODING, msgdef(typename).encode()
-                )
+                self._schemas[typename] = self._writer.register_schema(typename, SCHEMA_ENCODING, spec.schema)
             schema_id, stamped = self._schemas[typename], _has_header(typename)
-        topic = self.keys.topic_of(key)  # on the rmw_zenoh wire, the ROS 2 topic rather than its data key
-        channel = (self._writer.register_channel("/" + topic.lstrip("/"), MESSAGE_ENCODING, schema_id), stamped)
+        channel = (self._writer.register_channel(spec.topic, MESSAGE_ENCODING, schema_id), stamped)
         self._channels[key] = channel
-        self._names[key] = topic.lstrip("/")
+        self._names[key] = spec.topic[1:]
         self.stats[self._names[key]] = KeyStats()
         return channel
 

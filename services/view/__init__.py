@@ -1,0 +1,1 @@
+"""The live view process: the bus in Foxglove while a run goes on."""

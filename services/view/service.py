@@ -1,0 +1,322 @@
+"""The live view: a Foxglove WebSocket server (Foxglove's own SDK, foxglove-sdk) showing the bus while
+a run goes on.
+
+Every key of every arm the view sees on the bus is advertised with the topic name, schema name and
+ros2msg schema text the recorder writes (`hil.channels`), and sent as the raw CDR bytes from the bus.
+Nothing is subscribed on the bus until a client subscribes to a channel, each channel is thinned to a
+rate a browser can draw, and a client that falls behind loses its oldest messages: the bus never waits
+for a browser. A derived channel per arm carries the tracking error and the controller's step rate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Final
+
+import foxglove
+import zenoh
+
+from hil.bus import BusConfig
+from hil.channels import MESSAGE_ENCODING, SCHEMA_ENCODING, channel_spec
+from hil.codec import header_stamp_ns
+from hil.container import Component
+from hil.errors import ConfigError, DecodeError, MessageError
+from hil.keys import TOPICS, Keys, Role
+from hil.messages import pose_layout, read_pose
+from hil.rmw import EXTRA_TOPICS
+from hil.runtime import declare_alive
+from services.view.tracking import TRACKING_SCHEMA, Tracking
+
+__all__ = ["DEFAULT_RATES_HZ", "ViewConfig", "add_arguments", "config_from_args", "prepare"]
+
+NAME = "view"
+DEFAULT_RATES_HZ: Final = {
+    Role.JOINTS: 60.0,
+    Role.EE_POSE: 60.0,
+    Role.TRUTH: 60.0,
+    Role.REFERENCE: 60.0,
+    Role.COMMAND: 60.0,
+    Role.STATUS: 60.0,
+    Role.TF: 30.0,
+    Role.CLOCK: 10.0,
+}
+"""Most messages per second each role's channel sends a client; the others (faults, diagnostics, the
+description) go out as they come."""
+TRACKING_RATE_HZ: Final = 60.0
+LOOK_S: Final = 0.05
+"""How often the view looks for new arms and for channels a client has subscribed to or left."""
+PUMP_S: Final = 0.002
+"""How often the view takes what is due from the bus: a quarter of the fastest channel's period."""
+EVENTS_HELD: Final = 1024
+SAMPLES_HELD: Final = 65_536
+"""What a FIFO holds between two pumps: far more than 2 ms of an arm brings."""
+BATCH: Final = 32
+"""Samples taken from one stream before the next stream's."""
+
+
+@dataclass(frozen=True)
+class ViewConfig:
+    port: int = 8765
+    host: str = "127.0.0.1"
+    rates: tuple[tuple[str, float], ...] = field(default=())
+    """(role, Hz) overriding `DEFAULT_RATES_HZ`; 0 sends every message."""
+    backlog: int = 1024
+    """Messages the server holds for one client before it drops the oldest."""
+
+    def __post_init__(self) -> None:
+        if not 0 < self.port < 65536:
+            raise ConfigError("port", f"must be within [1, 65535], got {self.port}")
+        known = {t.role for t in TOPICS} | set(EXTRA_TOPICS) | {"tracking"}
+        for role, hz in self.rates:
+            if role not in known:
+                raise ConfigError("rate", f"unknown role {role!r}; expected one of {', '.join(sorted(known))}")
+            if not 0 <= hz <= 10_000:
+                raise ConfigError("rate", f"{role}: must be within [0, 10000] Hz, got {hz}")
+        if not 1 <= self.backlog <= 1_000_000:
+            raise ConfigError("backlog", f"must be within [1, 1000000], got {self.backlog}")
+
+    def rate_hz(self, role: str) -> float:
+        rates = {**DEFAULT_RATES_HZ, "tracking": TRACKING_RATE_HZ, **dict(self.rates)}
+        return rates.get(role, 0.0)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    d = ViewConfig()
+    parser.add_argument("--port", type=int, default=d.port, help="WebSocket port (default %(default)s)")
+    parser.add_argument("--host", default=d.host, help="address to listen on (default %(default)s)")
+    parser.add_argument(
+        "--rate",
+        action="append",
+        default=[],
+        metavar="ROLE=HZ",
+        help="most messages per second a client gets of a role (joints, tf, tracking, ...; 0: all), repeatable "
+        "(defaults: 60 Hz, tf 30 Hz, clock 10 Hz, events as they come)",
+    )
+    parser.add_argument(
+        "--backlog", type=int, default=d.backlog, help="messages held per client before the oldest are dropped"
+    )
+
+
+def config_from_args(args: argparse.Namespace) -> ViewConfig:
+    rates = []
+    for item in args.rate:
+        role, sep, hz = item.partition("=")
+        try:
+            rates.append((role.strip(), float(hz)))
+        except ValueError:
+            sep = ""
+        if not sep:
+            raise ConfigError("rate", f"expected ROLE=HZ, got {item!r}")
+    return ViewConfig(port=args.port, host=args.host, rates=tuple(rates), backlog=args.backlog)
+
+
+class Thinned:
+    """One role's channel, while a client listens: the newest sample on the bus, taken at most `rate_hz`
+    times a second from a ring of one by the view's thread (no Python runs per sample on the bus); a
+    role sent in full (rate 0: faults, diagnostics) is taken from a FIFO."""
+
+    def __init__(self, channel: foxglove.Channel, key: str, rate_hz: float) -> None:
+        self.channel, self.key = channel, key
+        self.period_ns = round(1e9 / rate_hz) if rate_hz else 0
+        self._next_ns = 0
+        self.subscriber: Any = None
+
+    @property
+    def is_open(self) -> bool:
+        return self.subscriber is not None
+
+    def open(self, session: zenoh.Session) -> None:
+        if self.period_ns:
+            self.subscriber = session.declare_subscriber(self.key, zenoh.handlers.RingChannel(1))
+        else:
+            self.subscriber = session.declare_subscriber(self.key, zenoh.handlers.FifoChannel(EVENTS_HELD))
+
+    def pump(self, now_ns: int) -> None:
+        if self.subscriber is None or now_ns < self._next_ns:
+            return
+        while (sample := self.subscriber.try_recv()) is not None:
+            self.channel.log(sample.payload.to_bytes(), log_time=time.time_ns())
+            if self.period_ns:
+                self._next_ns = now_ns + self.period_ns
+                return
+
+    def close(self) -> None:
+        if self.subscriber is not None:
+            self.subscriber.undeclare()
+            self.subscriber = None
+
+
+class Derived:
+    """An arm's tracking channel, while a client listens: every reference, pose and controller status,
+    taken from FIFOs by the view's thread; the true pose when the arm publishes one (as the summary
+    takes it), else the measured one."""
+
+    def __init__(self, channel: foxglove.Channel, keys: Keys, rate_hz: float) -> None:
+        self.channel, self.keys = channel, keys
+        self.period_ns = round(1e9 / rate_hz) if rate_hz else 0
+        self._next_ns = 0
+        self._layout = pose_layout()
+        self._tracking = Tracking()
+        self._source: str | None = None
+        self._latest: dict[str, Any] | None = None
+        self.subscribers: list[tuple[str, Any]] = []
+
+    @property
+    def is_open(self) -> bool:
+        return bool(self.subscribers)
+
+    def open(self, session: zenoh.Session) -> None:
+        self._tracking, self._source, self._latest = Tracking(), None, None
+        k = self.keys
+        self.subscribers = [
+            (key, session.declare_subscriber(key, zenoh.handlers.FifoChannel(SAMPLES_HELD)))
+            for key in (k.reference_pose, k.truth_ee_pose, k.ee_pose, k.status)
+        ]
+
+    def close(self) -> None:
+        for _, subscriber in self.subscribers:
+            subscriber.undeclare()
+        self.subscribers = []
+
+    def pump(self, now_ns: int) -> None:
+        # a few of each stream at a time, so that the references and the poses stay abreast even after
+        # the view's thread has been held up for seconds
+        taken = True
+        while taken:
+            taken = False
+            for key, subscriber in self.subscribers:
+                for _ in range(BATCH):
+                    sample = subscriber.try_recv()
+                    if sample is None:
+                        break
+                    self._take(key, sample.payload.to_bytes())
+                    taken = True
+        if self._latest is not None and now_ns >= self._next_ns:
+            self.channel.log(self._latest, log_time=time.time_ns())
+            self._latest, self._next_ns = None, now_ns + self.period_ns
+
+    def _take(self, key: str, payload: bytes) -> None:
+        k = self.keys
+        if key == k.status:
+            stamp = header_stamp_ns(payload)
+            self._tracking.step(stamp if stamp is not None else time.time_ns())
+            return
+        try:
+            stamp, position, _ = read_pose(payload, key, self._layout)
+        except (DecodeError, MessageError):
+            return  # refused and reported by the services that act on it
+        if key == k.reference_pose:
+            message = self._tracking.reference(stamp, position)
+        else:
+            if key == k.truth_ee_pose and self._source != key:  # the truth, once there is one
+                self._tracking.restart_sums()
+                self._source = key
+            elif self._source is None:
+                self._source = key
+            if key != self._source:
+                return
+            message = self._tracking.pose(stamp, position, key)
+        if message is not None:
+            self._latest = message
+
+
+@dataclass
+class Arm:
+    keys: Keys
+    feeds: list[Thinned | Derived]
+
+
+def prepare(config: ViewConfig, bus: BusConfig) -> Component:
+    log = logging.getLogger(NAME)
+
+    def run(session: zenoh.Session, stop: threading.Event) -> int:
+        context = foxglove.Context()
+        try:
+            server = foxglove.start_server(
+                name="baornn-hil", host=config.host, port=config.port, context=context,
+                message_backlog_size=config.backlog,
+            )  # fmt: skip
+        except RuntimeError as exc:
+            raise ConfigError("port", f"cannot listen on {config.host}:{config.port}: {_reason(exc)}") from None
+        arms: dict[str, Arm] = {}
+        seen: set[str] = set()  # the namespaces of the services on the bus
+        lock = threading.Lock()
+
+        def on_alive(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            if sample.kind == zenoh.SampleKind.PUT and "/alive/" in key:
+                with lock:
+                    seen.add(key.rsplit("/alive/", 1)[0])
+
+        watch = None
+        if bus.wire == "hil":  # every arm, by its services' tokens
+            watch = session.liveliness().declare_subscriber("**/alive/*", on_alive, history=True)
+        else:  # on ROS 2's wire, the arm of the names given
+            seen.add(bus.ns)
+        _alive = declare_alive(session, bus, NAME)
+        log.info("Foxglove: open a connection to ws://%s:%d (%s)", config.host, server.port, server.app_url())
+        next_look = 0
+        try:
+            while not stop.wait(PUMP_S):
+                now = time.monotonic_ns()
+                if now >= next_look:  # new arms, and channels a client has come to or left
+                    next_look = now + round(LOOK_S * 1e9)
+                    with lock:
+                        new = sorted(seen - set(arms))
+                    for ns in new:
+                        keys = bus.keys() if bus.wire != "hil" else Keys(ns)
+                        arms[ns] = Arm(keys, _feeds(keys, config, context, bus.wire != "hil"))
+                        log.info("showing the arm on %s", ns)
+                    for arm in arms.values():
+                        for feed in arm.feeds:
+                            listened = feed.channel.has_sinks()
+                            if listened and not feed.is_open:
+                                feed.open(session)
+                            elif feed.is_open and not listened:
+                                feed.close()
+                for arm in arms.values():
+                    for feed in arm.feeds:
+                        feed.pump(now)
+        finally:
+            for arm in arms.values():
+                for feed in arm.feeds:
+                    feed.close()
+            if watch is not None:
+                watch.undeclare()  # type: ignore[no-untyped-call]
+            server.stop()
+        return 0
+
+    return run
+
+
+def _feeds(keys: Keys, config: ViewConfig, context: foxglove.Context, ros: bool) -> list[Thinned | Derived]:
+    roles: list[str] = [t.role for t in TOPICS] + (list(EXTRA_TOPICS) if ros else [])
+    feeds: list[Thinned | Derived] = []
+    for role in roles:
+        key = keys.of(role)
+        spec = channel_spec(keys, key)
+        assert spec.typename is not None
+        schema = foxglove.Schema(name=spec.typename, encoding=SCHEMA_ENCODING, data=spec.schema)
+        channel = foxglove.Channel(spec.topic, schema=schema, message_encoding=MESSAGE_ENCODING, context=context)
+        feeds.append(Thinned(channel, key, config.rate_hz(role)))
+    topic = tracking_topic(keys)
+    channel = foxglove.Channel(topic, schema=TRACKING_SCHEMA, context=context)
+    feeds.append(Derived(channel, keys, config.rate_hz("tracking")))
+    return feeds
+
+
+def tracking_topic(keys: Keys) -> str:
+    """The derived channel of an arm: beside its keys (`/hil/iiwa14/view/tracking`), or on the rmw_zenoh
+    wire under the nodes' namespace (`/view/tracking`)."""
+    if keys.ros is not None:
+        return keys.ros.resolve("view/tracking")
+    return f"/{keys.ns}/view/tracking"
+
+
+def _reason(exc: Exception) -> str:
+    text = str(exc)
+    return text.split(": ", 1)[-1] if "Failed to bind" in text else text

@@ -1,0 +1,294 @@
+"""The live view against an independent client: the plain `websockets` library speaking Foxglove's
+WebSocket protocol (subprotocol `foxglove.sdk.v1`: JSON ops, then binary message frames of opcode 1,
+u32 subscription id, u64 log time and the payload), not foxglove-sdk's own client."""
+
+from __future__ import annotations
+
+import json
+import math
+import socket
+import struct
+import subprocess
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+from mcap.records import Schema
+from mcap_ros2.decoder import DecoderFactory
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import ClientConnection, connect
+
+from hil.codec import msgdef
+from hil.keys import TOPICS, Keys
+from hil.messages import stamp_ns
+from hil.recording import read_by_key
+from hil.summary import STEADY_STATE_FROM, tracking_error
+from services.view.tracking import Tracking
+from tests.conftest import Processes, free_port, hil_command, scaled, wait_alive, wait_for_port
+
+SUBPROTOCOL = "foxglove.sdk.v1"
+MESSAGE_DATA = 1
+
+
+class Client:
+    """A Foxglove WebSocket client: the channels advertised, subscriptions, and the messages that came."""
+
+    def __init__(self, port: int, max_queue: int | None = 4096) -> None:
+        self._connection = connect(
+            f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL], max_queue=max_queue, open_timeout=scaled(10)
+        )
+        self.ws: ClientConnection = self._connection.__enter__()
+        assert self.ws.subprotocol == SUBPROTOCOL
+        self.closed = False
+        self.channels: dict[str, dict[str, Any]] = {}
+        self.status: list[dict[str, Any]] = []
+        self.messages: dict[int, list[tuple[int, bytes]]] = defaultdict(list)
+        self._next_id = 1
+        self.subscribed: dict[str, int] = {}
+
+    def read(self, seconds: float) -> None:
+        deadline = time.monotonic() + seconds
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                frame = self.ws.recv(timeout=left)
+            except TimeoutError:
+                return
+            except ConnectionClosed:  # the server has stopped: the run is over
+                self.closed = True
+                return
+            if isinstance(frame, bytes):
+                op, sub, log_time = struct.unpack_from("<BIQ", frame)
+                assert op == MESSAGE_DATA
+                self.messages[sub].append((log_time, frame[13:]))
+                continue
+            message = json.loads(frame)
+            if message["op"] == "advertise":
+                self.channels.update({c["topic"]: c for c in message["channels"]})
+            elif message["op"] == "status":
+                self.status.append(message)
+
+    def wait_for_topics(self, topics: set[str], timeout_s: float = 15.0) -> None:
+        deadline = time.monotonic() + scaled(timeout_s)
+        while not topics <= set(self.channels) and time.monotonic() < deadline:
+            self.read(0.2)
+        assert topics <= set(self.channels), sorted(topics - set(self.channels))
+
+    def subscribe(self, topic: str) -> int:
+        sub = self._next_id
+        self._next_id += 1
+        channel = self.channels[topic]["id"]
+        self.ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": sub, "channelId": channel}]}))
+        self.subscribed[topic] = sub
+        return sub
+
+    def unsubscribe(self, topic: str) -> None:
+        self.ws.send(json.dumps({"op": "unsubscribe", "subscriptionIds": [self.subscribed.pop(topic)]}))
+
+    def decoder(self, topic: str) -> Any:
+        c = self.channels[topic]
+        schema = Schema(id=1, name=c["schemaName"], encoding=c["schemaEncoding"], data=c["schema"].encode())
+        return DecoderFactory().decoder_for(c["encoding"], schema)
+
+    def close(self) -> None:
+        self._connection.__exit__(None, None, None)
+
+
+def _arm_topics(ns: str) -> set[str]:
+    keys = Keys(ns)
+    return {"/" + keys.of(t.role) for t in TOPICS} | {f"/{ns}/view/tracking"}
+
+
+def test_tracking_sums_the_error_as_the_summary_does() -> None:
+    rng = np.random.default_rng(3)
+    t_ref = np.arange(0, 2_000_000_000, 1_000_000, dtype=np.int64) + 10**18
+    x_ref = np.column_stack([np.sin(t_ref * 1e-9), np.cos(t_ref * 1e-9), np.full(t_ref.size, 0.5)])
+    t_pose = t_ref[5:-1] + 300_000  # a pose 0.3 ms after each reference, lagging by 5 references
+    x_pose = x_ref[:-6] + rng.normal(0, 1e-4, (t_pose.size, 3))
+    tracking = Tracking()
+    last = None
+    for t, x in zip(t_ref, x_ref, strict=True):  # references come first, as they are published first
+        tracking.reference(int(t), x)
+    for t, x in zip(t_pose, x_pose, strict=True):
+        last = tracking.pose(int(t), x, "truth")
+    _, err = tracking_error(t_ref.astype(np.float64), x_ref, t_pose.astype(np.float64), x_pose)
+    assert last is not None and last["count"] == err.size
+    assert last["rms_m"] == pytest.approx(math.sqrt(np.mean(err**2)), rel=1e-9)
+
+
+def test_the_live_view_serves_a_run_to_a_foxglove_client(tmp_path: Path) -> None:
+    view_port, router = free_port(), f"tcp/127.0.0.1:{free_port()}"
+    record = tmp_path / "run.mcap"
+    up = subprocess.Popen(
+        hil_command(
+            "up", "--controller", "pinv", "--duration", "8", "--record", str(record), "--router", router,
+            "--view", str(view_port),
+        ),
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+    )  # fmt: skip
+    client = None
+    try:
+        wait_for_port(view_port, timeout_s=60)
+        client = Client(view_port)
+        client.wait_for_topics(_arm_topics("hil/iiwa14"))
+        for t in TOPICS:  # every key with the recorder's schema
+            c = client.channels["/hil/iiwa14/" + t.suffix]
+            assert (c["schemaName"], c["schemaEncoding"], c["encoding"]) == (t.typename, "ros2msg", "cdr")
+            assert c["schema"] == msgdef(t.typename)
+        joints_topic, tracking_topic = "/hil/iiwa14/state/joints", "/hil/iiwa14/view/tracking"
+        joints, tracking = client.subscribe(joints_topic), client.subscribe(tracking_topic)
+        client.read(scaled(3.0))
+        assert len(client.messages[joints]) > 20
+        decode = client.decoder(joints_topic)
+        positions = [decode(payload).position for _, payload in client.messages[joints][:5]]
+        assert all(len(p) == 7 for p in positions)
+        client.unsubscribe(joints_topic)
+        client.read(1.0)  # what was on its way
+        stopped_at = len(client.messages[joints])
+        while up.poll() is None and not client.closed:
+            client.read(0.5)
+        assert len(client.messages[joints]) <= stopped_at + 1, "frames still came after unsubscribing"
+        output = up.communicate(timeout=scaled(60))[0]
+    finally:
+        if client is not None:
+            client.close()
+        if up.poll() is None:
+            up.kill()
+            up.wait()
+    assert up.returncode == 0, output
+    assert f"live view for Foxglove on ws://127.0.0.1:{view_port}" in output
+    summary = json.loads(record.with_suffix(".json").read_text())
+    derived = [json.loads(payload) for _, payload in client.messages[tracking]]
+    assert len(derived) > 50 and all(d["pose"] == "hil/iiwa14/truth/ee_pose" for d in derived)
+    references = read_by_key(record, ["hil/iiwa14/reference/pose"])["hil/iiwa14/reference/pose"]
+    t0 = min(stamp_ns(m.msg) for m in references)  # the summary's time 0, whenever the client came
+    duration_ns = summary["duration_s"] * 1e9
+    start = next(d for d in derived if d["stamp_ns"] - t0 >= STEADY_STATE_FROM * duration_ns)
+    end = [d for d in derived if d["stamp_ns"] - t0 <= duration_ns][-1]
+    rms = math.sqrt((end["sum_sq_m2"] - start["sum_sq_m2"]) / (end["count"] - start["count"]))
+    assert rms == pytest.approx(summary["rms_error_m"], rel=0.01)
+    assert derived[-1]["steps_per_s"] > 10
+
+
+def _up(tmp_path: Path, name: str, *extra: str) -> dict[str, Any]:
+    record = tmp_path / f"{name}.mcap"
+    result = subprocess.run(
+        hil_command(
+            "up", "--controller", "pinv", "--duration", "6", "--record", str(record),
+            "--router", f"tcp/127.0.0.1:{free_port()}", *extra,
+        ),
+        capture_output=True, text=True, timeout=scaled(120), stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stdout + result.stderr
+    return dict(json.loads(record.with_suffix(".json").read_text()))
+
+
+def test_a_stalled_client_costs_the_run_nothing(tmp_path: Path) -> None:
+    """A client that subscribes to everything and never reads: the server drops what it cannot take."""
+    view_port = free_port()
+    stalled: list[Client] = []
+
+    def stall() -> None:
+        wait_for_port(view_port, timeout_s=60)
+        client = Client(view_port, max_queue=1)  # reads one frame ahead, then the socket is left unread
+        client.wait_for_topics(_arm_topics("hil/iiwa14"))
+        for topic in list(client.channels):
+            client.subscribe(topic)
+        stalled.append(client)
+
+    thread = threading.Thread(target=stall, daemon=True)
+    thread.start()
+    with_client = _up(tmp_path, "stalled", "--view", str(view_port))
+    thread.join(timeout=5)
+    assert stalled, "the stalled client did not connect"
+    stalled[0].close()
+    alone = _up(tmp_path, "alone")
+    for run in (with_client, alone):  # nothing recorded is lost either way
+        published = {k: n for k, n in run["recorded_messages"].items() if n}
+        assert published and all(n > 0 for n in published.values())
+    assert with_client["recorded_messages"].keys() == alone["recorded_messages"].keys()
+    assert with_client["iteration_rate_hz"] > 0.5 * alone["iteration_rate_hz"]
+
+
+def test_the_view_sees_arms_started_before_and_after_it_and_survives_garbage(
+    router: str, session: zenoh.Session, processes: Processes
+) -> None:
+    processes.start("arm_a", hil_command("emulator", "--connect", router, "--ns", "hil/a", "--profile", "ideal"))
+    wait_alive(session, "hil/a/alive/emulator")
+    port = free_port()
+    processes.start("view", hil_command("view", "--connect", router, "--port", str(port)))
+    wait_for_port(port, timeout_s=30)
+    client = Client(port)
+    try:
+        client.wait_for_topics(_arm_topics("hil/a"))
+        processes.start("arm_b", hil_command("emulator", "--connect", router, "--ns", "hil/b", "--profile", "ideal"))
+        client.wait_for_topics(_arm_topics("hil/b"))
+        client.ws.send("{not json")
+        client.ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 99, "channelId": 123456}]}))
+        sub = client.subscribe("/hil/b/state/joints")
+        client.read(scaled(2.0))
+        assert len(client.messages[sub]) > 10  # the server goes on, and so does the flow
+        assert len(client.status) >= 2 and all(s["level"] == 2 for s in client.status)
+    finally:
+        client.close()
+    assert processes.children["view"].poll() is None
+
+
+def test_the_view_refuses_a_port_in_use_and_an_unreachable_bus_in_one_line(router: str) -> None:
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        result = subprocess.run(
+            hil_command("view", "--connect", router, "--port", str(port)),
+            capture_output=True, text=True, timeout=scaled(60),
+        )  # fmt: skip
+    assert result.returncode == 2 and result.stderr.startswith("ERROR: port: cannot listen on"), result.stderr
+    assert result.stderr.count("\n") == 1
+    result = subprocess.run(
+        hil_command("view", "--connect", f"tcp/127.0.0.1:{free_port()}", "--connect-timeout", "1"),
+        capture_output=True, text=True, timeout=scaled(60),
+    )  # fmt: skip
+    assert result.returncode == 1 and result.stderr.startswith("ERROR: cannot join the bus"), result.stderr
+
+
+def test_a_replay_is_served_live_and_ends_with_its_view(pinv_run: Path, router: str, processes: Processes) -> None:
+    port = free_port()
+    replay = processes.start(
+        "replay",
+        hil_command(
+            "replay", str(pinv_run), "--connect", router, "--view", str(port), "--end", "3", "--rate", "0.5",
+            "--no-progress",
+        ),
+    )  # fmt: skip
+    wait_for_port(port, timeout_s=30)
+    client = Client(port)
+    try:
+        client.wait_for_topics({"/hil/iiwa14/state/joints"})
+        sub = client.subscribe("/hil/iiwa14/state/joints")
+        client.read(scaled(2.0))
+        assert len(client.messages[sub]) > 20
+    finally:
+        client.close()
+    assert replay.wait(timeout=scaled(30)) == 0, processes.log("replay")  # ends by itself, view and all
+
+
+def test_the_view_on_the_ros2_wire_names_topics_as_ros2_does(
+    router: str, session: zenoh.Session, processes: Processes
+) -> None:
+    processes.start("emulator", hil_command("emulator", "--connect", router, "--wire", "rmw_zenoh"))
+    port = free_port()
+    processes.start("view", hil_command("view", "--connect", router, "--port", str(port), "--wire", "rmw_zenoh"))
+    wait_for_port(port, timeout_s=30)
+    client = Client(port)
+    try:
+        client.wait_for_topics({"/joint_states", "/tf_static", "/robot_description", "/view/tracking"})
+        sub = client.subscribe("/joint_states")
+        client.read(scaled(2.0))
+        assert len(client.decoder("/joint_states")(client.messages[sub][0][1]).position) == 7
+    finally:
+        client.close()
