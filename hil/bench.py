@@ -94,6 +94,8 @@ class BenchOptions:
     scale_controller: str = DEFAULT_CONTROLLER
     sim_s: float = 30.0
     """Virtual seconds of the rectangle in the virtual-time runs."""
+    view_pairs: int = 3
+    """Runs with the live view and a client, and without, each."""
 
     @classmethod
     def quick(cls) -> BenchOptions:
@@ -108,6 +110,7 @@ class BenchOptions:
             scale_s=2.0,
             relay_s=0.5,
             sim_s=3.0,
+            view_pairs=1,
         )
 
 
@@ -347,6 +350,90 @@ def baornn_steps(
         },
         "recording": str(record),
     }
+
+
+def view_cost(work: Path, options: BenchOptions, stop: threading.Event) -> dict[str, Any]:
+    """(9) The faithful controller's steps per second in whole runs (ideal profile: bound by the CPU, so
+    that what the view costs shows; the recorder on the same machine), with `hil up --view` and a
+    Foxglove client subscribed to every channel and reading, and without a view, in alternation; the
+    median of each, and what the client got."""
+    with_view: list[float] = []
+    without: list[float] = []
+    received: list[float] = []
+    for i in range(options.view_pairs):
+        for viewed in (False, True):
+            stem = f"view-{i}-{'on' if viewed else 'off'}"
+            record = work / f"{stem}.mcap"
+            port = _free_port()
+            argv = [
+                sys.executable, "-m", "hil", "up", "--controller", "baornn", "--profile", "ideal",
+                "--duration", str(options.step_run_s),
+                "--record", str(record), "--force", "--router", _free_endpoint(),
+                *(["--view", str(port)] if viewed else []),
+            ]  # fmt: skip
+            client_stop = threading.Event()
+            counted: list[int] = []
+            client = threading.Thread(target=_view_client, args=(port, client_stop, counted), daemon=True)
+            if viewed:
+                client.start()
+            try:
+                code = _run_up(argv, work / f"{stem}.log", stop)
+            finally:
+                client_stop.set()
+                if viewed:
+                    client.join(timeout=5)
+            if code != 0:
+                raise HilError(f"hil up{' --view' if viewed else ''} failed with code {code} (log: {work / stem}.log)")
+            rate = json.loads(record.with_suffix(".json").read_text())["iteration_rate_hz"]
+            (with_view if viewed else without).append(rate)
+            if viewed:
+                received.append(counted[0] / options.step_run_s if counted else 0.0)
+    on, off = float(np.median(with_view)), float(np.median(without))
+    return {
+        "steps_per_s_with_client": with_view,
+        "steps_per_s_without_view": without,
+        "ratio": on / off if off else None,
+        "client_messages_per_s": received,
+    }
+
+
+def _view_client(port: int, stop: threading.Event, counted: list[int]) -> None:
+    """A Foxglove client (subprotocol foxglove.sdk.v1) subscribed to every channel, counting what comes."""
+    from websockets.exceptions import ConnectionClosed, InvalidHandshake
+    from websockets.sync.client import connect
+    from websockets.typing import Subprotocol
+
+    deadline = time.monotonic() + 60
+    while not stop.is_set():
+        try:
+            ws = connect(f"ws://127.0.0.1:{port}", subprotocols=[Subprotocol("foxglove.sdk.v1")], open_timeout=2)
+        except (OSError, InvalidHandshake):
+            if time.monotonic() > deadline:
+                return
+            stop.wait(0.2)  # the view is not up yet
+            continue
+        n = 0
+        with ws:
+            while not stop.is_set():
+                try:
+                    frame = ws.recv(timeout=0.2)
+                except TimeoutError:
+                    continue
+                except ConnectionClosed:  # the run is over, and its view with it
+                    break
+                if isinstance(frame, bytes):
+                    n += 1
+                elif (message := json.loads(frame)).get("op") == "advertise":  # each channel as it comes
+                    subs = [{"id": c["id"], "channelId": c["id"]} for c in message["channels"]]
+                    ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+        counted.append(n)
+        return
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
 
 
 def _run_up(argv: list[str], log_path: Path, stop: threading.Event) -> int:
@@ -708,6 +795,9 @@ def measure(options: BenchOptions, work: Path, stop: threading.Event, say: Calla
         "composed_pair_up": pair["up_s"],
         "composed_pair_clock": pair["clock_s"],
     }
+    stage("(9) the live view: steps/s with a Foxglove client on every channel, and without a view")
+    results["view"] = view_cost(work, options, stop)
+    results["view_ratio"] = results["view"]["ratio"]
     return results
 
 
@@ -755,6 +845,7 @@ ROWS: Final = (
         "sim_rectangle_s",
         "(8) virtual time (s): rectangle; hil up / clock separate, composed all, composed controller+emulator",
     ),
+    ("view_ratio", "(9) live view: steps/s with a Foxglove client on every channel over without (target >= 0.95)"),
 )
 
 

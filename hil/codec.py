@@ -147,6 +147,25 @@ class FixedLayout:
             buf[offset : offset + 8 * count] = v[first : first + count].tobytes()
         return bytes(buf)
 
+    def decode_many(self, payloads: list[bytes]) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]] | None:
+        """(stamps, values of shape (n, size)) of messages all of exactly this shape, read at once; None
+        if any is not (`decode` then tells which)."""
+        n = len(payloads)
+        if any(len(p) != len(self._prototype) for p in payloads):
+            return None
+        rows = np.frombuffer(b"".join(payloads), dtype=np.uint8).reshape(n, len(self._prototype))
+        for a, b, fixed in self._fixed:
+            if not (rows[:, a:b] == np.frombuffer(fixed, dtype=np.uint8)).all():
+                return None
+        sec = rows[:, 4:8].copy().view("<i4")[:, 0].astype(np.int64)
+        nanosec = rows[:, 8:12].copy().view("<u4")[:, 0].astype(np.int64)
+        if (nanosec >= 1_000_000_000).any():
+            return None
+        values = np.empty((n, self.size))
+        for offset, first, count in self._runs:
+            values[:, first : first + count] = rows[:, offset : offset + 8 * count].copy().view("<f8")
+        return sec * 1_000_000_000 + nanosec, values
+
     def decode(self, payload: bytes) -> tuple[int, npt.NDArray[np.float64]] | None:
         """(stamp, values) of a message of exactly this shape, read in place; None for any other
         payload (other names, frame or lengths, a stamp out of range), which the codec must then decode."""

@@ -385,6 +385,15 @@ def compose_groups(specs: list[str], virtual: bool, arm: str) -> tuple[tuple[str
     return tuple(groups)
 
 
+def with_view(groups: tuple[tuple[str, ...], ...]) -> tuple[tuple[str, ...], ...]:
+    """The containers with the live view beside the recorder: its session receives every sample already,
+    so the view costs the publishers no sample more."""
+    for i, group in enumerate(groups):
+        if "recorder" in group:
+            return (*groups[:i], (*group, "view"), *groups[i + 1 :])
+    return (*groups, ("recorder", "view"))
+
+
 @dataclass
 class Child:
     name: str
@@ -924,6 +933,8 @@ def run(args: argparse.Namespace) -> int:
         command_as=args.command_as,
         view_port=args.view,
     )
+    if plan.view_port is not None and not args.recorder_standby and plan.tls is None:
+        plan = dataclasses.replace(plan, compose=with_view(plan.compose))
     virtual = plan.clock == "sim"
     composed = {name for group in plan.compose if len(group) > 1 for name in group}
     if args.recorder_standby and "recorder" in composed:

@@ -52,6 +52,9 @@ def test_the_quick_bench_measures_every_figure(processes: Processes, tmp_path: P
     assert sim["virtual"] == 3.0 and all(
         0 < sim[f"{k}clock"] < sim[f"{k}up"] for k in ("", "composed_", "composed_pair_")
     )
+    view = r["view"]  # a client on every channel of the live view got messages, and the run went on
+    assert len(view["steps_per_s_with_client"]) == len(view["steps_per_s_without_view"]) == 1
+    assert view["ratio"] > 0 and view["client_messages_per_s"][0] > 10
     assert "| (1) bare Zenoh round trip" in processes.log("bench")
 
 

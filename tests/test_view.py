@@ -109,15 +109,16 @@ def test_tracking_sums_the_error_as_the_summary_does() -> None:
     x_ref = np.column_stack([np.sin(t_ref * 1e-9), np.cos(t_ref * 1e-9), np.full(t_ref.size, 0.5)])
     t_pose = t_ref[5:-1] + 300_000  # a pose 0.3 ms after each reference, lagging by 5 references
     x_pose = x_ref[:-6] + rng.normal(0, 1e-4, (t_pose.size, 3))
-    tracking = Tracking()
-    last = None
-    for t, x in zip(t_ref, x_ref, strict=True):  # references come first, as they are published first
-        tracking.reference(int(t), x)
-    for t, x in zip(t_pose, x_pose, strict=True):
-        last = tracking.pose(int(t), x, "truth")
     _, err = tracking_error(t_ref.astype(np.float64), x_ref, t_pose.astype(np.float64), x_pose)
-    assert last is not None and last["count"] == err.size
-    assert last["rms_m"] == pytest.approx(math.sqrt(np.mean(err**2)), rel=1e-9)
+    for batch in (1, 7, 500, 5000):  # in batches of any size, the poses some batches behind the references
+        tracking, last = Tracking(), None
+        n = t_ref.size // batch + 4
+        for k in range(n):
+            r = slice(k * batch, (k + 1) * batch)
+            p = slice(max(0, (k - 3) * batch), max(0, (k - 2) * batch))
+            last = tracking.add(t_ref[r], x_ref[r], t_pose[p], x_pose[p], "truth") or last
+        assert last is not None and last["count"] == err.size, batch
+        assert last["rms_m"] == pytest.approx(math.sqrt(np.mean(err**2)), rel=1e-9)
 
 
 def test_the_live_view_serves_a_run_to_a_foxglove_client(tmp_path: Path) -> None:

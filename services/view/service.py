@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from typing import Any, Final
 
 import foxglove
+import numpy as np
 import zenoh
 
 from hil.bus import BusConfig
@@ -54,8 +55,6 @@ PUMP_S: Final = 0.002
 EVENTS_HELD: Final = 1024
 SAMPLES_HELD: Final = 65_536
 """What a FIFO holds between two pumps: far more than 2 ms of an arm brings."""
-BATCH: Final = 32
-"""Samples taken from one stream before the next stream's."""
 
 
 @dataclass(frozen=True)
@@ -183,45 +182,47 @@ class Derived:
         self.subscribers = []
 
     def pump(self, now_ns: int) -> None:
-        # a few of each stream at a time, so that the references and the poses stay abreast even after
-        # the view's thread has been held up for seconds
-        taken = True
-        while taken:
-            taken = False
-            for key, subscriber in self.subscribers:
-                for _ in range(BATCH):
-                    sample = subscriber.try_recv()
-                    if sample is None:
-                        break
-                    self._take(key, sample.payload.to_bytes())
-                    taken = True
+        k = self.keys
+        taken = {key: _drain(subscriber) for key, subscriber in self.subscribers}
+        for payload in taken.get(k.status, []):
+            stamp = header_stamp_ns(payload)
+            self._tracking.step(stamp if stamp is not None else time.time_ns())
+        if taken.get(k.truth_ee_pose) and self._source != k.truth_ee_pose:  # the truth, once there is one
+            self._tracking.restart_sums()
+            self._source = k.truth_ee_pose
+        elif self._source is None and taken.get(k.ee_pose):
+            self._source = k.ee_pose
+        t_ref, x_ref = self._positions(taken.get(k.reference_pose, []), k.reference_pose)
+        t_pose, x_pose = self._positions(taken.get(self._source or "", []), self._source or "")
+        message = self._tracking.add(t_ref, x_ref, t_pose, x_pose, self._source or "")
+        if message is not None:
+            self._latest = message
         if self._latest is not None and now_ns >= self._next_ns:
             self.channel.log(self._latest, log_time=time.time_ns())
             self._latest, self._next_ns = None, now_ns + self.period_ns
 
-    def _take(self, key: str, payload: bytes) -> None:
-        k = self.keys
-        if key == k.status:
-            stamp = header_stamp_ns(payload)
-            self._tracking.step(stamp if stamp is not None else time.time_ns())
-            return
-        try:
-            stamp, position, _ = read_pose(payload, key, self._layout)
-        except (DecodeError, MessageError):
-            return  # refused and reported by the services that act on it
-        if key == k.reference_pose:
-            message = self._tracking.reference(stamp, position)
-        else:
-            if key == k.truth_ee_pose and self._source != key:  # the truth, once there is one
-                self._tracking.restart_sums()
-                self._source = key
-            elif self._source is None:
-                self._source = key
-            if key != self._source:
-                return
-            message = self._tracking.pose(stamp, position, key)
-        if message is not None:
-            self._latest = message
+    def _positions(self, payloads: list[bytes], key: str) -> tuple[Any, Any]:
+        """Stamps and positions of pose payloads, read at once when all have the contract's shape."""
+        if not payloads:
+            return np.zeros(0, dtype=np.int64), np.zeros((0, 3))
+        decoded = self._layout.decode_many(payloads)
+        if decoded is not None:
+            return decoded[0], decoded[1][:, :3]
+        read = []
+        for payload in payloads:
+            try:
+                stamp, position, _ = read_pose(payload, key, self._layout)
+            except (DecodeError, MessageError):
+                continue  # refused and reported by the services that act on it
+            read.append((stamp, position))
+        return np.array([r[0] for r in read], dtype=np.int64), np.array([r[1] for r in read]).reshape(-1, 3)
+
+
+def _drain(subscriber: Any) -> list[bytes]:
+    payloads = []
+    while (sample := subscriber.try_recv()) is not None:
+        payloads.append(sample.payload.to_bytes())
+    return payloads
 
 
 @dataclass
@@ -260,8 +261,9 @@ def prepare(config: ViewConfig, bus: BusConfig) -> Component:
         _alive = declare_alive(session, bus, NAME)
         log.info("Foxglove: open a connection to ws://%s:%d (%s)", config.host, server.port, server.app_url())
         next_look = 0
+        pumping = False  # a client listens to something: take what is due every PUMP_S, else look less often
         try:
-            while not stop.wait(PUMP_S):
+            while not stop.wait(PUMP_S if pumping else LOOK_S):
                 now = time.monotonic_ns()
                 if now >= next_look:  # new arms, and channels a client has come to or left
                     next_look = now + round(LOOK_S * 1e9)
@@ -278,9 +280,12 @@ def prepare(config: ViewConfig, bus: BusConfig) -> Component:
                                 feed.open(session)
                             elif feed.is_open and not listened:
                                 feed.close()
+                pumping = False
                 for arm in arms.values():
                     for feed in arm.feeds:
-                        feed.pump(now)
+                        if feed.is_open:
+                            feed.pump(now)
+                            pumping = True
         finally:
             for arm in arms.values():
                 for feed in arm.feeds:

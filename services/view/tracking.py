@@ -10,7 +10,6 @@ so the RMS over any window of the run is (sum_b - sum_a) / (count_b - count_a) b
 
 from __future__ import annotations
 
-import bisect
 import math
 from collections import deque
 from typing import Any, Final
@@ -21,8 +20,6 @@ import numpy.typing as npt
 __all__ = ["TRACKING_SCHEMA", "Tracking"]
 
 Vector = npt.NDArray[np.float64]
-REFERENCES_HELD: Final = 4096
-"""References kept to pair poses with: seconds of a 1 kHz trajectory, more than a pose lags behind."""
 RATE_WINDOW_S: Final = 1.0
 
 TRACKING_SCHEMA: Final = {
@@ -48,59 +45,63 @@ TRACKING_SCHEMA: Final = {
 
 class Tracking:
     """Poses are held until a reference stamped at or after them has come, so that each is paired with
-    the reference the recording pairs it with, whichever of the two reached the view first."""
+    the reference the recording pairs it with, whichever of the two reached the view first. Samples are
+    taken in batches, as arrays."""
 
     def __init__(self) -> None:
-        self._t_ref: deque[int] = deque(maxlen=REFERENCES_HELD)
-        self._x_ref: deque[Vector] = deque(maxlen=REFERENCES_HELD)
-        self._poses: deque[tuple[int, Vector, str]] = deque(maxlen=REFERENCES_HELD)
+        self._t_ref = np.zeros(0, dtype=np.int64)
+        self._x_ref = np.zeros((0, 3))
+        self._t_pose = np.zeros(0, dtype=np.int64)
+        self._x_pose = np.zeros((0, 3))
         self.first_ref_ns: int | None = None
         self.sum_sq = 0.0
         self.count = 0
         self.last: dict[str, Any] | None = None
         self._steps: deque[int] = deque()
 
-    def reference(self, stamp_ns: int, x: Vector) -> dict[str, Any] | None:
-        """Take a reference; the newest derived message it completes, if any."""
-        if self._t_ref and stamp_ns < self._t_ref[-1]:
-            return None  # out of order: the newest reference stays the newest
+    def add(
+        self, t_ref: npt.ArrayLike, x_ref: Vector, t_pose: npt.ArrayLike, x_pose: Vector, source: str
+    ) -> dict[str, Any] | None:
+        """Take references and poses (stamps in ns, positions (n, 3)), each in stamp order; the derived
+        message of the newest pose they complete, if any."""
+        t_ref, t_pose = np.asarray(t_ref, dtype=np.int64), np.asarray(t_pose, dtype=np.int64)
+        if t_ref.size:
+            newer = t_ref > (self._t_ref[-1] if self._t_ref.size else np.iinfo(np.int64).min)
+            self._t_ref = np.concatenate([self._t_ref, t_ref[newer]])  # out of order: the newest stays newest
+            self._x_ref = np.concatenate([self._x_ref, np.asarray(x_ref).reshape(-1, 3)[newer]])
+            if self.first_ref_ns is None and self._t_ref.size:
+                self.first_ref_ns = int(self._t_ref[0])
         if self.first_ref_ns is None:
-            self.first_ref_ns = stamp_ns
-        self._t_ref.append(stamp_ns)
-        self._x_ref.append(x)
-        return self._pair()
-
-    def pose(self, stamp_ns: int, x: Vector, source: str) -> dict[str, Any] | None:
-        """Take a pose measured at `stamp_ns`; the newest derived message it completes, if any."""
-        if self.first_ref_ns is None or stamp_ns < self.first_ref_ns:
             return None
-        self._poses.append((stamp_ns, x, source))
-        return self._pair()
-
-    def _pair(self) -> dict[str, Any] | None:
-        done = None
-        while self._poses and self._t_ref and self._poses[0][0] <= self._t_ref[-1]:
-            stamp_ns, x, source = self._poses.popleft()
-            i = bisect.bisect_right(self._t_ref, stamp_ns) - 1
-            if i < 0:
-                continue  # older than every reference kept
-            done = self._paired(stamp_ns, self._x_ref[i] - x, source)
-        return done
-
-    def _paired(self, stamp_ns: int, error: Vector, source: str) -> dict[str, Any]:
-        assert self.first_ref_ns is not None
-        norm = float(np.linalg.norm(error))
-        self.sum_sq += norm * norm
-        self.count += 1
+        if t_pose.size:
+            after = t_pose >= self.first_ref_ns
+            self._t_pose = np.concatenate([self._t_pose, t_pose[after]])
+            self._x_pose = np.concatenate([self._x_pose, np.asarray(x_pose).reshape(-1, 3)[after]])
+        ready = int(np.searchsorted(self._t_pose, self._t_ref[-1], side="right"))
+        if ready == 0:
+            return None
+        t, x = self._t_pose[:ready], self._x_pose[:ready]
+        self._t_pose, self._x_pose = self._t_pose[ready:], self._x_pose[ready:]
+        i = np.searchsorted(self._t_ref, t, side="right") - 1
+        keep = i >= 0  # older than every reference kept: not paired
+        t, x, i = t[keep], x[keep], i[keep]
+        if not t.size:
+            return None
+        error = self._x_ref[i] - x
+        norms = np.linalg.norm(error, axis=1)
+        self.sum_sq += float(np.sum(norms**2))
+        self.count += int(t.size)
+        self._t_ref, self._x_ref = self._t_ref[i[-1] :], self._x_ref[i[-1] :]  # no later pose needs those before
+        stamp = int(t[-1])
         self.last = {
-            "stamp_ns": stamp_ns,
-            "t_s": (stamp_ns - self.first_ref_ns) * 1e-9,
-            "error_m": {"x": float(error[0]), "y": float(error[1]), "z": float(error[2])},
-            "norm_m": norm,
+            "stamp_ns": stamp,
+            "t_s": (stamp - self.first_ref_ns) * 1e-9,
+            "error_m": {"x": float(error[-1, 0]), "y": float(error[-1, 1]), "z": float(error[-1, 2])},
+            "norm_m": float(norms[-1]),
             "rms_m": math.sqrt(self.sum_sq / self.count),
             "sum_sq_m2": self.sum_sq,
             "count": self.count,
-            "steps_per_s": self.steps_per_s(stamp_ns),
+            "steps_per_s": self.steps_per_s(stamp),
             "pose": source,
         }
         return self.last
@@ -108,7 +109,7 @@ class Tracking:
     def restart_sums(self) -> None:
         """The references kept, the errors summed again from here (another pose source)."""
         self.sum_sq, self.count, self.last = 0.0, 0, None
-        self._poses.clear()
+        self._t_pose, self._x_pose = np.zeros(0, dtype=np.int64), np.zeros((0, 3))
 
     def step(self, stamp_ns: int) -> None:
         self._steps.append(stamp_ns)
