@@ -23,11 +23,13 @@ from mcap_ros2.decoder import DecoderFactory
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
+from hil.bus import BusConfig
 from hil.codec import msgdef
 from hil.keys import TOPICS, Keys
 from hil.messages import stamp_ns
 from hil.recording import read_by_key
 from hil.summary import STEADY_STATE_FROM, tracking_error
+from services.view.layout import layout_json
 from services.view.tracking import Tracking
 from tests.conftest import Processes, free_port, hil_command, scaled, wait_alive, wait_for_port
 
@@ -100,7 +102,18 @@ class Client:
 
 def _arm_topics(ns: str) -> set[str]:
     keys = Keys(ns)
-    return {"/" + keys.of(t.role) for t in TOPICS} | {f"/{ns}/view/tracking"}
+    return {"/" + keys.of(t.role) for t in TOPICS} | {f"/{ns}/view/tracking", f"/{ns}/view/joint_limits"}
+
+
+def test_the_shipped_layout_is_the_one_the_view_writes(tmp_path: Path) -> None:
+    """docs/foxglove-layout.json names the channels the view serves, and cannot drift from them."""
+    shipped = Path(__file__).parent.parent / "docs" / "foxglove-layout.json"
+    assert shipped.read_text() == layout_json(Keys())
+    text = shipped.read_text()
+    for topic in ("/hil/iiwa14/robot_description", "/hil/iiwa14/view/tracking.norm_m", "/hil/iiwa14/faults"):
+        assert topic in text
+    ros = layout_json(BusConfig(wire="rmw_zenoh", ros_namespace="/lbr").keys())
+    assert "/lbr/robot_description" in ros and "/lbr/view/joint_limits.fraction[6]" in ros
 
 
 def test_tracking_sums_the_error_as_the_summary_does() -> None:
@@ -231,8 +244,12 @@ def test_the_view_sees_arms_started_before_and_after_it_and_survives_garbage(
         client.ws.send("{not json")
         client.ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 99, "channelId": 123456}]}))
         sub = client.subscribe("/hil/b/state/joints")
+        limits = client.subscribe("/hil/b/view/joint_limits")
         client.read(scaled(2.0))
         assert len(client.messages[sub]) > 10  # the server goes on, and so does the flow
+        joint_limits = json.loads(client.messages[limits][-1][1])  # the arm's own URDF, by query
+        assert len(joint_limits["fraction"]) == 7 and all(-1 <= f <= 1 for f in joint_limits["fraction"])
+        assert joint_limits["names"] == [f"iiwa_joint_{i}" for i in range(1, 8)]
         assert len(client.status) >= 2 and all(s["level"] == 2 for s in client.status)
     finally:
         client.close()

@@ -15,6 +15,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Final
 
 import foxglove
@@ -23,12 +24,13 @@ import zenoh
 
 from hil.bus import BusConfig
 from hil.channels import MESSAGE_ENCODING, SCHEMA_ENCODING, channel_spec
-from hil.codec import header_stamp_ns
+from hil.codec import MsgType, codec, header_stamp_ns
 from hil.container import Component
-from hil.errors import ConfigError, DecodeError, MessageError
+from hil.errors import ConfigError, DecodeError, HilError, MessageError
 from hil.keys import TOPICS, Keys, Role
-from hil.messages import pose_layout, read_pose
+from hil.messages import joint_positions, pose_layout, read_pose, stamp_ns
 from hil.rmw import EXTRA_TOPICS
+from hil.robot import ArmSpec, read_urdf
 from hil.runtime import declare_alive
 from services.view.tracking import TRACKING_SCHEMA, Tracking
 
@@ -48,6 +50,24 @@ DEFAULT_RATES_HZ: Final = {
 """Most messages per second each role's channel sends a client; the others (faults, diagnostics, the
 description) go out as they come."""
 TRACKING_RATE_HZ: Final = 60.0
+LIMITS_RATE_HZ: Final = 30.0
+QUERY_TIMEOUT_S: Final = 1.0
+LIMITS_SCHEMA: Final = {
+    "type": "object",
+    "title": "hil.JointLimits",
+    "properties": {
+        "stamp_ns": {"type": "integer"},
+        "names": {"type": "array", "items": {"type": "string"}},
+        "position_rad": {"type": "array", "items": {"type": "number"}},
+        "lower_rad": {"type": "array", "items": {"type": "number"}},
+        "upper_rad": {"type": "array", "items": {"type": "number"}},
+        "fraction": {
+            "type": "array",
+            "items": {"type": "number"},
+            "description": "each joint within its range: -1 at the lower limit, +1 at the upper",
+        },
+    },
+}
 LOOK_S: Final = 0.05
 """How often the view looks for new arms and for channels a client has subscribed to or left."""
 PUMP_S: Final = 0.002
@@ -65,11 +85,13 @@ class ViewConfig:
     """(role, Hz) overriding `DEFAULT_RATES_HZ`; 0 sends every message."""
     backlog: int = 1024
     """Messages the server holds for one client before it drops the oldest."""
+    layout_out: str | None = None
+    """A file to write the Foxglove layout for this arm into (`services.view.layout`)."""
 
     def __post_init__(self) -> None:
         if not 0 < self.port < 65536:
             raise ConfigError("port", f"must be within [1, 65535], got {self.port}")
-        known = {t.role for t in TOPICS} | set(EXTRA_TOPICS) | {"tracking"}
+        known = {t.role for t in TOPICS} | set(EXTRA_TOPICS) | {"tracking", "joint_limits"}
         for role, hz in self.rates:
             if role not in known:
                 raise ConfigError("rate", f"unknown role {role!r}; expected one of {', '.join(sorted(known))}")
@@ -79,7 +101,7 @@ class ViewConfig:
             raise ConfigError("backlog", f"must be within [1, 1000000], got {self.backlog}")
 
     def rate_hz(self, role: str) -> float:
-        rates = {**DEFAULT_RATES_HZ, "tracking": TRACKING_RATE_HZ, **dict(self.rates)}
+        rates = {**DEFAULT_RATES_HZ, "tracking": TRACKING_RATE_HZ, "joint_limits": LIMITS_RATE_HZ, **dict(self.rates)}
         return rates.get(role, 0.0)
 
 
@@ -98,6 +120,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--backlog", type=int, default=d.backlog, help="messages held per client before the oldest are dropped"
     )
+    parser.add_argument(
+        "--layout-out", metavar="FILE", help="write the Foxglove layout for this arm's names into FILE, and serve"
+    )
 
 
 def config_from_args(args: argparse.Namespace) -> ViewConfig:
@@ -110,7 +135,9 @@ def config_from_args(args: argparse.Namespace) -> ViewConfig:
             sep = ""
         if not sep:
             raise ConfigError("rate", f"expected ROLE=HZ, got {item!r}")
-    return ViewConfig(port=args.port, host=args.host, rates=tuple(rates), backlog=args.backlog)
+    return ViewConfig(
+        port=args.port, host=args.host, rates=tuple(rates), backlog=args.backlog, layout_out=args.layout_out
+    )
 
 
 class Thinned:
@@ -218,6 +245,66 @@ class Derived:
         return np.array([r[0] for r in read], dtype=np.int64), np.array([r[1] for r in read]).reshape(-1, 3)
 
 
+class Limits:
+    """An arm's joints against their limits, while a client listens: the newest joint state at most
+    `rate_hz` times a second, each position as a fraction of its range (-1 at the lower limit, +1 at the
+    upper), the limits from the arm's robot_description when it answers, else the project's iiwa 14."""
+
+    def __init__(self, channel: foxglove.Channel, keys: Keys, rate_hz: float) -> None:
+        self.channel, self.keys = channel, keys
+        self.period_ns = round(1e9 / rate_hz) if rate_hz else 0
+        self._next_ns = 0
+        self.subscriber: Any = None
+        self._arm = ArmSpec.from_urdf(read_urdf())
+        self._codec = codec(MsgType.JOINT_STATE)
+
+    @property
+    def is_open(self) -> bool:
+        return self.subscriber is not None
+
+    def open(self, session: zenoh.Session) -> None:
+        for reply in session.get(self.keys.robot_description, timeout=QUERY_TIMEOUT_S):
+            if reply.ok is not None:
+                try:
+                    text = codec(MsgType.STRING).decode(reply.ok.payload.to_bytes()).data
+                    self._arm = ArmSpec.from_urdf(text)
+                except HilError:
+                    pass  # the project's iiwa 14 stands in
+                break
+        self.subscriber = session.declare_subscriber(self.keys.joints, zenoh.handlers.RingChannel(1))
+
+    def close(self) -> None:
+        if self.subscriber is not None:
+            self.subscriber.undeclare()
+            self.subscriber = None
+
+    def pump(self, now_ns: int) -> None:
+        if self.subscriber is None or now_ns < self._next_ns:
+            return
+        sample = self.subscriber.try_recv()
+        if sample is None:
+            return
+        self._next_ns = now_ns + self.period_ns
+        try:
+            msg = self._codec.decode(sample.payload.to_bytes())
+            q = joint_positions(msg, self._arm.joint_names)
+        except (DecodeError, MessageError):
+            return
+        arm = self._arm
+        fraction = 2 * (q - arm.lower) / (arm.upper - arm.lower) - 1
+        self.channel.log(
+            {
+                "stamp_ns": stamp_ns(msg),
+                "names": list(arm.joint_names),
+                "position_rad": q.tolist(),
+                "lower_rad": arm.lower.tolist(),
+                "upper_rad": arm.upper.tolist(),
+                "fraction": fraction.tolist(),
+            },
+            log_time=time.time_ns(),
+        )
+
+
 def _drain(subscriber: Any) -> list[bytes]:
     payloads = []
     while (sample := subscriber.try_recv()) is not None:
@@ -225,14 +312,24 @@ def _drain(subscriber: Any) -> list[bytes]:
     return payloads
 
 
+Feed = Thinned | Derived | Limits
+
+
 @dataclass
 class Arm:
     keys: Keys
-    feeds: list[Thinned | Derived]
+    feeds: list[Feed]
 
 
 def prepare(config: ViewConfig, bus: BusConfig) -> Component:
     log = logging.getLogger(NAME)
+    if config.layout_out is not None:
+        from services.view.layout import layout_json
+
+        try:
+            Path(config.layout_out).write_text(layout_json(bus.keys()))
+        except OSError as exc:
+            raise ConfigError("layout_out", f"cannot write {config.layout_out}: {exc.strerror}") from None
 
     def run(session: zenoh.Session, stop: threading.Event) -> int:
         context = foxglove.Context()
@@ -298,9 +395,9 @@ def prepare(config: ViewConfig, bus: BusConfig) -> Component:
     return run
 
 
-def _feeds(keys: Keys, config: ViewConfig, context: foxglove.Context, ros: bool) -> list[Thinned | Derived]:
+def _feeds(keys: Keys, config: ViewConfig, context: foxglove.Context, ros: bool) -> list[Feed]:
     roles: list[str] = [t.role for t in TOPICS] + (list(EXTRA_TOPICS) if ros else [])
-    feeds: list[Thinned | Derived] = []
+    feeds: list[Feed] = []
     for role in roles:
         key = keys.of(role)
         spec = channel_spec(keys, key)
@@ -308,18 +405,19 @@ def _feeds(keys: Keys, config: ViewConfig, context: foxglove.Context, ros: bool)
         schema = foxglove.Schema(name=spec.typename, encoding=SCHEMA_ENCODING, data=spec.schema)
         channel = foxglove.Channel(spec.topic, schema=schema, message_encoding=MESSAGE_ENCODING, context=context)
         feeds.append(Thinned(channel, key, config.rate_hz(role)))
-    topic = tracking_topic(keys)
-    channel = foxglove.Channel(topic, schema=TRACKING_SCHEMA, context=context)
+    channel = foxglove.Channel(view_topic(keys, "tracking"), schema=TRACKING_SCHEMA, context=context)
     feeds.append(Derived(channel, keys, config.rate_hz("tracking")))
+    channel = foxglove.Channel(view_topic(keys, "joint_limits"), schema=LIMITS_SCHEMA, context=context)
+    feeds.append(Limits(channel, keys, config.rate_hz("joint_limits")))
     return feeds
 
 
-def tracking_topic(keys: Keys) -> str:
-    """The derived channel of an arm: beside its keys (`/hil/iiwa14/view/tracking`), or on the rmw_zenoh
+def view_topic(keys: Keys, name: str) -> str:
+    """A derived channel of an arm: beside its keys (`/hil/iiwa14/view/tracking`), or on the rmw_zenoh
     wire under the nodes' namespace (`/view/tracking`)."""
     if keys.ros is not None:
-        return keys.ros.resolve("view/tracking")
-    return f"/{keys.ns}/view/tracking"
+        return keys.ros.resolve(f"view/{name}")
+    return f"/{keys.ns}/view/{name}"
 
 
 def _reason(exc: Exception) -> str:
