@@ -10,6 +10,7 @@ Waits that end on an event have generous timeouts, all multiplied by `HIL_TEST_T
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -19,6 +20,7 @@ import time
 import uuid
 from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 import pytest
 import zenoh
@@ -226,6 +228,16 @@ def wait_alive(session: zenoh.Session, key: str, timeout_s: float = 15.0) -> Non
             return
         time.sleep(0.05)
     raise TimeoutError(f"no liveliness token {key}")
+
+
+def up_summary(record: Path, *args: str, timeout_s: float = 120.0) -> dict[str, Any]:
+    """`hil up ARGS --record RECORD` on a router of its own, to its end; its summary."""
+    result = subprocess.run(
+        hil_command("up", *args, "--record", str(record), "--router", f"tcp/127.0.0.1:{free_port()}"),
+        capture_output=True, text=True, timeout=scaled(timeout_s), stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stdout + result.stderr
+    return dict(json.loads(record.with_suffix(".json").read_text()))
 
 
 DURATION_S = "10"

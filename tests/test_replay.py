@@ -5,7 +5,6 @@ nanosecond."""
 
 from __future__ import annotations
 
-import json
 import subprocess
 from pathlib import Path
 
@@ -17,7 +16,16 @@ from hil.keys import Keys
 from hil.recording import read_by_key
 from hil.simtime import SIM_EPOCH_NS
 from hil.summary import STEADY_STATE_FROM, stamped_positions, tracking_error
-from tests.conftest import DURATION_S, Processes, free_port, hil_command, scaled, wait_alive, wait_for_port
+from tests.conftest import (
+    DURATION_S,
+    Processes,
+    free_port,
+    hil_command,
+    scaled,
+    up_summary,
+    wait_alive,
+    wait_for_port,
+)
 
 
 def _raw(path: Path) -> dict[str, list[tuple[int, bytes]]]:
@@ -133,15 +141,9 @@ def test_rate_2_takes_half_the_time_and_options_cut_filter_and_rename(
 
 
 def _pinv_up(record: Path, *options: str) -> dict[str, object]:
-    result = subprocess.run(
-        hil_command(
-            "up", "--controller", "pinv", "--duration", DURATION_S, "--record", str(record), "--clock", "sim",
-            "--router", f"tcp/127.0.0.1:{free_port()}", *options,
-        ),
-        capture_output=True, text=True, timeout=scaled(180), stdin=subprocess.DEVNULL,
-    )  # fmt: skip
-    assert result.returncode == 0, result.stdout + result.stderr
-    return dict(json.loads(record.with_suffix(".json").read_text()))
+    return up_summary(
+        record, "--controller", "pinv", "--duration", DURATION_S, "--clock", "sim", *options, timeout_s=180
+    )
 
 
 def test_a_recorded_reference_drives_a_live_controller_to_the_same_error(tmp_path: Path) -> None:

@@ -27,11 +27,12 @@ from hil.bus import BusConfig
 from hil.codec import msgdef
 from hil.keys import TOPICS, Keys
 from hil.messages import stamp_ns
-from hil.recording import read_by_key
+from hil.recording import metadata, read_by_key
 from hil.summary import STEADY_STATE_FROM, tracking_error
+from services.recorder.sink import RECORDED_METADATA, KeyStats
 from services.view.layout import layout_json
 from services.view.tracking import Tracking
-from tests.conftest import Processes, free_port, hil_command, scaled, wait_alive, wait_for_port
+from tests.conftest import Processes, free_port, hil_command, scaled, up_summary, wait_alive, wait_for_port
 
 SUBPROTOCOL = "foxglove.sdk.v1"
 MESSAGE_DATA = 1
@@ -189,16 +190,7 @@ def test_the_live_view_serves_a_run_to_a_foxglove_client(tmp_path: Path) -> None
 
 
 def _up(tmp_path: Path, name: str, *extra: str) -> dict[str, Any]:
-    record = tmp_path / f"{name}.mcap"
-    result = subprocess.run(
-        hil_command(
-            "up", "--controller", "pinv", "--duration", "6", "--record", str(record),
-            "--router", f"tcp/127.0.0.1:{free_port()}", *extra,
-        ),
-        capture_output=True, text=True, timeout=scaled(120), stdin=subprocess.DEVNULL,
-    )  # fmt: skip
-    assert result.returncode == 0, result.stdout + result.stderr
-    return dict(json.loads(record.with_suffix(".json").read_text()))
+    return up_summary(tmp_path / f"{name}.mcap", "--controller", "pinv", "--duration", "6", *extra)
 
 
 def test_a_stalled_client_costs_the_run_nothing(tmp_path: Path) -> None:
@@ -221,9 +213,12 @@ def test_a_stalled_client_costs_the_run_nothing(tmp_path: Path) -> None:
     assert stalled, "the stalled client did not connect"
     stalled[0].close()
     alone = _up(tmp_path, "alone")
-    for run in (with_client, alone):  # nothing recorded is lost either way
-        published = {k: n for k, n in run["recorded_messages"].items() if n}
-        assert published and all(n > 0 for n in published.values())
+    for name, run in (("stalled", with_client), ("alone", alone)):  # nothing published is lost either way
+        counts = metadata(tmp_path / f"{name}.mcap")[RECORDED_METADATA]
+        published = {k: KeyStats.published_of(v) for k, v in counts.items()}
+        shared = {Keys().faults, Keys().diagnostics}  # published by every service, each numbering its own
+        lost = {k: n - run["recorded_messages"][k] for k, n in published.items() if n is not None and k not in shared}
+        assert lost and all(n == 0 for n in lost.values()), lost
     assert with_client["recorded_messages"].keys() == alone["recorded_messages"].keys()
     assert with_client["iteration_rate_hz"] > 0.5 * alone["iteration_rate_hz"]
 

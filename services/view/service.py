@@ -70,11 +70,11 @@ LIMITS_SCHEMA: Final = {
 }
 LOOK_S: Final = 0.05
 """How often the view looks for new arms and for channels a client has subscribed to or left."""
-PUMP_S: Final = 0.002
-"""How often the view takes what is due from the bus: a quarter of the fastest channel's period."""
+PUMP_S: Final = 0.008
+"""How often the view takes what is due from the bus: half the fastest channel's period."""
 EVENTS_HELD: Final = 1024
 SAMPLES_HELD: Final = 65_536
-"""What a FIFO holds between two pumps: far more than 2 ms of an arm brings."""
+"""What a FIFO holds between two pumps: far more than 8 ms of an arm brings."""
 
 
 @dataclass(frozen=True)
