@@ -190,11 +190,12 @@ def test_the_live_view_serves_a_run_to_a_foxglove_client(tmp_path: Path) -> None
 
 
 def _up(tmp_path: Path, name: str, *extra: str) -> dict[str, Any]:
-    return up_summary(tmp_path / f"{name}.mcap", "--controller", "pinv", "--duration", "6", *extra)
+    return up_summary(tmp_path / f"{name}.mcap", "--controller", "pinv", "--duration", "10", *extra)
 
 
 def test_a_stalled_client_costs_the_run_nothing(tmp_path: Path) -> None:
-    """A client that subscribes to everything and never reads: the server drops what it cannot take."""
+    """A client that subscribes to everything and never reads, for a whole 10 s run: the server drops what
+    it cannot take, and the run records everything and steps as fast as without a view, within noise."""
     view_port = free_port()
     stalled: list[Client] = []
 
