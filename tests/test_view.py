@@ -26,9 +26,8 @@ from websockets.sync.client import ClientConnection, connect
 from hil.bus import BusConfig
 from hil.codec import msgdef
 from hil.keys import TOPICS, Keys
-from hil.messages import stamp_ns
 from hil.recording import metadata, read_by_key
-from hil.summary import STEADY_STATE_FROM, tracking_error
+from hil.summary import STEADY_STATE_FROM, tracked_path, tracking_error
 from services.recorder.sink import RECORDED_METADATA, KeyStats
 from services.view.layout import layout_json
 from services.view.tracking import Tracking
@@ -179,13 +178,22 @@ def test_the_live_view_serves_a_run_to_a_foxglove_client(tmp_path: Path) -> None
     summary = json.loads(record.with_suffix(".json").read_text())
     derived = [json.loads(payload) for _, payload in client.messages[tracking]]
     assert len(derived) > 50 and all(d["pose"] == "hil/iiwa14/truth/ee_pose" for d in derived)
-    references = read_by_key(record, ["hil/iiwa14/reference/pose"])["hil/iiwa14/reference/pose"]
-    t0 = min(stamp_ns(m.msg) for m in references)  # the summary's time 0, whenever the client came
+    keys = Keys()
+    recorded = read_by_key(record, [keys.reference_pose, keys.truth_ee_pose])
+    path = tracked_path(recorded, keys.reference_pose, keys.truth_ee_pose)  # as the summary computes it
+    assert path is not None
     duration_ns = summary["duration_s"] * 1e9
-    start = next(d for d in derived if d["stamp_ns"] - t0 >= STEADY_STATE_FROM * duration_ns)
-    end = [d for d in derived if d["stamp_ns"] - t0 <= duration_ns][-1]
+    start = next(d for d in derived if d["stamp_ns"] - path.t0_ns >= STEADY_STATE_FROM * duration_ns)
+    end = [d for d in derived if d["stamp_ns"] - path.t0_ns <= duration_ns][-1]
     rms = math.sqrt((end["sum_sq_m2"] - start["sum_sq_m2"]) / (end["count"] - start["count"]))
-    assert rms == pytest.approx(summary["rms_error_m"], rel=0.01)
+    # the summary's RMS over the same poses: those after the first message of the window, up to the last
+    # (the channel's messages are 1/60 s apart, and the error may change fast there, as the arm converges)
+    stamps = path.t_s * 1e9 + path.t0_ns
+    half_period = 400_000  # poses are 1 ms apart; float64 stamps are good to 256 ns
+    window = (stamps > start["stamp_ns"] + half_period) & (stamps <= end["stamp_ns"] + half_period)
+    assert int(window.sum()) == end["count"] - start["count"]  # every pose, none twice
+    assert rms == pytest.approx(math.sqrt(float(np.mean(path.error[window] ** 2))), rel=0.01)
+    assert rms == pytest.approx(summary["rms_error_m"], rel=0.25)  # and the summary's own window, nearly
     assert derived[-1]["steps_per_s"] > 10
 
 

@@ -114,12 +114,17 @@ def prepare(config: TrajectoryConfig, bus: BusConfig) -> Component:
             wait_for_listeners([pub], stop)  # the first references reach those already listening
             pacer = Pacer(period, clock.now_ns())
             with HealthReporter(session, keys, NAME, clock, lambda now: pacer.values(now, "reference_")):
-                t_next = pacer.start_ns = clock.now_ns()  # the path starts with the first sample
-                t0 = config.path_start_ns if config.path_start_ns is not None else t_next
-                t_end = t0 + round(config.duration_s * 1e9) if config.duration_s else None
+                t_next = pacer.start_ns = clock.now_ns()
+                start: int | None = config.path_start_ns
+                """The path's t = 0: the first sample's stamp, where `hil up` resumes a restarted
+                trajectory from (its --path-start), however long after `t_next` it is published."""
+                t_end: int | None = None
                 while not stop.is_set() and (t_end is None or t_next <= t_end):
                     now = clock.now_ns()
-                    publish(now, t0)
+                    start = now if start is None else start
+                    if t_end is None and config.duration_s:
+                        t_end = start + round(config.duration_s * 1e9)
+                    publish(now, start)
                     pacer.ran(t_next, now)
                     t_next += period
                     if t_next < now:  # fell behind by more than a period: the samples missed are skipped
