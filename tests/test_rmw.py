@@ -29,10 +29,15 @@ from tests.conftest import Processes, free_port, hil_command, scaled, wait_alive
 from tests.ros2_node import LATCHED_QOS, STORE, Ros2Node, attachment, gid_of, read_attachment, topic_key
 
 DESIGN_EXAMPLE = (
-    "@ros2_lv/0/aac3178e146ba6f1fc6e6a4085e77f21/0/11/MP/%/%/listener/%chatter/std_msgs::msg::dds_::String_/"
+    "@ros2_lv/2/8b20917502ee955ac4476e0266340d5c/0/10/MP/%/%/talker/%chatter/std_msgs::msg::dds_::String_/"
     "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18/::,7:,:,:,,"
 )
-"""A publisher's token as rmw_zenoh's design document shows one (a talker's chatter, depth 7)."""
+"""The talker's publisher token, as rmw_zenoh's design document (docs/design.md) shows it."""
+DESIGN_NODE = "@ros2_lv/2/aac3178e146ba6f1fc6e6a4085e77f21/0/0/NN/%/%/listener"
+DESIGN_SUBSCRIPTION = (
+    "@ros2_lv/2/aac3178e146ba6f1fc6e6a4085e77f21/0/10/MS/%/%/listener/%chatter/std_msgs::msg::dds_::String_/"
+    "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18/::,10:,:,:,,"
+)
 NAMES = [f"iiwa_joint_{i}" for i in range(1, 8)]
 
 
@@ -69,12 +74,17 @@ def test_remaps_rename_topics_as_ros2_users_write_them(tmp_path: Path) -> None:
 
 def test_tokens_are_rmw_zenohs_and_parse_back() -> None:
     entity = rmw.Entity.parse(DESIGN_EXAMPLE)
-    assert (entity.kind, entity.node_name, entity.topic, entity.type) == (
-        "MP", "/listener", "/chatter", "std_msgs::msg::dds_::String_"
+    assert (entity.domain, entity.kind, entity.node_name, entity.topic, entity.type) == (
+        2, "MP", "/talker", "/chatter", "std_msgs::msg::dds_::String_"
     )  # fmt: skip
     assert entity.qos == rmw.Qos(depth=7)
-    assert entity.keyexpr == DESIGN_EXAMPLE
     assert entity.gid == gid_of(DESIGN_EXAMPLE)
+    for token in (DESIGN_EXAMPLE, DESIGN_NODE, DESIGN_SUBSCRIPTION):  # built back, character for character
+        assert rmw.Entity.parse(token).keyexpr == token
+    subscription = rmw.Entity.parse(DESIGN_SUBSCRIPTION)
+    assert subscription.qos == rmw.STREAM_QOS and subscription.qos.to_keyexpr() == "::,10:,:,:,,"
+    node = rmw.Entity.parse(DESIGN_NODE)
+    assert (node.kind, node.node_name, node.topic) == ("NN", "/listener", None)
     assert rmw.LATCHED_QOS.to_keyexpr() == LATCHED_QOS
     assert rmw.STREAM_QOS.to_keyexpr() == ros2_node.VOLATILE_QOS
     for bad, reason in (
@@ -113,9 +123,8 @@ def test_sample_check_refuses_what_rmw_zenoh_would_not_send() -> None:
 
 
 def test_graph_lists_nodes_topics_and_type_mismatches() -> None:
-    node = "@ros2_lv/0/aac3178e146ba6f1fc6e6a4085e77f21/0/0/NN/%/%/listener"
-    sub = DESIGN_EXAMPLE.replace("/11/MP/", "/12/MS/").replace("RIHS01_df66", "RIHS01_0000")
-    graph = Graph.of([node, DESIGN_EXAMPLE, sub, "@ros2_lv/0/x/0/0/NN/%/%"])
+    sub = DESIGN_SUBSCRIPTION.replace("RIHS01_df66", "RIHS01_0000")
+    graph = Graph.of([DESIGN_NODE, DESIGN_EXAMPLE, sub, "@ros2_lv/2/x/0/0/NN/%/%"])
     text = "\n".join(graph.lines())
     assert "  /listener" in text and "/chatter [std_msgs/msg/String, std_msgs/msg/String]" in text
     assert "WARNING: 2 types on one topic" in text
