@@ -94,8 +94,10 @@ class BenchOptions:
     scale_controller: str = DEFAULT_CONTROLLER
     sim_s: float = 30.0
     """Virtual seconds of the rectangle in the virtual-time runs."""
-    view_pairs: int = 3
-    """Runs with the live view and a client, and without, each."""
+    view_pairs: int = 6
+    """Runs with the live view and a client, and without, each: single wall-clock runs differ by 10%
+    here, so a 5% cost needs several pairs."""
+    view_run_s: float = 10.0
 
     @classmethod
     def quick(cls) -> BenchOptions:
@@ -111,6 +113,7 @@ class BenchOptions:
             relay_s=0.5,
             sim_s=3.0,
             view_pairs=1,
+            view_run_s=3.0,
         )
 
 
@@ -367,7 +370,7 @@ def view_cost(work: Path, options: BenchOptions, stop: threading.Event) -> dict[
             port = _free_port()
             argv = [
                 sys.executable, "-m", "hil", "up", "--controller", "baornn", "--profile", "ideal",
-                "--duration", str(options.step_run_s),
+                "--duration", str(options.view_run_s),
                 "--record", str(record), "--force", "--router", _free_endpoint(),
                 *(["--view", str(port)] if viewed else []),
             ]  # fmt: skip
@@ -387,7 +390,7 @@ def view_cost(work: Path, options: BenchOptions, stop: threading.Event) -> dict[
             rate = json.loads(record.with_suffix(".json").read_text())["iteration_rate_hz"]
             (with_view if viewed else without).append(rate)
             if viewed:
-                received.append(counted[0] / options.step_run_s if counted else 0.0)
+                received.append(counted[0] / options.view_run_s if counted else 0.0)
     on, off = float(np.median(with_view)), float(np.median(without))
     return {
         "steps_per_s_with_client": with_view,
