@@ -140,9 +140,7 @@ def _stats(us: Vector) -> dict[str, float]:
 
 
 def _free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    return f"tcp/127.0.0.1:{_free_port()}"
 
 
 class Cluster:

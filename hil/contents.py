@@ -54,7 +54,8 @@ def recorded_keys(path: str | Path, ns: str | None, ros_namespace: str | None, r
 
 
 def _ros_keys(ns: str, names: RosNames) -> Keys:
-    return Keys(ns, tuple((role, names.topic(role)[1:]) for role in ROS_TOPICS))
+    """The keys a recording made on the rmw_zenoh wire, or by `ros2 bag record`, holds the roles on."""
+    return Keys(ns, tuple(names.keys_by_role().items()), ros=names).recorded()
 
 
 @dataclass

@@ -23,7 +23,7 @@ import functools
 import itertools
 import re
 import threading
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Final
@@ -34,7 +34,7 @@ from zenoh.ext import Int64, z_deserialize, z_serialize
 
 from hil.codec import MsgType, typestore
 from hil.errors import ConfigError, FaultCode
-from hil.keys import Role
+from hil.keys import SERVICE_ROLES, Role
 
 __all__ = [
     "ADMIN_SPACE",
@@ -98,18 +98,11 @@ SERVICE_SUBSCRIPTIONS: Final[dict[str, tuple[str, ...]]] = {
     "recorder": (*ROS_TOPICS, *EXTRA_TOPICS),
 }
 """The topics each service's node subscribes to, for its `MS` tokens."""
-_OWNERS: Final = {
-    Role.REFERENCE: "trajectory",
-    Role.COMMAND: "controller",
-    Role.STATUS: "controller",
-    Role.JOINTS: "emulator",
-    Role.EE_POSE: "emulator",
-    Role.TRUTH: "emulator",
-    Role.DESCRIPTION: "emulator",
-    Role.TF: "emulator",
+_OWNERS: Final = {role: service for service, roles in SERVICE_ROLES.items() for role in roles} | {
     TF_STATIC: "emulator",
-    Role.CLOCK: "clock",
+    COMMAND_ARRAY: "controller",
 }
+"""The service whose node publishes each role (faults and diagnostics: the service that reports them)."""
 
 
 class EntityKind:
@@ -608,12 +601,3 @@ def entities(keyexprs: Iterable[str]) -> tuple[list[Entity], list[tuple[str, str
         except ValueError as exc:
             bad.append((key, str(exc)))
     return good, bad
-
-
-def topic_types(found: Iterable[Entity]) -> Mapping[str, set[tuple[str, str]]]:
-    """Topic -> the (type, hash) pairs its endpoints declare."""
-    out: dict[str, set[tuple[str, str]]] = {}
-    for e in found:
-        if e.topic is not None and e.type is not None and e.type_hash is not None:
-            out.setdefault(e.topic, set()).add((ros_type_name(e.type) or e.type, e.type_hash))
-    return out

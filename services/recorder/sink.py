@@ -139,13 +139,13 @@ class McapSink:
         self._writer.start(profile=PROFILE, library=f"baornn-hil/{hil.__version__}")
         self._writer.add_metadata("hil_run", {"project_version": hil.__version__, **self.metadata})
         self._schemas: dict[str, int] = {}
-        self._channels: dict[str, tuple[int, bool]] = {}
-        self._names: dict[str, str] = {}
+        self._channels: dict[str, tuple[int, bool, KeyStats]] = {}
+        """Bus key -> (channel id, whether its payload opens with a header, its counts)."""
         for topic in TOPICS:  # every key of the contract recorded has its channel, even one that stays silent
             if self.include(self.keys.of(topic.role)):
                 self._channel(self.keys.of(topic.role))
 
-    def _channel(self, key: str) -> tuple[int, bool]:
+    def _channel(self, key: str) -> tuple[int, bool, KeyStats]:
         spec = channel_spec(self.keys, key)  # on the rmw_zenoh wire, the ROS 2 topic rather than its data key
         typename = spec.typename
         if typename is None:
@@ -154,19 +154,18 @@ class McapSink:
             if typename not in self._schemas:
                 self._schemas[typename] = self._writer.register_schema(typename, SCHEMA_ENCODING, spec.schema)
             schema_id, stamped = self._schemas[typename], _has_header(typename)
-        channel = (self._writer.register_channel(spec.topic, MESSAGE_ENCODING, schema_id), stamped)
+        stats = self.stats[spec.topic[1:]] = KeyStats()  # counted by the name the recording gives the key
+        channel = (self._writer.register_channel(spec.topic, MESSAGE_ENCODING, schema_id), stamped, stats)
         self._channels[key] = channel
-        self._names[key] = spec.topic[1:]
-        self.stats[self._names[key]] = KeyStats()
         return channel
 
     def write(self, key: str, log_time_ns: int, payload: bytes, seq: int | None) -> None:
-        channel_id, stamped = self._channels.get(key) or self._channel(key)
+        channel_id, stamped, stats = self._channels.get(key) or self._channel(key)
         publish_time = (header_stamp_ns(payload) if stamped else None) or log_time_ns
         self._writer.add_message(
             channel_id, log_time=log_time_ns, data=payload, publish_time=publish_time, sequence=max(seq or 0, 0)
         )
-        self.stats[self._names[key]].add(seq)
+        stats.add(seq)
 
     def close(self) -> None:
         """The per-key counts as the metadata record `hil_recorded`, then the summary and indexes."""
