@@ -1,7 +1,7 @@
 # docker-compose.yml with the arm's side and the controller composed: one container runs the emulator and
 # the controller as components of one process on one Zenoh session (`hil container`), so a command and
 # the state answering it cross no process boundary; the router, the recorder and the trajectory stay
-# containers of their own, and see the same keys and bytes on the bus. `hil.up.COMPOSED_COMPOSE_PLAN`
+# containers of their own, and see the same keys and bytes on the bus. `hil.commands.launch.COMPOSED_COMPOSE_PLAN`
 # defines these commands; tests/test_compose.py checks that they match.
 #
 #   docker compose -f docker-compose.composed.yml up

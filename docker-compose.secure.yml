@@ -5,7 +5,7 @@
 # A bounded run: HIL_DURATION=30, as with docker-compose.yml; the certs service's exit is not the end of the
 # run, so wait for the trajectory's instead (scripts/compose-check does): `docker compose ... up -d`, then
 # `docker wait "$(docker compose ... ps -q trajectory)"` and `docker compose ... stop`.
-# `hil.up.SECURE_COMPOSE_PLAN` defines these commands; tests/test_compose.py checks that they match.
+# `hil.commands.launch.SECURE_COMPOSE_PLAN` defines these commands; tests/test_compose.py checks that they match.
 x-secure: &secure
   depends_on:
     certs:

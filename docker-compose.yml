@@ -1,6 +1,6 @@
 # The same processes `hil up` runs, one container each, on the compose network.
 # Services reach the router by its service name; recordings land in ./runs (or $HIL_RUNS), each with its
-# summary (FILE.json) once the recorder stops. `hil.up.COMPOSE_PLAN` defines these commands;
+# summary (FILE.json) once the recorder stops. `hil.commands.launch.COMPOSE_PLAN` defines these commands;
 # tests/test_compose.py checks that they match.
 #
 #   docker compose up                                          # until stopped (Ctrl-C)

@@ -1,5 +1,8 @@
+"""`python -m hil`: the `hil` command line (`hil.commands.cli`)."""
+
 import sys
 
-from hil.cli import main
+from hil.commands.cli import main
 
-sys.exit(main())
+if __name__ == "__main__":
+    sys.exit(main())

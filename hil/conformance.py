@@ -1,4 +1,5 @@
-"""`hil conformance`: checks whatever serves an arm's keys against the arm-endpoint contract, over Zenoh.
+"""The arm-endpoint conformance check (`hil conformance`): whatever serves an arm's keys, checked against
+the arm-endpoint contract over Zenoh.
 
 Each rule of `schemas/README.md` is exercised by commanding the arm and watching what it publishes;
 the result is a table of rules with what was measured. It needs the arm to itself: no controller may
@@ -9,12 +10,10 @@ from __future__ import annotations
 
 import bisect
 import itertools
-import json
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
+from dataclasses import dataclass, field
 from typing import Any, Final
 
 import numpy as np
@@ -22,7 +21,7 @@ import numpy.typing as npt
 import pinocchio as pin
 import zenoh
 
-from hil.bus import Attachment, BusConfig, open_session
+from hil.bus import Attachment
 from hil.codec import MsgType, codec, header_stamp_ns
 from hil.errors import ConfigError, DecodeError, HilError, MessageError
 from hil.keys import Keys
@@ -32,7 +31,7 @@ from hil.realtime import assess
 from hil.robot import ArmSpec
 from hil.runtime import HEALTH_PERIOD_S, SeqPublisher
 
-__all__ = ["RULES", "Check", "ConformanceOptions", "main", "run_checks"]
+__all__ = ["RULES", "Check", "ConformanceOptions", "format_table", "run_checks"]
 
 RULES: Final = (
     "description",
@@ -542,15 +541,3 @@ def format_table(checks: list[Check]) -> str:
         req = f"  [{c.requirement}]" if c.requirement else ""
         lines.append(f"{c.rule:<{width}}  {c.status:<6}  {c.measured}{req}")
     return "\n".join(lines)
-
-
-def main(bus: BusConfig, options: ConformanceOptions, json_path: str | None = None) -> int:
-    keys = bus.keys()
-    with open_session(bus) as session:
-        checks = run_checks(session, keys, options)
-    print(format_table(checks))
-    failed = [c.rule for c in checks if c.status == "FAIL"]
-    if json_path:
-        Path(json_path).write_text(json.dumps([asdict(c) for c in checks], indent=2) + "\n")
-    print(f"conformance: {'FAIL (' + ', '.join(failed) + ')' if failed else 'PASS'}")
-    return 1 if failed else 0

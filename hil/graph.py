@@ -1,31 +1,20 @@
-"""`hil graph`: the ROS 2 graph on the bus, read from rmw_zenoh's liveliness tokens, as `ros2 node list`,
+"""The ROS 2 graph on the bus, read from rmw_zenoh's liveliness tokens, as `ros2 node list`,
 `ros2 topic list -t` and `ros2 topic info -v` show it: the services on the rmw_zenoh wire and any
 ROS 2 node alike."""
 
 from __future__ import annotations
 
-import argparse
-import json
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import zenoh
 
 from hil.bus import BusConfig, open_session
-from hil.errors import ConfigError
 from hil.rmw import ADMIN_SPACE, Entity, EntityKind, entities, ros_type_name
 
-__all__ = ["Graph", "add_arguments", "main", "read_graph"]
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
-        "--wait", type=float, default=1.0, metavar="S", help="how long to gather the tokens, s (default %(default)s)"
-    )
-    parser.add_argument("--json", metavar="FILE", help="also write the graph to FILE")
+__all__ = ["Graph", "read_graph"]
 
 
 @dataclass
@@ -114,13 +103,3 @@ def read_graph(bus: BusConfig, wait_s: float) -> Graph:
         time.sleep(wait_s)
         alive = [key for key, put in list(tokens.items()) if put]
     return Graph.of(alive)
-
-
-def main(bus: BusConfig, wait_s: float, json_path: str | None) -> int:
-    if not 0 < wait_s <= 60:
-        raise ConfigError("wait", f"must be within (0, 60] s, got {wait_s}")
-    graph = read_graph(bus, wait_s)
-    print("\n".join(graph.lines()))
-    if json_path:
-        Path(json_path).write_text(json.dumps(graph.to_json(), indent=2) + "\n")
-    return 0

@@ -7,6 +7,7 @@ ran, how late each ran) and `Lateness` figures for what it reacts to. It reports
 report of each service into the run's `Realtime` verdict, from a live run or from its recording alone.
 
 A run kept real time when
+
 - the arm (the emulator, or any service whose report carries `sensor_due`) published at least
   `RATE_KEPT` of the states its sensor rate asks for, and the trajectory as many of its references (a
   loop late by more than a period skips a sample);
@@ -87,7 +88,7 @@ class Lateness:
         return self.max_s
 
     def values(self, name: str) -> dict[str, float]:
-        """`name`_p50_s, _p99_s, _max_s and _n, as a report carries them; none before the first event."""
+        """`{name}_p50_s`, `_p99_s`, `_max_s` and `_n`, as a report carries them; none before the first event."""
         p50, p99 = self.quantile(0.5), self.quantile(0.99)
         if p50 is None or p99 is None:
             return {}

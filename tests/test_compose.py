@@ -12,10 +12,17 @@ from typing import Any
 import pytest
 import yaml
 
+from hil.commands.launch import (
+    COMPOSE_PLAN,
+    COMPOSED_COMPOSE_PLAN,
+    SECURE_COMPOSE_PLAN,
+    SERVICE_ORDER,
+    container_argv,
+    service_argv,
+)
 from hil.keys import Keys
 from hil.recording import message_counts
 from hil.summary import joint_speed_ratio
-from hil.up import COMPOSE_PLAN, COMPOSED_COMPOSE_PLAN, SECURE_COMPOSE_PLAN, SERVICE_ORDER, container_argv, service_argv
 from tests.conftest import Processes, free_port, hil_command, scaled, wait_for_port
 
 ROOT = Path(__file__).resolve().parents[1]

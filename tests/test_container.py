@@ -10,10 +10,10 @@ from pathlib import Path
 
 import pytest
 
-from hil.cli import build_parser
+from hil.commands.cli import build_parser
+from hil.commands.launch import Plan, service_parts
 from hil.container import parse_members, prefixed
 from hil.recording import message_counts
-from hil.up import Plan, service_parts
 from tests.conftest import Processes, assert_no_process_left, free_port, hil_command, scaled, wait_for_port
 from tests.test_simtime import messages
 

@@ -7,7 +7,7 @@ import subprocess
 import time
 from pathlib import Path
 
-from hil.experiment import write_tables
+from hil.commands.experiment import write_tables
 from hil.figures import paper_figure
 from hil.keys import Keys
 from hil.recording import message_counts

@@ -20,7 +20,7 @@ from hil import rmw
 from hil.bus import Attachment, BusConfig, open_session
 from hil.errors import ConfigError
 from hil.graph import Graph
-from hil.keys import TOPICS
+from hil.keys import TOPICS, Role
 from hil.kinematics import Kinematics
 from hil.messages import quat_xyzw
 from hil.robot import read_urdf
@@ -52,11 +52,11 @@ def test_data_keys_are_rmw_zenohs_field_by_field() -> None:
     names = rmw.RosNames()
     for role, (topic, typename) in rmw.ROS_TOPICS.items():
         assert names.key(role) == topic_key(0, names.resolve(topic), typename)
-    key = rmw.RosNames(domain=7, namespace="/lbr").key(rmw.Role.JOINTS)
+    key = rmw.RosNames(domain=7, namespace="/lbr").key(Role.JOINTS)
     domain, topic, dds, hash_ = key.split("/")[0], "/".join(key.split("/")[1:-2]), *key.split("/")[-2:]
     assert (domain, topic, dds) == ("7", "lbr/joint_states", "sensor_msgs::msg::dds_::JointState_")
     assert hash_ == STORE.hash_rihs01("sensor_msgs/msg/JointState")
-    assert rmw.RosNames(namespace="/lbr").topic(rmw.Role.CLOCK) == "/clock"  # absolute names stay
+    assert rmw.RosNames(namespace="/lbr").topic(Role.CLOCK) == "/clock"  # absolute names stay
     assert rmw.parse_data_key(key) == (7, "/lbr/joint_states", "sensor_msgs/msg/JointState", hash_)
 
 
@@ -64,9 +64,9 @@ def test_remaps_rename_topics_as_ros2_users_write_them(tmp_path: Path) -> None:
     remap = tmp_path / "lbr.remap"
     remap.write_text("# a real arm under /lbr\njoint_states:=/lbr/joint_states\n/joint_command:=/lbr/command\n")
     names = rmw.RosNames(remap=rmw.read_remap(str(remap)))
-    assert names.topic(rmw.Role.JOINTS) == "/lbr/joint_states"
-    assert names.topic(rmw.Role.COMMAND) == "/lbr/command"
-    assert names.topic(rmw.Role.EE_POSE) == "/vrpn_mocap/iiwa_ee/pose"
+    assert names.topic(Role.JOINTS) == "/lbr/joint_states"
+    assert names.topic(Role.COMMAND) == "/lbr/command"
+    assert names.topic(Role.EE_POSE) == "/vrpn_mocap/iiwa_ee/pose"
     remap.write_text("joint_states => /lbr/joint_states\n")
     with pytest.raises(ConfigError, match=r"lbr.remap:1: expected from:=to"):
         rmw.read_remap(str(remap))
@@ -108,7 +108,7 @@ def test_attachments_are_rmw_zenohs_33_bytes() -> None:
 
 
 def test_sample_check_refuses_what_rmw_zenoh_would_not_send() -> None:
-    key = rmw.RosNames().key(rmw.Role.COMMAND)
+    key = rmw.RosNames().key(Role.COMMAND)
     check = rmw.SampleCheck(key)
     assert check.pattern == "0/joint_command/*/*"
     gid = bytes(16)
@@ -152,7 +152,7 @@ def test_bad_ros_flags_get_one_line(argv: list[str], error: str) -> None:
 def test_hil_router_stands_in_for_rmw_zenohd() -> None:
     """Where ROS 2 nodes look for their router with rmw_zenoh's default session config."""
     from hil.bus import bus_config_from_args
-    from hil.cli import build_parser
+    from hil.commands.cli import build_parser
 
     bus = bus_config_from_args(build_parser("router").parse_args(["router", "--wire", "rmw_zenoh"]))
     assert (bus.mode, bus.listen) == ("router", ("tcp/[::]:7447",))

@@ -10,7 +10,7 @@ import numpy as np
 from hil.keys import Keys
 from hil.messages import joint_state_layout
 from hil.recording import metadata
-from hil.recover import join
+from services.recorder.segments import join
 from services.recorder.sink import RECORDED_METADATA, KeyStats, McapSink
 
 

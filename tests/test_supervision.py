@@ -18,13 +18,14 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from hil.commands.launch import Plan
+from hil.commands.supervisor import RestartPolicy, Run
 from hil.errors import HilError
 from hil.keys import Keys
 from hil.messages import joint_positions, pose_position, stamp_ns
 from hil.recording import metadata, read_by_key
 from hil.runtime import DUMP_SIGNAL
 from hil.summary import tracked_path
-from hil.up import Plan, RestartPolicy, Run
 from services.recorder.sink import RECORDED_METADATA, KeyStats
 from services.trajectory.paths import circle
 from tests.conftest import free_port, hil_command, pids_of, scaled

@@ -54,7 +54,7 @@ def test_rectangle_is_tracked_under_10_mm_and_everything_is_recorded(tmp_path: P
     0.1 mm noise, in virtual time (the same run on any machine, however busy).
 
     The faithful algorithm is run without joint velocity limits, the conditions it was specified for:
-    under them each probe costs real motion time and it falls behind (see the README).
+    under them each probe costs real motion time and it falls behind (see docs/guides/experiment.md).
     """
     record, summary_path = tmp_path / "rectangle.mcap", tmp_path / "summary.json"
     result = subprocess.run(

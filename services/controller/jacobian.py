@@ -132,7 +132,7 @@ class BroydenParams:
 
 class Broyden:
     """Model-free: the Jacobian from one probe per joint at start, then a rank-1 Broyden update
-    J += (dr - J dtheta) dtheta^T / |dtheta|^2 from every step's observed motion.
+    `J += (dr - J dtheta) dtheta^T / |dtheta|^2` from every step's observed motion.
 
     A rank-1 update learns only along the directions the steps take, so an estimate started at a
     singular configuration (the home pose: joints 1, 3, 5 and 7 turn about the flange's own axis) can

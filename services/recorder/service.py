@@ -78,7 +78,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="KEYEXPR",
-        help="record only keys matching this Zenoh key expression (e.g. 'hil/iiwa14/state/*'), repeatable",
+        help="record only keys matching this Zenoh key expression, repeatable (hil/iiwa14/state/* for the arm's state)",
     )
 
     parser.add_argument(

@@ -1,7 +1,7 @@
 """Reference paths x_r(t) for the end-effector, free of I/O.
 
 The paper's rectangle (eq. 20) and circle (eq. 21) leave some values out; the readings chosen here are
-documented in the README ("The paper's experiments, as read by this project").
+documented in docs/paper-reproduction.md ("How this project reads the paper").
 """
 
 from __future__ import annotations

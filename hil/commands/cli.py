@@ -1,4 +1,7 @@
-"""`hil`: one command-line tool for the whole system and for each of its processes."""
+"""`hil`: one command-line tool for the whole system and for each of its processes.
+
+Each subcommand is a module of `hil.commands`, or a component (`hil.container.COMPONENTS`) run in a
+container of one."""
 
 from __future__ import annotations
 
@@ -8,8 +11,7 @@ import os
 import signal
 import sys
 from collections.abc import Callable, Sequence
-from pathlib import Path
-from typing import NoReturn
+from typing import Any, Final, NoReturn
 
 from hil import __version__
 from hil.bus import add_bus_arguments, bus_config_from_args, sessions_left_open
@@ -35,33 +37,6 @@ class OneLineParser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"ERROR: {self.prog}: {message}\n")
-
-
-def _certs_arguments(certs: argparse.ArgumentParser) -> None:
-    certs.add_argument("out", metavar="DIR", help="directory to write ca.pem and NAME.pem, NAME.key into")
-    certs.add_argument(
-        "--host",
-        action="append",
-        metavar="NAME_OR_IP",
-        help="a name or address clients reach the router at, repeatable (default localhost and 127.0.0.1)",
-    )
-    certs.add_argument("--days", type=int, default=825, help="validity, days (default %(default)s)")
-    certs.add_argument("--force", action="store_true", help="replace an existing CA and its certificates")
-    certs.add_argument("--if-missing", action="store_true", help="do nothing, successfully, if DIR holds a CA already")
-
-
-def _conformance_arguments(conformance: argparse.ArgumentParser) -> None:
-    conformance.add_argument(
-        "--match",
-        choices=("ack", "settle"),
-        default="ack",
-        help="require acknowledgements (ack) or not (settle, e.g. a ROS 2 arm) (default %(default)s)",
-    )
-    conformance.add_argument("--sensor-rate", type=float, help="expected state rate, Hz (default: any >= 100 Hz)")
-    conformance.add_argument("--tolerance", type=float, default=1e-3, help="joint position tolerance, rad")
-    conformance.add_argument("--skip", action="append", default=[], metavar="RULE", help="skip a rule, repeatable")
-    conformance.add_argument("--json", metavar="FILE", help="write the checks and their figures to FILE")
-    add_bus_arguments(conformance)
 
 
 def _container_arguments(container: argparse.ArgumentParser) -> None:
@@ -96,20 +71,23 @@ def _replay_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None]]] = {
-    "up": ("run the whole system locally and summarise the run", _module_arguments("hil.up")),
-    "analyze": ("summaries, figures and a report from recordings", _module_arguments("hil.analyze")),
-    "recover": ("every complete chunk of a broken recording, re-indexed", _module_arguments("hil.recover")),
-    "experiment": ("run a matrix of real runs and tabulate them", _module_arguments("hil.experiment")),
-    "bench": ("measure the loop, recorder, replay, scale", _module_arguments("hil.bench")),
-    "certs": ("issue a CA and a certificate per identity for mutual TLS (--tls DIR)", _certs_arguments),
-    "echo": ("send every bench ping straight back (for hil bench)", add_bus_arguments),
-    "router": ("run a Zenoh router", lambda parser: add_bus_arguments(parser, mode="router")),
-    "conformance": ("check an arm endpoint against the contract", _conformance_arguments),
-    "graph": (
-        "list the ROS 2 nodes and topics on the bus (rmw_zenoh's graph)",
-        _module_arguments("hil.graph", bus=True),
-    ),
+COMMAND_MODULES: Final = {
+    "up": "run the whole system locally and summarise the run",
+    "analyze": "summaries, figures and a report from recordings",
+    "recover": "every complete chunk of a broken recording, re-indexed",
+    "experiment": "run a matrix of real runs and tabulate them",
+    "bench": "measure the loop, recorder, replay, scale",
+    "certs": "issue a CA and a certificate per identity for mutual TLS (--tls DIR)",
+    "echo": "send every bench ping straight back (for hil bench)",
+    "router": "run a Zenoh router",
+    "conformance": "check an arm endpoint against the contract",
+    "graph": "list the ROS 2 nodes and topics on the bus (rmw_zenoh's graph)",
+}
+"""The subcommands that are a module of this package (`hil.commands.NAME`, with `add_arguments(parser)`
+and `run(args)`), and their help lines."""
+
+COMMANDS: Final[dict[str, tuple[str, Callable[[argparse.ArgumentParser], None]]]] = {
+    **{name: (help_line, _module_arguments(f"hil.commands.{name}")) for name, help_line in COMMAND_MODULES.items()},
     "container": ("run several components in one process, on one Zenoh session", _container_arguments),
     **{name: (f"run the {name} process", _module_arguments(module, bus=True)) for name, module in COMPONENTS.items()},
     "replay": ("run the replay process (with --view, its live view too)", _replay_arguments),
@@ -120,7 +98,9 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None]]] = {
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The parser of `hil`, with the arguments of `command` only (all commands' if None): a process
     started for one command does not import the modules of all the others."""
-    parser = OneLineParser(prog="hil", description=__doc__)
+    parser = OneLineParser(
+        prog="hil", description="One command-line tool for the whole system and for each of its processes."
+    )
     parser.add_argument("--version", action="version", version=f"hil {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     for name, (help_line, add_arguments) in COMMANDS.items():
@@ -131,61 +111,13 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace, members_args: dict[str, argparse.Namespace] | None = None) -> int:
+    """Run the parsed command: a command module's `run(args)`, or the components of a container."""
     from hil.runtime import setup_logging, stop_on_signals
 
-    if args.command == "up":
-        from hil import up
-
-        return up.run(args)
-    if args.command == "analyze":
-        from hil import analyze
-
-        return analyze.run(args)
-    if args.command == "recover":
-        from hil import recover
-
-        return recover.run(args)
-    if args.command == "experiment":
-        from hil import experiment
-
-        return experiment.run(args)
-    if args.command == "bench":
-        from hil import bench
-
-        return bench.run(args)
-    if args.command == "certs":
-        from hil import security
-
-        if not 1 <= args.days <= 36500:
-            raise ConfigError("days", f"must be within [1, 36500], got {args.days}")
-        hosts = args.host or ["localhost", "127.0.0.1"]
-        if args.if_missing and (Path(args.out) / "ca.pem").exists():
-            print(f"hil certs: {args.out} holds a CA already; nothing issued")
-            return 0
-        written = security.write_certificates(args.out, hosts, days=args.days, force=args.force)
-        identities = len(written) // 2 - 1
-        print(f"hil certs: a CA and {identities} identities in {args.out}; the router's is for {', '.join(hosts)}")
-        return 0
+    if args.command in COMMAND_MODULES:
+        module: Any = importlib.import_module(f"hil.commands.{args.command}")
+        return int(module.run(args))
     bus = bus_config_from_args(args)
-    if args.command == "router":
-        from hil import router
-
-        return router.main(bus, stop_on_signals())
-    if args.command == "echo":
-        from hil import echo
-
-        return echo.main(bus, stop_on_signals())
-    if args.command == "graph":
-        from hil import graph
-
-        return graph.main(bus, args.wait, args.json)
-    if args.command == "conformance":
-        from hil import conformance
-
-        options = conformance.ConformanceOptions(
-            match=args.match, sensor_rate_hz=args.sensor_rate, tolerance_rad=args.tolerance, skip=tuple(args.skip)
-        )
-        return conformance.main(bus, options, args.json)
     setup_logging(args.command)
     if args.command == "container":
         names = split_spec(args.components)

@@ -13,8 +13,8 @@ from hil.contents import contents, recorded_keys
 from hil.errors import ConfigError, RecordingError
 from hil.keys import SERVICE_ROLES, Keys
 from hil.recording import Recorded, metadata, read_by_key, read_summary
-from hil.recover import SEGMENTS_METADATA
 from hil.summary import RunSummary, analysis_keys, summarize
+from services.recorder.segments import SEGMENTS_METADATA
 from services.recorder.sink import RECORDED_METADATA, KeyStats
 
 __all__ = ["add_arguments", "report", "run", "timing_figure"]

@@ -254,7 +254,7 @@ def run(args: argparse.Namespace) -> int:
             "jobs", "runs share the CPUs only in virtual time (--clock sim): on the wall clock each would "
             "slow the others' loops and change their results"
         )  # fmt: skip
-    from hil.up import compose_groups
+    from hil.commands.launch import compose_groups
     from services.arm_emulator.profile import load_profile
     from services.controller.registry import CONTROLLERS
     from services.trajectory.paths import load_scenario
@@ -370,12 +370,12 @@ def write_tables(
 
 def compute_times_us(controllers: list[str], duration_s: float = 10.0) -> dict[str, npt.NDArray[np.float64]]:
     """Compute time per step (us) of each controller alone in this process: the emulator's models in
-    virtual time (`services.arm_emulator.simulation`), the ideal profile, the rectangle, steps after the
+    virtual time (`services.simulation`), the ideal profile, the rectangle, steps after the
     first 20%."""
     from hil.robot import ArmSpec, read_urdf
     from services.arm_emulator.profile import PROFILES
-    from services.arm_emulator.simulation import simulate
     from services.controller.registry import ControllerSettings, make_controller
+    from services.simulation import simulate
     from services.trajectory.paths import rectangle
 
     arm = ArmSpec.from_urdf(read_urdf())

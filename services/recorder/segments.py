@@ -1,9 +1,8 @@
-"""`hil recover`: every complete chunk of a recording whose writer died before finishing it, into a new,
+"""Repairing recordings: every complete chunk of a recording whose writer died before finishing it, into a new,
 indexed file; and `join`, the segments of a recorder restarted during a run, into one recording."""
 
 from __future__ import annotations
 
-import argparse
 from collections import deque
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -17,7 +16,7 @@ import hil
 from hil.errors import ConfigError, RecordingError
 from services.recorder.sink import RECORDED_METADATA, KeyStats
 
-__all__ = ["SEGMENTS_METADATA", "Recovered", "add_arguments", "join", "recover", "run", "segment_path"]
+__all__ = ["SEGMENTS_METADATA", "Recovered", "join", "recover", "segment_path"]
 
 Admit = Callable[[str, Message], bool]
 """Whether a message read (on its topic) is copied."""
@@ -59,12 +58,6 @@ class Recovered:
             )
             self.channels += 1
         return self._channels[record.topic]
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("broken", help="a recording cut short (the recorder killed, the machine lost power)")
-    parser.add_argument("fixed", help="the new recording to write")
-    parser.add_argument("--force", action="store_true", help="overwrite FIXED if it exists")
 
 
 def _copy(src: BinaryIO, writer: Writer, result: Recovered, admit: Admit | None = None) -> None:
@@ -177,14 +170,3 @@ def join(segments: Sequence[Path], out: Path) -> Recovered:
         writer.add_metadata(SEGMENTS_METADATA, {str(i): p.name for i, p in enumerate(segments)})
         writer.finish()  # type: ignore[no-untyped-call]
     return result
-
-
-def run(args: argparse.Namespace) -> int:
-    result = recover(Path(args.broken), Path(args.fixed), args.force)
-    how = (
-        "the file was complete"
-        if result.stopped_by is None
-        else f"stopped at an incomplete record ({result.stopped_by})"
-    )
-    print(f"recovered {result.messages} messages on {result.channels} channels into {args.fixed}; {how}")
-    return 0

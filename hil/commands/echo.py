@@ -6,16 +6,18 @@ two puts, so it is the floor every process of the system stands on.
 
 from __future__ import annotations
 
+import argparse
 import threading
+from typing import Final
 
 import zenoh
 
-from hil.bus import BusConfig, open_session
-from hil.runtime import setup_logging
+from hil.bus import BusConfig, add_bus_arguments, bus_config_from_args, open_session
+from hil.runtime import setup_logging, stop_on_signals
 
-__all__ = ["NAME", "main", "ping_key", "pong_key"]
+__all__ = ["NAME", "add_arguments", "main", "ping_key", "pong_key", "run"]
 
-NAME = "echo"
+NAME: Final = "echo"
 
 
 def ping_key(ns: str) -> str:
@@ -24,6 +26,14 @@ def ping_key(ns: str) -> str:
 
 def pong_key(ns: str) -> str:
     return f"{ns}/pong"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_bus_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    return main(bus_config_from_args(args), stop_on_signals())
 
 
 def main(bus: BusConfig, stop: threading.Event) -> int:

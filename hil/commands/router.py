@@ -1,0 +1,32 @@
+"""`hil router`: a local Zenoh router, the rendezvous point through which the services' peer sessions find
+each other."""
+
+from __future__ import annotations
+
+import argparse
+import threading
+from typing import Final
+
+from hil.bus import BusConfig, add_bus_arguments, bus_config_from_args, open_session
+from hil.runtime import Alive, setup_logging, stop_on_signals
+
+__all__ = ["NAME", "add_arguments", "main", "run"]
+
+NAME: Final = "router"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_bus_arguments(parser, mode="router")
+
+
+def run(args: argparse.Namespace) -> int:
+    return main(bus_config_from_args(args), stop_on_signals())
+
+
+def main(bus: BusConfig, stop: threading.Event) -> int:
+    log = setup_logging(NAME)
+    with open_session(bus) as session:
+        log.info("routing on %s (zid %s)", ", ".join(bus.listen), session.info.zid())
+        _alive = Alive(None, bus, None)  # no token of its own: it is the bus
+        stop.wait()
+    return 0
