@@ -23,11 +23,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    bus, wait_s, json_path = bus_config_from_args(args), args.wait, args.json
-    if not 0 < wait_s <= 60:
-        raise ConfigError("wait", f"must be within (0, 60] s, got {wait_s}")
-    graph = read_graph(bus, wait_s)
+    if not 0 < args.wait <= 60:
+        raise ConfigError("wait", f"must be within (0, 60] s, got {args.wait}")
+    graph = read_graph(bus_config_from_args(args), args.wait)
     print("\n".join(graph.lines()))
-    if json_path:
-        Path(json_path).write_text(json.dumps(graph.to_json(), indent=2) + "\n")
+    if args.json:
+        Path(args.json).write_text(json.dumps(graph.to_json(), indent=2) + "\n")
     return 0
