@@ -133,14 +133,20 @@ def zenoh_config(bus: BusConfig) -> zenoh.Config:
     """Zenoh configuration: multicast scouting off, explicit endpoints, fail fast if none is reachable.
 
     Peers connect to the router to discover each other, then talk over direct links (gossip), which
-    halves the round trip compared with routing every sample through the router.
+    halves the round trip compared with routing every sample through the router. In virtual time a peer
+    that reaches the bus through a router is that router's client instead: the router brokers between
+    two peers until it learns of their direct link, and samples in flight when the route changes can be
+    lost, which would stall time (a participant waits for every sample counted to it).
     """
     conf = zenoh.Config()
+    mode = bus.mode
+    if bus.clock == "sim" and mode == "peer" and bus.connect and not bus.listen:
+        mode = "client"
     try:
-        conf.insert_json5("mode", json.dumps(bus.mode))
+        conf.insert_json5("mode", json.dumps(mode))
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("connect/endpoints", json.dumps(list(bus.connect)))
-        listen = list(bus.listen) or (["tcp/127.0.0.1:0"] if bus.mode == "peer" else [])
+        listen = list(bus.listen) or (["tcp/127.0.0.1:0"] if mode == "peer" else [])
         conf.insert_json5("listen/endpoints", json.dumps(listen))
         if bus.wire == "rmw_zenoh":  # as rmw_zenoh configures every session, rmw_zenohd's included
             conf.insert_json5("timestamping/enabled", "true")

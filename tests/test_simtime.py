@@ -170,3 +170,35 @@ def test_a_bus_delay_is_refused_without_virtual_time_and_none_for_an_arm_without
         capture_output=True, text=True, timeout=scaled(60), stdin=subprocess.DEVNULL,
     )  # fmt: skip
     assert run.returncode == 1 and "sim_delay" in run.stderr and "no actuation latency" in run.stderr, run.stderr
+
+
+def test_in_virtual_time_sessions_keep_the_routers_route_and_on_the_wall_clock_link_directly(
+    router: str,
+) -> None:
+    """A route that changes mid-run (the router brokering between two peers until it learns of their
+    direct link) can lose the samples in flight, and a lost sample stalls virtual time: there every
+    session stays on the router's route, where on the wall clock peers link directly."""
+    import time
+
+    from hil.bus import BusConfig, open_session
+
+    def direct_links(clock: str) -> list[int]:
+        with (
+            open_session(BusConfig(connect=(router,), clock=clock)) as a,
+            open_session(BusConfig(connect=(router,), clock=clock)) as b,
+        ):
+            received = []
+            _sub = b.declare_subscriber("test/route", lambda s: received.append(s))
+            deadline = time.monotonic() + scaled(10)
+            while time.monotonic() < deadline and not received:
+                a.put("test/route", b"x")
+                time.sleep(0.05)
+            assert received, "no sample crossed the bus"
+            # as long as a direct link takes here to come up on the wall clock, or 1 s in virtual time
+            linked = time.monotonic() + (scaled(10) if clock == "real" else 1.0)
+            while time.monotonic() < linked and not list(a.info.peers_zid()):
+                time.sleep(0.05)
+            return [len(list(s.info.peers_zid())) for s in (a, b)]
+
+    assert direct_links("real") == [1, 1]
+    assert direct_links("sim") == [0, 0]
