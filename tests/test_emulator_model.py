@@ -32,6 +32,19 @@ def test_a_command_takes_effect_after_the_latency_and_not_before() -> None:
     np.testing.assert_array_equal(m.position(11 * MS), np.full(7, 0.1))
 
 
+def test_a_command_accepted_late_moves_the_arm_from_then_not_in_what_it_already_showed() -> None:
+    """A command stamped on arrival, but taken in only after the arm's thread (stalled) has sampled
+    later times: the arm moves from the latest time it advanced to, within its velocity limits."""
+    m = motion(Actuation(latency_s=1e-3, velocity_limits=True))
+    m.advance(20 * MS)
+    shown = m.position(20 * MS)
+    m.submit(5 * MS, seq=0, q_cmd=np.full(7, 0.01))  # due at 6 ms, already past
+    m.advance(20 * MS)
+    np.testing.assert_array_equal(m.position(20 * MS), shown)
+    later = m.position(21 * MS)
+    assert np.all(np.abs(later - shown) <= ARM.velocity * 1e-3 * (1 + 1e-9)) and np.any(later != shown)
+
+
 def test_commands_apply_in_order_and_are_saturated() -> None:
     m = motion(Actuation(latency_s=0.0, velocity_limits=False))
     m.submit(0, 1, np.full(7, 10.0))

@@ -45,7 +45,8 @@ class _Segment:
 class Motion:
     """Joint positions that follow commands after an actuation latency, within the joint limits.
 
-    A command takes effect `latency` after it arrives (never before an earlier one), is saturated into
+    A command takes effect `latency` after it arrives (never before an earlier one, nor before the time
+    the arm has advanced to: what it has shown up to then stays as shown), is saturated into
     the position limits (eq. 11), and is reached by a straight joint-space move at the velocity limits
     (the slowest joint sets the pace), or at once when velocity limits are off. Holds the initial
     configuration until the first command takes effect.
@@ -58,6 +59,7 @@ class Motion:
         self._segment = _Segment(0, arm.saturate(np.asarray(q0, dtype=np.float64)), arm.saturate(q0), 0, -1)
         self._pending: deque[tuple[int, int, Vector]] = deque()
         self._last_due = 0
+        self._advanced_ns = 0
         self._reached_before = -1
         self._reached_before_ns = 0
         self.applied = 0
@@ -86,7 +88,9 @@ class Motion:
         return self._pending[-1][2] if self._pending else self._segment.q1
 
     def submit(self, t_arrival_ns: int, seq: int, q_cmd: Vector) -> None:
-        due = max(t_arrival_ns + self.latency_ns(), self._last_due)  # commands act in the order they came
+        # commands act in the order they came; one stamped on arrival but accepted only after the arm has
+        # sampled later times (its thread stalled in between) acts from then, not in what was published
+        due = max(t_arrival_ns + self.latency_ns(), self._last_due, self._advanced_ns)
         self._last_due = due
         self._pending.append((due, seq, self.arm.saturate(q_cmd)))
 
@@ -97,6 +101,7 @@ class Motion:
 
     def advance(self, t_ns: int) -> None:
         """Start every motion due by `t_ns`, each from where the arm was at its start time."""
+        self._advanced_ns = max(self._advanced_ns, t_ns)
         while self._pending and self._pending[0][0] <= t_ns:
             due, seq, target = self._pending.popleft()
             previous = self._segment
