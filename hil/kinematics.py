@@ -11,7 +11,7 @@ import pinocchio as pin
 from hil.errors import ConfigError
 from hil.robot import EE_FRAME
 
-__all__ = ["Kinematics"]
+__all__ = ["Kinematics", "quat_xyzw"]
 
 Vector = npt.NDArray[np.float64]
 
@@ -55,3 +55,8 @@ class Kinematics:
         """oMlink for every link of `link_names`."""
         pin.framesForwardKinematics(self.model, self.data, q)
         return [self.data.oMf[i] for i in self._link_ids]
+
+
+def quat_xyzw(R: npt.NDArray[np.float64]) -> Vector:
+    """Unit quaternion (x, y, z, w) of a rotation matrix."""
+    return np.asarray(pin.Quaternion(R).coeffs(), dtype=np.float64)  # Eigen's order is x, y, z, w

@@ -7,7 +7,6 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-import pinocchio as pin
 
 from hil.codec import FixedLayout, MsgType, codec, typestore
 from hil.errors import FaultCode, MessageError
@@ -26,7 +25,6 @@ __all__ = [
     "pose_orientation",
     "pose_position",
     "pose_stamped",
-    "quat_xyzw",
     "read_joint_positions",
     "read_pose",
     "stamp_ns",
@@ -52,11 +50,6 @@ _KeyValue = _store_types["diagnostic_msgs/msg/KeyValue"]
 _OK, _WARN = 0, 1
 """The levels of diagnostic_msgs/DiagnosticStatus used here."""
 _EMPTY = np.zeros(0, dtype=np.float64)
-
-
-def quat_xyzw(R: npt.NDArray[np.float64]) -> Vector:
-    """Unit quaternion (x, y, z, w) of a rotation matrix."""
-    return np.asarray(pin.Quaternion(R).coeffs(), dtype=np.float64)  # Eigen's order is x, y, z, w
 
 
 def _header(t_ns: int, frame_id: str = "") -> Any:
@@ -181,6 +174,8 @@ def read_joint_positions(
 
 def tf_message(t_ns: int, child_frames: Sequence[str], placements: Sequence[Any], frame_id: str = WORLD_FRAME) -> Any:
     """TFMessage of `frame_id` -> child transforms; `placements` are Pinocchio SE3 (oMchild)."""
+    from hil.kinematics import quat_xyzw  # Pinocchio: here only, so that a process without kinematics starts without it
+
     header = _header(t_ns, frame_id)
     transforms = []
     for child, M in zip(child_frames, placements, strict=True):

@@ -12,8 +12,7 @@ import pytest
 
 import hil.kinematics
 from hil.errors import ConfigError
-from hil.kinematics import Kinematics
-from hil.messages import quat_xyzw
+from hil.kinematics import Kinematics, quat_xyzw
 from hil.robot import ArmSpec, read_urdf
 from hil.settings import override
 from services.arm_emulator.profile import PROFILES, EmulatorProfile

@@ -21,8 +21,7 @@ from hil.bus import Attachment, BusConfig, open_session
 from hil.errors import ConfigError
 from hil.graph import Graph
 from hil.keys import TOPICS, Role
-from hil.kinematics import Kinematics
-from hil.messages import quat_xyzw
+from hil.kinematics import Kinematics, quat_xyzw
 from hil.robot import read_urdf
 from tests import ros2_node
 from tests.conftest import Processes, free_port, hil_command, scaled, wait_alive, wait_for_port

@@ -10,8 +10,7 @@ import numpy as np
 import numpy.typing as npt
 import pinocchio as pin
 
-from hil.kinematics import Kinematics
-from hil.messages import quat_xyzw
+from hil.kinematics import Kinematics, quat_xyzw
 from hil.robot import ArmSpec
 from services.arm_emulator.profile import Actuation, Calibration, Sensor
 
