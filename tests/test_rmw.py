@@ -270,7 +270,7 @@ def test_bad_input_on_the_ros2_wire_is_a_fault_and_the_arm_runs_on(
             break
         time.sleep(0.05)
     assert np.allclose(joints.messages()[-1].position, target, atol=1e-6)
-    assert len(joints.samples) - before >= 100  # publishing on throughout
+    joints.wait(before + 100, timeout_s=scaled(10))  # and publishing on: 100 states more, however fast they came
     assert processes.children["emulator"].poll() is None
     node.close()
 
