@@ -6,6 +6,7 @@ from __future__ import annotations
 import itertools
 import json
 import subprocess
+import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -13,6 +14,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.records import Message
 
+from hil.bus import BusConfig, open_session
 from hil.errors import HilError
 from hil.simtime import SIM_EPOCH_NS, Grant, Ready, Schedule, Turn
 from tests.conftest import free_port, hil_command, scaled
@@ -178,16 +180,13 @@ def test_in_virtual_time_sessions_keep_the_routers_route_and_on_the_wall_clock_l
     """A route that changes mid-run (the router brokering between two peers until it learns of their
     direct link) can lose the samples in flight, and a lost sample stalls virtual time: there every
     session stays on the router's route, where on the wall clock peers link directly."""
-    import time
-
-    from hil.bus import BusConfig, open_session
 
     def direct_links(clock: str) -> list[int]:
         with (
             open_session(BusConfig(connect=(router,), clock=clock)) as a,
             open_session(BusConfig(connect=(router,), clock=clock)) as b,
         ):
-            received = []
+            received: list[object] = []
             _sub = b.declare_subscriber("test/route", lambda s: received.append(s))
             deadline = time.monotonic() + scaled(10)
             while time.monotonic() < deadline and not received:
