@@ -277,17 +277,30 @@ def test_the_controller_reports_each_bad_reference_once_and_goes_on(
     print(f"controller: {sum(kinds.values())} bad references, one fault each; by kind {dict(kinds)}")
 
 
+SLOW_ARM_LATENCY_S = 0.03
+"""The actuation latency of the arm the hostile one races: a margin of tens of milliseconds for the test's
+own answer, which a loaded machine stretches from well under a millisecond to several."""
+
+
 def test_the_controller_survives_bad_measurements_answering_its_own_commands(
-    bus: tuple[Processes, str, zenoh.Session, Faults], fuzz_examples: int
+    bus: tuple[Processes, str, zenoh.Session, Faults], fuzz_examples: int, tmp_path: Path
 ) -> None:
-    """A hostile arm answers each command first (the emulator is a millisecond slower) with a bad pose
-    acknowledging it, and a bad joint state. The controller refuses what it takes, one fault each, gives
-    up the step, resynchronises from the real arm and steps on."""
-    processes, router, session, faults = bus
-    processes.start("controller", hil_command("controller", "--connect", router))
-    wait_alive(session, KEYS.alive("controller"))
+    """A hostile arm answers each command first (the real arm, in a namespace of its own, takes 30 ms) with
+    a bad pose acknowledging it, and a bad joint state. The controller refuses what it takes, one fault each,
+    gives up the step, resynchronises from the real arm and steps on."""
+    processes, router, session, _ = bus
+    keys = Keys("hil/fuzz-slow")
+    config = tmp_path / "slow.toml"
+    config.write_text(f"[actuation]\nlatency_s = {SLOW_ARM_LATENCY_S}\n")
+    ns = ("--connect", router, "--ns", keys.ns)
+    processes.start("slow-emulator", hil_command("emulator", *ns, "--profile", "ideal", "--config", str(config)))
+    faults = Faults()
+    _faults = session.declare_subscriber(keys.faults, faults)
+    wait_alive(session, keys.alive("emulator"))
+    processes.start("slow-controller", hil_command("controller", *ns))
+    wait_alive(session, keys.alive("controller"))
     block = zenoh.CongestionControl.BLOCK
-    pose, joints = (session.declare_publisher(k, congestion_control=block) for k in (KEYS.ee_pose, KEYS.joints))
+    pose, joints = (session.declare_publisher(k, congestion_control=block) for k in (keys.ee_pose, keys.joints))
     commands: queue.Queue[int] = queue.Queue()
 
     def on_command(sample: zenoh.Sample) -> None:
@@ -295,10 +308,10 @@ def test_the_controller_survives_bad_measurements_answering_its_own_commands(
         if att is not None:
             commands.put(att.command_seq)
 
-    _commands = session.declare_subscriber(KEYS.command, on_command)
-    session.put(KEYS.reference_pose, _pose(np.array([0.45, 0.0, 0.7])))
+    _commands = session.declare_subscriber(keys.command, on_command)
+    session.put(keys.reference_pose, _pose(np.array([0.45, 0.0, 0.7])))
     status = Counter()
-    _status = session.declare_subscriber(KEYS.status, status)
+    _status = session.declare_subscriber(keys.status, status)
     assert status.wait_beyond(0, 10.0), "the controller does not step"
     before = len(faults.by_source["controller"])
     sent = 0
@@ -319,7 +332,8 @@ def test_the_controller_survives_bad_measurements_answering_its_own_commands(
         steps = status.n
         assert status.wait_beyond(steps + 10), "the controller stopped stepping"
     finally:
-        assert processes.stop("controller") == 0
+        assert processes.stop("slow-controller") == 0
+        assert processes.stop("slow-emulator") == 0
     taken = [f for f in faults.by_source["controller"][before:] if f[0] != FaultCode.MEASUREMENT_TIMEOUT]
     assert 0 < len(taken) <= 2 * sent, (len(taken), sent)
     assert {code for code, _, _ in taken} <= REFUSED, taken[:5]
