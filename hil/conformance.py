@@ -27,7 +27,7 @@ from hil.errors import ConfigError, DecodeError, HilError, MessageError
 from hil.keys import Keys
 from hil.kinematics import Kinematics
 from hil.messages import FaultCode, diagnostic_values, joint_positions, joint_state, pose_position
-from hil.realtime import assess
+from hil.realtime import RATE_KEPT, START, assess
 from hil.robot import ArmSpec
 from hil.runtime import HEALTH_PERIOD_S, SeqPublisher
 
@@ -54,6 +54,12 @@ SPEED_MARGIN: Final = 1.05
 MOVES: Final = 20
 """Small moves that measure command-to-state latency and acknowledgements."""
 RATE_TOLERANCE: Final = 0.10
+FAULT_TIMEOUT_S: Final = 2.0
+"""How long a fault the contract asks for may take to come, s: a busy machine can hold one up for tens of
+milliseconds, an arm that does not report it never sends it."""
+FAULT_SETTLE_S: Final = 0.1
+RESEND_PAUSE_S: Final = 0.01
+"""Between a command refused as stale and the same command sent again, s."""
 
 Vector = npt.NDArray[np.float64]
 _UNREADABLE: Final[tuple[int, Vector, Attachment | None]] = (-1, np.zeros(0), None)
@@ -133,6 +139,8 @@ class Endpoint:
         self._fault_codec = codec(MsgType.FAULT)
         self._decoded: list[tuple[int, Vector, Attachment | None]] = []
         """The joint states decoded so far, index for index with `joints.samples`."""
+        self.late_commands = 0
+        """Commands the arm refused as stale that `move` sent again."""
 
     def joint_samples(self, since_ns: int) -> list[tuple[int, Vector, Attachment | None]]:
         """(stamp, positions, attachment) of the joint states received since `since_ns`; each sample is
@@ -165,15 +173,53 @@ class Endpoint:
         self.command.put(msg, command_seq=seq)
         return seq, now
 
-    def wait_reached(self, theta: Vector, since_ns: int, timeout_s: float, tol: float) -> int | None:
-        """Stamp of the first joint state since `since_ns` within `tol` of theta, or None."""
+    def move(
+        self, theta: Vector, timeout_s: float, tol: float, reach: Vector | None = None
+    ) -> tuple[int, int, int | None]:
+        """Command theta and wait until a joint state shows `reach` (theta itself by default), within the
+        timeout: (sequence number, send time, stamp reached or None). A command the arm refuses as stale,
+        sent a moment ago with a fresh stamp, came past its expiry, held up by the bus or a busy machine;
+        it is sent again while time is left, and counted in `late_commands`."""
+        target = theta if reach is None else reach
+        deadline = time.monotonic() + timeout_s
+        while True:
+            seq, sent = self.send(theta)
+            reached = self.wait_reached(target, sent, deadline - time.monotonic(), tol, until_refused=True)
+            if reached is not None or not self.refused_as_stale(sent):
+                return seq, sent, reached
+            self.late_commands += 1
+            if time.monotonic() >= deadline:
+                return seq, sent, None
+            time.sleep(RESEND_PAUSE_S)
+
+    def wait_reached(
+        self, theta: Vector, since_ns: int, timeout_s: float, tol: float, until_refused: bool = False
+    ) -> int | None:
+        """Stamp of the first joint state since `since_ns` within `tol` of theta, or None (at once, with
+        `until_refused`, when a stale_command fault comes first)."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             for stamp, q, _ in self.joint_samples(since_ns):
                 if stamp >= since_ns and float(np.max(np.abs(q - theta))) <= tol:
                     return stamp
+            if until_refused and self.refused_as_stale(since_ns):
+                return None
             time.sleep(0.002)
         return None
+
+    def refused_as_stale(self, since_ns: int) -> bool:
+        return any(f.code == FaultCode.STALE_COMMAND for f in self.faults_since(since_ns))
+
+    def count_faults(self, code: str, since_ns: int, timeout_s: float = FAULT_TIMEOUT_S) -> int:
+        """Faults of `code` since `since_ns`, counted `FAULT_SETTLE_S` after the first came (a second one
+        for the same cause comes with it), or at the timeout."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if any(f.code == code for f in self.faults_since(since_ns)):
+                time.sleep(FAULT_SETTLE_S)
+                break
+            time.sleep(0.005)
+        return sum(f.code == code for f in self.faults_since(since_ns))
 
     def wait_ack(self, seq: int, since_ns: int, timeout_s: float) -> bytes | None:
         """The first pose since `since_ns` acknowledging command `seq`, or None."""
@@ -258,7 +304,13 @@ class _Checker:
         return None
 
     def observe(self) -> bool:
-        """Watch the state streams for a window without commanding anything."""
+        """Watch the state streams for a window without commanding anything. On an arm that reports its
+        schedule the window opens as a report comes, so that its next report after the window gives the
+        arm's own account of the window (rule realtime)."""
+        asked = time.time_ns()
+        deadline = time.monotonic() + 1.5 * HEALTH_PERIOD_S
+        while time.monotonic() < deadline and not self._arm_reports(asked):
+            time.sleep(0.01)
         self.t0 = time.time_ns()
         time.sleep(self.options.window_s)
         self.joints = self.endpoint.joint_samples(self.t0)
@@ -348,8 +400,7 @@ class _Checker:
         for i in range(MOVES):
             target = np.clip(self.start + (0.05 if i % 2 == 0 else -0.05), self.margin_low, self.margin_high)
             time.sleep(rng.uniform(0.0, self.period_s))
-            seq, sent = endpoint.send(target)
-            reached = endpoint.wait_reached(target, sent, 1.0 + 2 * self.motion_time(position, target), self.tol)
+            seq, sent, reached = endpoint.move(target, 1.0 + 2 * self.motion_time(position, target), self.tol)
             if reached is None:
                 break
             reach_times.append((reached - sent) * 1e-9)
@@ -411,8 +462,7 @@ class _Checker:
         """One long move; speeds from consecutive joint states, from the last one before the command."""
         position, endpoint = self.position, self.endpoint
         far = np.clip(np.where(position > 0, position - 0.8, position + 0.8), self.margin_low, self.margin_high)
-        _, sent = endpoint.send(far)
-        reached = endpoint.wait_reached(far, sent, 2.0 + 2 * self.motion_time(position, far), self.tol)
+        _, sent, reached = endpoint.move(far, 2.0 + 2 * self.motion_time(position, far), self.tol)
         everything = [(s, q) for s, q, _ in endpoint.joint_samples(0)]
         start_index = next((i for i, (s, _) in enumerate(everything) if s >= sent), len(everything))
         ratio = 0.0
@@ -434,15 +484,14 @@ class _Checker:
         beyond = self.position.copy()
         beyond[0] = arm.upper[0] + 0.2
         saturated = arm.saturate(beyond)
-        _, sent = endpoint.send(beyond)
-        reached = endpoint.wait_reached(saturated, sent, 2.0 + 2 * self.motion_time(self.position, saturated), self.tol)
-        time.sleep(0.1)
+        timeout = 2.0 + 2 * self.motion_time(self.position, saturated)
+        _, sent, reached = endpoint.move(beyond, timeout, self.tol, reach=saturated)
+        faults = endpoint.count_faults(FaultCode.OUT_OF_LIMITS, sent)  # and time for an overshoot to show
         peak = max((q[0] for _, q, _ in endpoint.joint_samples(sent)), default=math.nan)
-        faults = [f for f in endpoint.faults_since(sent) if f.code == FaultCode.OUT_OF_LIMITS]
         self.add(
             "position_limits",
-            reached is not None and peak <= arm.upper[0] + self.tol and len(faults) >= 1,
-            f"joint 1 settled at {peak:.4f} rad (limit {arm.upper[0]:.4f}); {len(faults)} out_of_limits fault(s)",
+            reached is not None and peak <= arm.upper[0] + self.tol and faults >= 1,
+            f"joint 1 settled at {peak:.4f} rad (limit {arm.upper[0]:.4f}); {faults} out_of_limits fault(s)",
             "saturated at the limit and reported on faults",
             peak_rad=peak,
         )
@@ -466,8 +515,7 @@ class _Checker:
         for code, send in cases:
             t = time.time_ns()
             send()
-            time.sleep(0.15)
-            if len([f for f in endpoint.faults_since(t) if f.code == code]) != 1:
+            if endpoint.count_faults(code, t) != 1:
                 missing.append(code)
         time.sleep(0.2)
         after = endpoint.joint_samples(t_bad)
@@ -488,45 +536,81 @@ class _Checker:
         target = np.clip(self.position + 0.05, self.margin_low, self.margin_high)
         t = time.time_ns()
         self.endpoint.send(target, stamp_ns=t - 1_000_000_000)
-        time.sleep(0.3)
+        stale = self.endpoint.count_faults(FaultCode.STALE_COMMAND, t)
+        time.sleep(max(0.0, 0.3 - (time.time_ns() - t) * 1e-9))  # time for a wrong move to show
         after = self.endpoint.joint_samples(t)
         drift = float(np.max(np.abs(after[-1][1] - self.position))) if after else math.inf
-        stale = [f for f in self.endpoint.faults_since(t) if f.code == FaultCode.STALE_COMMAND]
         self.add(
             "stale_command",
-            drift <= self.tol and len(stale) == 1,
-            f"moved {drift:.1e} rad; {len(stale)} stale_command fault(s)",
+            drift <= self.tol and stale == 1,
+            f"moved {drift:.1e} rad; {stale} stale_command fault(s)",
             "a command stamped 1 s ago is not acted on, and reported",
         )
 
+    def _reports(self, since_ns: int = 0) -> list[tuple[int, str, dict[str, float]]]:
+        """(receive time, service, figures) of each service's timing report received since `since_ns`."""
+        out: list[tuple[int, str, dict[str, float]]] = []
+        for t, payload, _ in self.diagnostics.since(since_ns):
+            try:
+                statuses = diagnostic_values(codec(MsgType.DIAGNOSTICS).decode(payload, self.keys.diagnostics))
+            except DecodeError:
+                continue
+            out.extend((t, name, values) for name, values in statuses)
+        return out
+
+    def _arm_reports(self, since_ns: int = 0) -> list[tuple[int, dict[str, float]]]:
+        """The reports of the arm: whichever service reports its sensor's schedule."""
+        return [(t, values) for t, _, values in self._reports(since_ns) if "sensor_due" in values]
+
+    def _window_rate(self) -> tuple[float, float] | None:
+        """The arm's states published over those due by its own account, and its sensor rate, from the
+        report that opened the rate window to the first one after it closed; None without both (or with a
+        restart between them)."""
+        reports = self._arm_reports()
+        closed = self.t0 + round(self.options.window_s * 1e9)
+        opened = [v for t, v in reports if t <= self.t0]
+        after = [v for t, v in reports if t >= closed]
+        if not opened or not after or opened[-1].get(START) != after[0].get(START):
+            return None
+        a, b = opened[-1], after[0]
+        due, rate_hz = b["sensor_due"] - a["sensor_due"], b.get("sensor_rate_hz", 0.0)
+        if not due > 0 or not rate_hz > 0:
+            return None
+        return (b.get("sensor_done", 0.0) - a.get("sensor_done", 0.0)) / due, rate_hz
+
     def realtime(self) -> None:
-        """The endpoint's own account of real time (`hil.realtime`), from its report after the checks: an
-        emulator that fell behind is not the arm it was configured as, and the figures above are not its."""
+        """The endpoint's own account of real time (`hil.realtime`), from its report after the checks and
+        over the rate window: an emulator that fell behind is not the arm it was configured as, and the
+        figures above are not its. A command refused as stale and sent again is this machine's, or the
+        bus's, lateness too."""
         ended = time.time_ns()
         deadline = time.monotonic() + 2.5 * HEALTH_PERIOD_S
         while time.monotonic() < deadline and not self.diagnostics.since(ended):
             time.sleep(0.05)
         reports: dict[str, list[dict[str, float]]] = {}
-        for _, payload, _ in self.diagnostics.since(0):
-            try:
-                statuses = diagnostic_values(codec(MsgType.DIAGNOSTICS).decode(payload, self.keys.diagnostics))
-            except DecodeError:
-                continue
-            for name, values in statuses:
-                reports.setdefault(name, []).append(values)
+        for _, name, values in self._reports():
+            reports.setdefault(name, []).append(values)
         verdict = assess(reports)
         requirement = "an endpoint that reports its timing keeps it"
-        if verdict is None:
+        why = [] if verdict is None else list(verdict.why)
+        figures = {} if verdict is None else {k: v for k, v in verdict.to_json().items() if isinstance(v, float)}
+        window = self._window_rate()
+        if window is not None and window[0] < RATE_KEPT:
+            ratio, rate_hz = window
+            why.append(
+                f"the arm published {ratio * rate_hz:.0f} of {rate_hz:.0f} states/s while its rates were measured"
+            )
+        if late := self.endpoint.late_commands:
+            why.append(f"{late} command{'s' if late != 1 else ''} came past the arm's expiry (refused, sent again)")
+        if why:
+            self.add("realtime", False, "did not keep real time: " + "; ".join(why), requirement, **figures)
+        elif verdict is None:
             self.add("realtime", None, f"no timing reported on {self.keys.diagnostics}", requirement)
-            return
-        figures = {k: v for k, v in verdict.to_json().items() if isinstance(v, float)}
-        if verdict.kept:
+        else:
             rate = "" if verdict.sensor_rate_ratio is None else f"{verdict.sensor_rate_ratio:.1%} of its states"
             p99 = verdict.command_latency_p99_s
             ack = "" if p99 is None else f", commands acknowledged within {p99 * 1e3:.2f} ms (p99, motion aside)"
             self.add("realtime", True, f"kept real time: {rate}{ack}", requirement, **figures)
-        else:
-            self.add("realtime", False, "did not keep real time: " + "; ".join(verdict.why), requirement, **figures)
 
 
 def run_checks(session: zenoh.Session, keys: Keys, options: ConformanceOptions) -> list[Check]:

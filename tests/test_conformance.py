@@ -4,6 +4,7 @@ that break the contract; and the emulator swapped out for the relay under `hil u
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -122,6 +123,28 @@ def test_an_endpoint_that_breaks_the_contract_fails_naming_the_rule(
     assert failed(checks) == {broken} | late(checks), output
     (verdict,) = [ln for ln in output.splitlines() if ln.startswith("conformance: FAIL (")]
     assert broken in verdict.removeprefix("conformance: FAIL (").rstrip(")").split(", "), verdict
+
+
+def test_commands_that_come_past_the_arms_expiry_are_sent_again_and_say_the_run_was_late(
+    router: str, session: zenoh.Session, processes: Processes, tmp_path: Path
+) -> None:
+    """An arm that refuses every command older than 0.1 ms: what a busy machine does to one whose expiry
+    is 50 ms. Conformance sends each refused command again and puts it down to real time, not to the
+    arm."""
+    config = tmp_path / "expiry.toml"
+    config.write_text("[actuation]\ncommand_expiry_s = 0.0001\n")
+    processes.start(
+        "emulator", hil_command("emulator", "--connect", router, "--profile", "ideal", "--config", str(config))
+    )
+    wait_alive(session, Keys().alive("emulator"))
+    code, checks, output = conformance(router, tmp_path, "--skip", "velocity_limits")
+    assert code == 1, output
+    assert checks["realtime"]["status"] == "FAIL", output
+    late = re.search(
+        r"(\d+) commands? came past the arm's expiry \(refused, sent again\)", checks["realtime"]["measured"]
+    )
+    assert late is not None and int(late[1]) >= 1, output
+    assert checks["stale_command"]["status"] == "PASS", output  # the one meant to be stale is told apart
 
 
 def test_hil_up_tracks_the_rectangle_through_the_relay_as_an_external_arm(
