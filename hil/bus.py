@@ -47,6 +47,11 @@ CLOCKS: Final = ("real", "sim")
 SIM_DELAY_S: Final = 1e-3
 """Virtual time a sample takes between the controller and the arm, by default: one cycle of KUKA FRI's
 fastest interface, and about what a hop through the Python services takes on the wall clock."""
+CONNECT_RETRY: Final = "{period_init_ms: 250, period_max_ms: 500, period_increase_factor: 2}"
+"""How often a session tries its connect endpoints again once it has lost them: at most every 0.5 s, so a
+restarted router has its sessions back within about half a second (Zenoh's default backs off to 4 s: a
+recorder rejoined 3.4 s after a router's restart, and missed the first seconds of the services
+restarted meanwhile)."""
 SIM_WAIT_BEFORE_CLOSE_US: Final = 600_000_000
 """In virtual time, how long a publisher waits for a subscriber too slow to take its samples before Zenoh
 closes the link between them (its default, 5 s, loses the samples queued: seen here as a recorder on a
@@ -154,6 +159,8 @@ def zenoh_config(bus: BusConfig) -> zenoh.Config:
             conf.insert_json5(
                 "transport/link/tx/queue/congestion_control/block/wait_before_close", str(SIM_WAIT_BEFORE_CLOSE_US)
             )
+        if bus.connect:
+            conf.insert_json5("connect/retry", CONNECT_RETRY)
         if bus.connect and bus.mode != "router":
             conf.insert_json5("connect/exit_on_failure", "true")
             conf.insert_json5("connect/timeout_ms", str(int(bus.connect_timeout_s * 1000)))

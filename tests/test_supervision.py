@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from hil.bus import BusConfig, zenoh_config
 from hil.commands.launch import Plan
 from hil.commands.supervisor import RestartPolicy, Run
 from hil.errors import HilError
@@ -69,6 +70,15 @@ def test_a_service_that_cannot_start_ends_the_run_at_once(tmp_path: Path) -> Non
         run.stop()
     assert events == [] and run.restarts == {}
     assert error.startswith("trajectory cannot start with code 2: ") and "missing.csv" in error
+
+
+@pytest.mark.parametrize("mode", ["peer", "client", "router"])
+def test_a_session_tries_a_lost_router_again_at_least_every_half_second(mode: str) -> None:
+    """Zenoh's default backs off to 4 s between tries: services would rejoin a restarted router seconds
+    after it is back, and a recorder miss what was published meanwhile (docs/concepts/processes.md)."""
+    bus = BusConfig(mode=mode, connect=("tcp/127.0.0.1:7447",), listen=("tcp/127.0.0.1:0",))
+    retry = json.loads(zenoh_config(bus).get_json("connect/retry"))
+    assert retry["period_max_ms"] <= 500 and retry["period_init_ms"] <= retry["period_max_ms"], retry
 
 
 @pytest.mark.parametrize(
