@@ -80,7 +80,9 @@ def test_a_replayed_recording_comes_back_identical_with_its_timing(
     """On the wall clock: every payload, in order, at its time. Each message is due at a fixed offset from
     the replay's start, so a scheduling stall of this machine makes one message late, never the rest:
     the offsets are compared by their median, and against drift (a rate or schedule gone wrong) between
-    the first and the last tenth of the run. The schedule's exactness is the virtual-time test below."""
+    the first and the last tenth of the run, each by its earliest tenth: a message is never early, so a
+    busy spell of the machine moves a tenth's median but not the messages it left on time, where a rate
+    gone wrong moves them all. The schedule's exactness is the virtual-time test below."""
     before, after = _raw(pinv_run), _raw(_replay_into_recorder(processes, tmp_path, pinv_run))
     silent = {k for k, v in before.items() if not v}
     assert set(after) == set(before) - silent
@@ -94,7 +96,8 @@ def test_a_replayed_recording_comes_back_identical_with_its_timing(
         offset_s = (offset - np.median(offset)) * 1e-9
         tenth = offset_s.size // 10
         assert np.median(np.abs(offset_s)) < 0.0005, key  # as a rule, within half a millisecond of its time
-        assert abs(np.median(offset_s[-tenth:]) - np.median(offset_s[:tenth])) < 0.001, key  # and no drift
+        drift = np.percentile(offset_s[-tenth:], 10) - np.percentile(offset_s[:tenth], 10)
+        assert abs(drift) < 0.001, (key, drift)  # and no drift
 
 
 def test_a_replay_in_virtual_time_keeps_every_log_time_to_the_nanosecond(
