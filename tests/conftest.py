@@ -6,19 +6,27 @@ after a failed or timed-out test.
 
 Waits that end on an event have generous timeouts, all multiplied by `HIL_TEST_TIMEOUT_SCALE` (default
 1) for a machine slower than two free cores; no quality threshold depends on it.
+
+Under pytest-xdist (`./hilw test` runs one worker per CPU) the tests share the machine, as they would share
+a slower one, except those marked `alone`: they measure how well this machine keeps real time, and run
+with no other test beside them (`machine_share`).
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import uuid
-from collections.abc import Iterator, Sequence
+from collections.abc import Generator, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +40,41 @@ TIMEOUT_SCALE = float(os.environ.get("HIL_TEST_TIMEOUT_SCALE", "1"))
 SESSION_MARK = "HIL_TEST_SESSION"
 os.environ[SESSION_MARK] = uuid.uuid4().hex  # inherited by every process started from here on
 os.environ[PARENT_ENV] = str(os.getpid())  # and the suite's own children end with it
+SHARE_DIR_ENV = "HIL_TEST_SHARE_DIR"
+"""Where the workers of one pytest-xdist run keep the locks by which they share the machine."""
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    if not hasattr(config, "workerinput"):  # the run's controller: its workers inherit the directory
+        os.environ[SHARE_DIR_ENV] = tempfile.mkdtemp(prefix="hil-tests-")
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    if not hasattr(config, "workerinput"):
+        shutil.rmtree(os.environ.pop(SHARE_DIR_ENV, ""), ignore_errors=True)
+
+
+@contextlib.contextmanager
+def machine_share(locks: Path, alone: bool) -> Iterator[None]:
+    """Hold the machine shared with the other workers' tests, or to oneself. A test that waits to be
+    alone closes the turnstile first, so that the tests started after it wait, and it is not starved."""
+    with open(locks / "turnstile", "a") as turnstile, open(locks / "machine", "a") as machine:
+        fcntl.flock(turnstile, fcntl.LOCK_EX)
+        if not alone:
+            fcntl.flock(turnstile, fcntl.LOCK_UN)
+        fcntl.flock(machine, fcntl.LOCK_EX if alone else fcntl.LOCK_SH)
+        fcntl.flock(turnstile, fcntl.LOCK_UN)
+        yield
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Generator[None, object, object]:
+    """Each test's setup, call and teardown (and so the session fixtures it sets up) under its share."""
+    locks = os.environ.get(SHARE_DIR_ENV)
+    if locks is None or not hasattr(item.config, "workerinput"):
+        return (yield)
+    with machine_share(Path(locks), alone=item.get_closest_marker("alone") is not None):
+        return (yield)
 
 
 def scaled(seconds: float) -> float:

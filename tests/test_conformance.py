@@ -44,6 +44,7 @@ def late(checks: dict[str, dict[str, Any]]) -> set[str]:
     return {"realtime"} | ({"state_rates"} & failed(checks)) if "realtime" in failed(checks) else set()
 
 
+@pytest.mark.alone
 @pytest.mark.parametrize("name", ["ideal", "default", "harsh"])
 def test_the_emulator_conforms_and_measures_as_its_profile_says(
     name: str, router: str, session: zenoh.Session, processes: Processes, tmp_path: Path

@@ -201,6 +201,7 @@ def _up(tmp_path: Path, name: str, *extra: str) -> dict[str, Any]:
     return up_summary(tmp_path / f"{name}.mcap", "--controller", "pinv", "--duration", "10", *extra)
 
 
+@pytest.mark.alone  # it compares the steps/s of two runs
 def test_a_stalled_client_costs_the_run_nothing(tmp_path: Path) -> None:
     """A client that subscribes to everything and never reads, for a whole 10 s run: the server drops what
     it cannot take, and the run records everything and steps as fast as without a view, within noise."""
