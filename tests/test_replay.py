@@ -74,6 +74,7 @@ def _replay_into_recorder(processes: Processes, tmp_path: Path, recording: Path,
     return out
 
 
+@pytest.mark.alone  # it measures the wall-clock timing of a replay
 def test_a_replayed_recording_comes_back_identical_with_its_timing(
     pinv_run: Path, processes: Processes, tmp_path: Path
 ) -> None:

@@ -81,6 +81,7 @@ def test_a_session_tries_a_lost_router_again_at_least_every_half_second(mode: st
     assert retry["period_max_ms"] <= 500 and retry["period_init_ms"] <= retry["period_max_ms"], retry
 
 
+@pytest.mark.alone  # what a recorder misses at a kill is this machine's restart time
 @pytest.mark.parametrize(
     "victims, standby",
     [
