@@ -33,7 +33,6 @@ __all__ = [
     "close_session",
     "open_session",
     "ros_from_args",
-    "sessions_left_open",
     "sim_delay_from_args",
     "zenoh_config",
 ]
@@ -196,7 +195,6 @@ def open_session(bus: BusConfig) -> Iterator[zenoh.Session]:
 
 CLOSE_TIMEOUT_S: Final = 0.8
 """So that a process still exits within a second of SIGTERM when Zenoh's close hangs."""
-_left_open = 0
 
 
 def close_session(session: zenoh.Session, timeout_s: float = CLOSE_TIMEOUT_S) -> bool:
@@ -204,9 +202,9 @@ def close_session(session: zenoh.Session, timeout_s: float = CLOSE_TIMEOUT_S) ->
 
     Closing can block for seconds (seen here about once in 40 runs, on the recorder and the router at
     the end of a run; see also eclipse-zenoh/zenoh#2675); a service that has finished its work must
-    still exit promptly. False, and counted in `sessions_left_open`, if it did not close in time.
+    still exit promptly (`hil.commands.cli.main` ends the process with os._exit). False if it did not
+    close in time.
     """
-    global _left_open
     closed = threading.Event()
 
     def close() -> None:
@@ -220,14 +218,8 @@ def close_session(session: zenoh.Session, timeout_s: float = CLOSE_TIMEOUT_S) ->
     threading.Thread(target=close, name="zenoh-close", daemon=True).start()
     if closed.wait(timeout_s):
         return True
-    _left_open += 1
     logging.getLogger("hil.bus").warning("Zenoh session did not close within %.0f s; exiting without it", timeout_s)
     return False
-
-
-def sessions_left_open() -> int:
-    """Sessions whose close timed out in this process: it must then exit with os._exit."""
-    return _left_open
 
 
 def _clean(exc: Exception) -> str:

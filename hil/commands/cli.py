@@ -6,7 +6,9 @@ container of one."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import logging
 import os
 import signal
 import sys
@@ -14,7 +16,7 @@ from collections.abc import Callable, Sequence
 from typing import Any, Final, NoReturn
 
 from hil import __version__
-from hil.bus import add_bus_arguments, bus_config_from_args, sessions_left_open
+from hil.bus import add_bus_arguments, bus_config_from_args
 from hil.container import (
     COMPONENTS,
     ComponentError,
@@ -135,7 +137,24 @@ def run(args: argparse.Namespace, members_args: dict[str, argparse.Namespace] | 
     return run_container(members, bus, stop_on_signals())
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None) -> NoReturn:
+    """The `hil` command: runs it and ends the process with its exit code.
+
+    It ends with os._exit, everything written and closed by then: Zenoh's threads do not survive the
+    interpreter's finalization. One that enters Python while it runs is ended with pthread_exit, and
+    that unwinding through Rust frames aborts the process ("FATAL: exception not rethrown", code -6;
+    python/cpython#87135, PyO3/pyo3#6084), seen here as a container on a busy machine failing a
+    finished run. Every thread the services start is a daemon, and nothing is registered with atexit.
+    """
+    code = _command(argv)
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):  # a closed pipe, or a closed stream
+            stream.flush()
+    os._exit(code)
+
+
+def _command(argv: Sequence[str] | None) -> int:
     follow_parent(os.environ.pop(PARENT_ENV, None))  # a child of `hil up` and the like ends with its launcher
     if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:  # inherited, as a shell starts a background job
         signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C and `hil up`'s stop still stop it
@@ -154,8 +173,4 @@ def main(argv: Sequence[str] | None = None) -> int:
         code = 2 if isinstance(cause, ConfigError) else 1
     except KeyboardInterrupt:
         code = 130
-    if sessions_left_open():  # its threads would keep the interpreter from exiting
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(code)
     return code
