@@ -160,6 +160,19 @@ def test_hil_router_stands_in_for_rmw_zenohd() -> None:
     assert conf["timestamping"]["enabled"] is True  # as rmw_zenohd's, for transient-local caches
 
 
+def _token(session: zenoh.Session, part: str) -> str:
+    """The rmw_zenoh liveliness token whose key holds `part`, asked for until it answers (a busy machine
+    can take longer than one query's second)."""
+    deadline = time.monotonic() + scaled(10)
+    while True:
+        replies = session.liveliness().get("@ros2_lv/0/**", timeout=1.0)
+        tokens = [str(r.ok.key_expr) for r in replies if r.ok]
+        found = [t for t in tokens if part in t]
+        if found or time.monotonic() > deadline:
+            assert found, f"no token with {part} among {tokens}"
+            return found[0]
+
+
 def zenoh_config_json(bus: BusConfig) -> str:
     from hil.bus import zenoh_config
 
@@ -180,8 +193,7 @@ def test_a_ros2_node_reads_the_emulator_and_a_late_one_gets_the_latched_topics(
     node = Ros2Node(session, "ros2_double")
     joints = node.subscribe("/joint_states", "sensor_msgs/msg/JointState")
     received = joints.wait(50, timeout_s=scaled(10))
-    tokens = [str(r.ok.key_expr) for r in session.liveliness().get("@ros2_lv/0/**", timeout=1.0) if r.ok]
-    publisher = next(t for t in tokens if "/MP/%/%/emulator/%joint_states/" in t)
+    publisher = _token(session, "/MP/%/%/emulator/%joint_states/")
     numbers = []
     for r in received[:50]:
         assert r.key == topic_key(0, "/joint_states", "sensor_msgs/msg/JointState")
@@ -205,7 +217,10 @@ def test_a_ros2_node_reads_the_emulator_and_a_late_one_gets_the_latched_topics(
 
     out = tmp_path / "graph.json"
     result = subprocess.run(
-        hil_command("graph", "--connect", router, "--json", str(out)), capture_output=True, text=True, timeout=60
+        hil_command("graph", "--connect", router, "--json", str(out), "--wait", str(scaled(3))),
+        capture_output=True,
+        text=True,
+        timeout=scaled(60),
     )
     assert result.returncode == 0, result.stderr
     graph = json.loads(out.read_text())
