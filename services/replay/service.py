@@ -43,6 +43,9 @@ LOOP_MIN_S = 0.001
 """Shortest pass of a loop in virtual time: each pass starts after the one before, in time, not at once."""
 SWITCH_INTERVAL_S = 0.0002
 """The interpreter's thread switch interval: the reader must not hold up a due message by more than this."""
+KEPT_TIME_S = 0.0005
+"""On the wall clock, a replay whose messages went out later than this after their time, at the median,
+did not keep the recording's timing: this machine could not publish them at the rate asked for."""
 
 
 @dataclass(frozen=True)
@@ -321,6 +324,13 @@ def prepare(config: ReplayConfig, bus: BusConfig) -> Component:
             count,
             *late_ms,
         )
+        if late_ms[0] > KEPT_TIME_S * 1e3:
+            log.warning(
+                "did not keep the recording's timing: its messages went out %.1f ms late at the median; "
+                "this machine could not publish them at rate %g (replay with --clock sim for exact timing)",
+                late_ms[0],
+                plan.rate,
+            )
         return 0
 
     return run
