@@ -109,8 +109,10 @@ def replay_rate(c: Cluster, session: zenoh.Session, recording: Path, stop: threa
             raise BenchInterruptedError
         if time.monotonic() > deadline:
             raise HilError(f"replay at rate 0 did not finish within {REPLAY_TIMEOUT_S:.0f} s")
-    time.sleep(0.2)  # the last samples in flight
-    _subscriber.undeclare()  # type: ignore[no-untyped-call]
     expected = sum(message_counts(recording).values())
+    arrived = time.monotonic() + IN_FLIGHT_S * 10  # the last samples in flight, held up on a busy machine
+    while len(times) < expected and time.monotonic() < arrived:
+        time.sleep(0.01)
+    _subscriber.undeclare()  # type: ignore[no-untyped-call]
     span_s = (times[-1] - times[0]) * 1e-9 if len(times) > 1 else float("nan")
     return {"messages": expected, "received": len(times), "msgs_per_s": len(times) / span_s}
