@@ -324,7 +324,7 @@ def prepare(config: ReplayConfig, bus: BusConfig) -> Component:
             count,
             *late_ms,
         )
-        if late_ms[0] > KEPT_TIME_S * 1e3:
+        if plan.rate and late_ms[0] > KEPT_TIME_S * 1e3:  # at rate 0 every message is due at once
             log.warning(
                 "did not keep the recording's timing: its messages went out %.1f ms late at the median; "
                 "this machine could not publish them at rate %g (replay with --clock sim for exact timing)",
