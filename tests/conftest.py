@@ -67,14 +67,39 @@ def machine_share(locks: Path, alone: bool) -> Iterator[None]:
         yield
 
 
+def _alone(item: pytest.Item | None) -> bool:
+    return item is not None and item.get_closest_marker("alone") is not None
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The tests marked `alone` first, one after another: a worker runs them in a row while the others
+    wait once, rather than the others emptying the machine for each."""
+    items.sort(key=lambda item: not _alone(item))  # stable: each file's order is kept
+
+
+_held_alone: contextlib.ExitStack | None = None
+"""The machine, held to this worker from one `alone` test to the next that follows it at once."""
+
+
 @pytest.hookimpl(wrapper=True)
 def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Generator[None, object, object]:
     """Each test's setup, call and teardown (and so the session fixtures it sets up) under its share."""
+    global _held_alone
     locks = os.environ.get(SHARE_DIR_ENV)
     if locks is None or not hasattr(item.config, "workerinput"):
         return (yield)
-    with machine_share(Path(locks), alone=item.get_closest_marker("alone") is not None):
+    if _held_alone is None:
+        share = contextlib.ExitStack()
+        share.enter_context(machine_share(Path(locks), alone=_alone(item)))
+    else:
+        share, _held_alone = _held_alone, None
+    try:
         return (yield)
+    finally:
+        if _alone(item) and _alone(nextitem):
+            _held_alone = share
+        else:
+            share.close()
 
 
 def scaled(seconds: float) -> float:

@@ -53,6 +53,20 @@ def test_waypoint_csv_interpolates_linearly_and_holds_the_end(tmp_path: Path) ->
     np.testing.assert_allclose(path.position(10.0), [0.2, 0.5, 0.7])
 
 
+@pytest.mark.parametrize("periodic", [False, True])
+def test_a_polyline_is_np_interp_per_axis_to_the_bit(periodic: bool) -> None:
+    """Recordings stay the same to the byte: each position is the float64 np.interp gives, before,
+    between, on and after the waypoints."""
+    rng = np.random.default_rng(7)
+    path = Polyline(np.array([0.0, 1.5, 2.25, 7.0]), rng.normal(size=(4, 3)), periodic=periodic)
+    ts = np.concatenate([rng.uniform(-5.0, 20.0, 3000), path.times, np.arange(-0.5, 8.0, 0.001)])
+    ts = ts if periodic else np.concatenate([ts, [np.inf, np.nan]])
+    for t in ts:
+        tp = path.times[0] + (t - path.times[0]) % (path.times[-1] - path.times[0]) if periodic else t
+        expected = np.array([np.interp(tp, path.times, path.points[:, k]) for k in range(3)])
+        assert path.position(float(t)).tobytes() == expected.tobytes(), t
+
+
 @pytest.mark.parametrize(
     "text, where",
     [("0,0,0\n", ":1"), ("0,0,0,0\n0,1,1,1\n", ":2"), ("0,a,0,0\n", ":1"), ("0,nan,0,0\n", ":1"), ("", "path")],

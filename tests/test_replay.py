@@ -152,9 +152,12 @@ def test_rate_2_takes_half_the_time_and_options_cut_filter_and_rename(
 
 
 def _pinv_up(record: Path, *options: str) -> dict[str, object]:
+    """In one container: the same run to the byte as in separate processes (tests/test_container.py), on
+    a third less CPU."""
     return up_summary(
-        record, "--controller", "pinv", "--duration", DURATION_S, "--clock", "sim", *options, timeout_s=180
-    )
+        record, "--controller", "pinv", "--duration", DURATION_S, "--clock", "sim", "--compose", "all", *options,
+        timeout_s=180,
+    )  # fmt: skip
 
 
 def test_a_recorded_reference_drives_a_live_controller_to_the_same_error(tmp_path: Path) -> None:

@@ -81,14 +81,16 @@ def test_a_session_tries_a_lost_router_again_at_least_every_half_second(mode: st
     assert retry["period_max_ms"] <= 500 and retry["period_init_ms"] <= retry["period_max_ms"], retry
 
 
-@pytest.mark.alone  # what a recorder misses at a kill is this machine's restart time
+ALONE = pytest.mark.alone  # what a recorder misses when it is killed is this machine's restart time
+
+
 @pytest.mark.parametrize(
     "victims, standby",
     [
         pytest.param(("controller", "trajectory"), False, id="controller+trajectory"),
         pytest.param(("router", "emulator"), False, id="router+emulator"),
-        pytest.param(("recorder",), False, id="recorder"),
-        pytest.param(("recorder",), True, id="recorder-with-standby"),
+        pytest.param(("recorder",), False, id="recorder", marks=ALONE),
+        pytest.param(("recorder",), True, id="recorder-with-standby", marks=ALONE),
         pytest.param(("controller+emulator",), False, id="container-controller+emulator"),
     ],
 )

@@ -12,6 +12,7 @@ import threading
 import time
 from collections import defaultdict, deque
 from dataclasses import dataclass, field
+from operator import itemgetter
 from pathlib import Path
 from typing import BinaryIO
 
@@ -27,6 +28,9 @@ from services.recorder.sink import McapSink
 
 __all__ = ["RecorderConfig", "add_arguments", "config_from_args", "prepare", "resolve_output"]
 
+BY_TIME_KEY_SEQ = itemgetter(0, 1, 2)
+BY_TIME = itemgetter(0)
+"""Orders of the (time, key, number, payload) samples a virtual-time recorder holds."""
 NAME = "recorder"
 STANDBY = "recorder_standby"
 """Liveliness token of a recorder standing by."""
@@ -276,8 +280,8 @@ def record_virtual(
                 at = att.time_ns if att is not None and att.time_ns is not None else round_ns
                 batch.append((at, key, att.seq if att else -1, payload))
                 written[key] += 1
-        batch.sort(key=lambda m: (m[0], m[1], m[2]))
-        due = bisect.bisect_right(batch, until_ns, key=lambda m: m[0])
+        batch.sort(key=BY_TIME_KEY_SEQ)
+        due = bisect.bisect_right(batch, until_ns, key=BY_TIME)
         for at, key, seq, payload in batch[:due]:
             sink.write(key, at, payload, seq if seq >= 0 else None)
         pending = batch[due:]

@@ -6,9 +6,10 @@ documented in docs/paper-reproduction.md ("How this project reads the paper").
 
 from __future__ import annotations
 
+import bisect
 import csv
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
@@ -38,6 +39,8 @@ class Polyline:
     times: Vector
     points: Vector
     periodic: bool = False
+    _knots: list[float] = field(init=False, repr=False, compare=False)
+    _slopes: Vector = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.points.ndim != 2 or self.points.shape[1] != 3 or len(self.times) != len(self.points):
@@ -48,12 +51,26 @@ class Polyline:
             raise ConfigError("waypoints", "times must increase strictly")
         if self.periodic and self.times[-1] <= self.times[0]:
             raise ConfigError("waypoints", "a periodic path needs a positive duration")
+        # np.interp's segments, found and evaluated once per sample instead of once per axis: the same
+        # float64 operations (slope, then slope * (t - t_j) + x_j), so the same bits, 10x faster
+        object.__setattr__(self, "_knots", self.times.tolist())
+        object.__setattr__(self, "_slopes", np.diff(self.points, axis=0) / np.diff(self.times)[:, None])
 
     def position(self, t: float) -> Vector:
         times = self.times
         if self.periodic:
             t = times[0] + (t - times[0]) % (times[-1] - times[0])
-        return np.array([np.interp(t, times, self.points[:, k]) for k in range(3)])
+        if not math.isfinite(t):
+            return np.array([np.interp(t, times, self.points[:, k]) for k in range(3)])
+        j = bisect.bisect_right(self._knots, t) - 1
+        x: Vector
+        if j < 0:
+            x = self.points[0].copy()
+        elif j >= len(self._knots) - 1 or t == self._knots[j]:
+            x = self.points[j].copy()
+        else:
+            x = self._slopes[j] * (t - self._knots[j]) + self.points[j]
+        return x
 
     @classmethod
     def from_csv(cls, path: str | Path) -> Polyline:
