@@ -186,9 +186,9 @@ class Processes:
         self.log_dir = log_dir
         self.children: dict[str, subprocess.Popen[bytes]] = {}
 
-    def start(self, name: str, argv: Sequence[str]) -> subprocess.Popen[bytes]:
+    def start(self, name: str, argv: Sequence[str], stdin: int = subprocess.DEVNULL) -> subprocess.Popen[bytes]:
         with open(self.log_dir / f"{name}.log", "wb") as log:
-            process = spawn(argv, stdout=log, stderr=subprocess.STDOUT)
+            process = spawn(argv, stdout=log, stderr=subprocess.STDOUT, stdin=stdin)
         self.children[name] = process
         return process
 

@@ -120,7 +120,9 @@ def test_a_component_that_fails_stops_its_container_named_and_the_recorder_final
         time.sleep(0.05)
     assert state.exists(), processes.log("container")
     time.sleep(0.5)  # a few hundred states recorded
-    shutil.rmtree(state.parent)
+    while state.parent.exists() and time.monotonic() < deadline:  # it may write its next state meanwhile
+        shutil.rmtree(state.parent, ignore_errors=True)
+    assert not state.parent.exists()
     assert container.wait(scaled(30)) == 1, processes.log("container")
     errors = [ln for ln in processes.log("container").splitlines() if ln.startswith("ERROR")]
     assert len(errors) == 1 and errors[0].startswith("ERROR: component emulator: FileNotFoundError: "), errors

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 from mcap.reader import make_reader
 
 from hil.bus import BusConfig, zenoh_config
@@ -29,7 +30,7 @@ from hil.runtime import DUMP_SIGNAL
 from hil.summary import tracked_path
 from services.recorder.sink import RECORDED_METADATA, KeyStats
 from services.trajectory.paths import circle
-from tests.conftest import free_port, hil_command, pids_of, scaled
+from tests.conftest import Processes, free_port, hil_command, pids_of, scaled, wait_alive
 
 UNREACHABLE = ["--connect", "tcp/127.0.0.1:9", "--connect-timeout", "0.2"]
 
@@ -79,6 +80,30 @@ def test_a_session_tries_a_lost_router_again_at_least_every_half_second(mode: st
     bus = BusConfig(mode=mode, connect=("tcp/127.0.0.1:7447",), listen=("tcp/127.0.0.1:0",))
     retry = json.loads(zenoh_config(bus).get_json("connect/retry"))
     assert retry["period_max_ms"] <= 500 and retry["period_init_ms"] <= retry["period_max_ms"], retry
+
+
+def test_a_service_started_ahead_joins_the_bus_only_at_its_turn(
+    router: str, session: zenoh.Session, processes: Processes
+) -> None:
+    """How `hil up` starts its services beside the router (`--start-on-input`): each loads and checks
+    everything, then opens its session only once a line comes on stdin; one whose launcher goes first
+    ends with 0, and a bad configuration is refused before the turn."""
+    argv = hil_command("trajectory", "--connect", router, "--start-on-input")
+    held = processes.start("held", argv, stdin=subprocess.PIPE)
+    time.sleep(1.0)
+    alive = Keys().alive("trajectory")
+    assert held.poll() is None and not any(r.ok for r in session.liveliness().get(alive, timeout=0.5))
+    assert held.stdin is not None
+    held.stdin.write(b"\n")
+    held.stdin.close()
+    wait_alive(session, alive)
+    dropped = processes.start("dropped", [*argv, "--ns", "hil/other"], stdin=subprocess.PIPE)
+    assert dropped.stdin is not None
+    dropped.stdin.close()
+    assert dropped.wait(scaled(30)) == 0, processes.log("dropped")
+    bad = processes.start("bad", [*argv, "--scenario", "missing.csv"], stdin=subprocess.PIPE)
+    assert bad.wait(scaled(30)) == 2
+    assert processes.log("bad").startswith("ERROR: ") and "missing.csv" in processes.log("bad")
 
 
 ALONE = pytest.mark.alone  # what a recorder misses when it is killed is this machine's restart time

@@ -109,6 +109,13 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         subparser = sub.add_parser(name, help=help_line)
         if command is None or command == name:
             add_arguments(subparser)
+            if name in COMPONENTS or name == "container":
+                subparser.add_argument(
+                    "--start-on-input",
+                    action="store_true",
+                    help="load and check everything, then join the bus only once a line comes on stdin (how "
+                    "`hil up` starts its services ahead of their turn); end with 0 if stdin closes first",
+                )
     return parser
 
 
@@ -134,6 +141,8 @@ def run(args: argparse.Namespace, members_args: dict[str, argparse.Namespace] | 
         if taken is not None:
             raise ConfigError("view", f"cannot serve on port {args.view}: {taken}; choose another with --view")
         members = [alongside(members[0], Member("view", prepare_view(ViewConfig(port=args.view), bus)))]
+    if args.start_on_input and not sys.stdin.readline():
+        return 0  # the launcher ended, or stopped waiting for this process, before its turn
     return run_container(members, bus, stop_on_signals())
 
 

@@ -3,6 +3,7 @@ process group, restarted as a compose file's `restart: unless-stopped` would, st
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import signal
@@ -146,6 +147,8 @@ class Run:
         self.units = {SEPARATOR.join(group): group for group in plan.compose}
         """Each container's name (its services joined with +) and its services."""
         self._unit_of = {name: unit for unit, group in self.units.items() for name in group}
+        self._held: set[str] = set()
+        """Children started ahead, waiting for their turn to join the bus (`prestart`)."""
 
     def unit_of(self, name: str) -> str:
         """The child that runs service `name`: the container that holds it, or the service's own process."""
@@ -167,9 +170,29 @@ class Run:
         it, if that is not running already) in its own process group, as a child that ends with this
         process (`hil.lifetime`); the log of a restarted service goes on after its earlier lives'."""
         unit = self.unit_of(name)
+        if unit in self._held and argv is None:
+            self._held.discard(unit)
+            child = self.children[unit]
+            with contextlib.suppress(OSError):  # one that has died already is reported by `check`
+                assert child.process.stdin is not None
+                child.process.stdin.write(b"\n")
+                child.process.stdin.close()
+            return child
         running = self.children.get(unit)
         if unit in self.units and running is not None and running.process.poll() is None:
             return running  # started with another of its components
+        return self._spawn(unit, argv)
+
+    def prestart(self, names: list[str]) -> None:
+        """Start the processes of `names` now, each to load and check everything and then wait until
+        `start` gives it its turn to join the bus: their start-up runs beside what comes before them, and
+        each joins the bus, in order, within a fraction of a second of its turn."""
+        for unit in dict.fromkeys(self.unit_of(name) for name in names):
+            if unit not in self.children:
+                self._spawn(unit, None, held=True)
+                self._held.add(unit)
+
+    def _spawn(self, unit: str, argv: list[str] | None, held: bool = False) -> Child:
         log_path = self.log_dir / f"{unit}.log"
         log = open(log_path, "ab" if unit in self._argv else "wb")  # a later life's log goes on
         self._logs.append(log)
@@ -180,7 +203,14 @@ class Run:
             command = container_argv(group, self.plan)
         else:
             command = service_argv(unit, self.plan)
-        process = spawn([sys.executable, "-m", "hil", *command], stdout=log, stderr=subprocess.STDOUT)
+        if held:
+            command = [*command, "--start-on-input"]
+        process = spawn(
+            [sys.executable, "-m", "hil", *command],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.PIPE if held else subprocess.DEVNULL,
+        )
         child = Child(unit, process, log_path)
         self.children[unit] = child
         self._argv[unit] = argv

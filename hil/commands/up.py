@@ -291,6 +291,11 @@ def _format(summary: RunSummary, record: Path, keys: Keys) -> str:
     return "\n".join(lines)
 
 
+def _arm_side(plan: Plan) -> list[str]:
+    """The services `_run_real` starts, in its order."""
+    return [*(["emulator"] if plan.arm == "emulator" else []), "controller", "trajectory"]
+
+
 def _run_real(
     args: argparse.Namespace,
     plan: Plan,
@@ -472,6 +477,8 @@ def run(args: argparse.Namespace) -> int:
     interrupted = False
     try:
         processes.start("router")
+        # the rest load beside it, and each joins the bus at its turn below
+        processes.prestart(["recorder", *(SIM_PARTICIPANTS if virtual else _arm_side(plan))])
         wait_for_router(plan.router_listen, processes, stop)
         with open_session(bus) as session:
             check_namespace_free(session, keys, plan)
