@@ -166,6 +166,14 @@ class FixedLayout:
             values[:, first : first + count] = rows[:, offset : offset + 8 * count].copy().view("<f8")
         return sec * 1_000_000_000 + nanosec, values
 
+    def matches(self, payload: bytes) -> bool:
+        """Whether `payload` has exactly this shape, and so a valid stamp and `decode` reads it in place."""
+        return (
+            len(payload) == len(self._prototype)
+            and all(payload[a:b] == fixed for a, b, fixed in self._fixed)
+            and _STAMP.unpack_from(payload, 4)[1] < 1_000_000_000
+        )
+
     def decode(self, payload: bytes) -> tuple[int, npt.NDArray[np.float64]] | None:
         """(stamp, values) of a message of exactly this shape, read in place; None for any other
         payload (other names, frame or lengths, a stamp out of range), which the codec must then decode."""

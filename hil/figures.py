@@ -14,10 +14,10 @@ import numpy.typing as npt
 
 from hil.keys import Keys
 from hil.kinematics import Kinematics
-from hil.messages import joint_positions, stamp_ns
+from hil.messages import stamp_ns
 from hil.recording import Recorded, read_by_key
 from hil.robot import ArmSpec, read_urdf
-from hil.summary import STEADY_STATE_FROM, tracked_path
+from hil.summary import STEADY_STATE_FROM, joint_samples, tracked_path
 
 __all__ = ["error_figure", "error_series", "paper_figure"]
 
@@ -37,12 +37,8 @@ def paper_figure(source: Path | Recorded, keys: Keys, out: Path, title: str) -> 
         raise ValueError(f"{title}: the recording has no reference or true pose to plot")
     t, x_des, x_true = tracked.t_s, tracked.x_des, tracked.x
     arm = ArmSpec.from_urdf(read_urdf())
-    joints = sorted(
-        ((stamp_ns(m.msg), joint_positions(m.msg, arm.joint_names)) for m in recorded[keys.joints]),
-        key=lambda j: j[0],
-    )
-    t_q = (np.array([j[0] for j in joints], dtype=np.float64) - tracked.t0_ns) * 1e-9
-    q = np.array([j[1] for j in joints])
+    t_q, q = joint_samples(recorded[keys.joints], arm.joint_names)
+    t_q = (t_q - tracked.t0_ns) * 1e-9
     status = sorted((stamp_ns(m.msg), m.msg.objective) for m in recorded[keys.status])
     t_g = (np.array([s[0] for s in status], dtype=np.float64) - tracked.t0_ns) * 1e-9
     g = np.array([s[1] for s in status])

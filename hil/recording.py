@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import gc
 import logging
 import os
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -15,8 +15,9 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.summary import Summary
 
-from hil.codec import codec
+from hil.codec import FixedLayout, MsgType, codec
 from hil.errors import DecodeError, RecordingError
+from hil.messages import joint_state_layout, pose_layout
 from hil.progress import ProgressBar
 
 __all__ = ["Recorded", "RecordedMessage", "message_counts", "metadata", "read_by_key", "read_messages", "read_summary"]
@@ -26,12 +27,60 @@ PROGRESS_EVERY = 4096
 """Messages between two looks at how far through the file the reader is."""
 
 
-@dataclass(frozen=True)
 class RecordedMessage:
-    key: str
-    log_time_ns: int
-    publish_time_ns: int
-    msg: Any
+    """A message read back: its key, log and publish times, its payload as recorded, and `msg`, the
+    message decoded. A payload of its key's usual shape (`layout`, a `FixedLayout`) is decoded only when
+    `msg` is first asked for; analysis reads the values of many such messages at once instead
+    (`FixedLayout.decode_many`)."""
+
+    __slots__ = ("_msg", "_typename", "data", "key", "layout", "log_time_ns", "publish_time_ns")
+
+    def __init__(
+        self,
+        key: str,
+        log_time_ns: int,
+        publish_time_ns: int,
+        msg: Any = None,
+        *,
+        data: bytes = b"",
+        layout: FixedLayout | None = None,
+        typename: str = "",
+    ) -> None:
+        self.key, self.log_time_ns, self.publish_time_ns = key, log_time_ns, publish_time_ns
+        self.data, self.layout = data, layout
+        self._msg, self._typename = msg, typename
+
+    @property
+    def msg(self) -> Any:
+        if self._msg is None:  # the layout matched: the codec cannot fail on it
+            self._msg = codec(self._typename).decode(self.data, self.key)
+        return self._msg
+
+    def __repr__(self) -> str:
+        return f"RecordedMessage({self.key!r}, {self.log_time_ns}, {self.publish_time_ns}, {self.msg!r})"
+
+
+@functools.cache
+def _pose_layout(frame_id: str) -> FixedLayout:
+    return pose_layout(frame_id)
+
+
+@functools.cache
+def _joint_state_layout(names: tuple[str, ...], with_velocity: bool) -> FixedLayout:
+    return joint_state_layout(names, with_velocity)
+
+
+def _usual_layout(typename: str, msg: Any, data: bytes) -> FixedLayout | None:
+    """The fixed layout of the first message of a key, if it has one: the shape the key's later
+    messages most likely share."""
+    layout = None
+    if typename == MsgType.POSE_STAMPED:
+        layout = _pose_layout(msg.header.frame_id)
+    elif typename == MsgType.JOINT_STATE:
+        n = len(msg.name)
+        if n and len(msg.position) == n and len(msg.velocity) in (0, n) and len(msg.effort) == 0:
+            layout = _joint_state_layout(tuple(msg.name), len(msg.velocity) == n)
+    return layout if layout is not None and layout.matches(data) else None
 
 
 Recorded = dict[str, list[RecordedMessage]]
@@ -70,6 +119,7 @@ def read_by_key(path: str | Path, keys: Iterable[str], progress: bool = False) -
     wanted = list(keys)
     by_key: Recorded = {k: [] for k in wanted}
     skipped: dict[str, int] = {}
+    layouts: dict[str, FixedLayout | None] = {}
     try:
         with open(path, "rb") as f, _no_cycle_collection():
             size = os.fstat(f.fileno()).st_size
@@ -80,13 +130,27 @@ def read_by_key(path: str | Path, keys: Iterable[str], progress: bool = False) -
             ):
                 if schema is None:
                     continue
-                key = channel.topic[1:]
-                try:
-                    msg = codec(schema.name).decode(message.data, key)
-                except DecodeError:
-                    skipped[key] = skipped.get(key, 0) + 1
+                key, data = channel.topic[1:], message.data
+                layout = layouts.get(key)
+                if layout is not None and layout.matches(data):  # decoded if and when it is asked for
+                    recorded = RecordedMessage(
+                        key, message.log_time, message.publish_time, data=data, layout=layout, typename=schema.name
+                    )
+                    by_key[key].append(recorded)
                 else:
-                    by_key[key].append(RecordedMessage(key, message.log_time, message.publish_time, msg))
+                    try:
+                        msg = codec(schema.name).decode(data, key)
+                    except DecodeError:
+                        skipped[key] = skipped.get(key, 0) + 1
+                    else:
+                        if key not in layouts:  # the first of its key: its shape, if fixed, is the layout
+                            layout = layouts[key] = _usual_layout(schema.name, msg, data)
+                        else:
+                            layout = None
+                        recorded = RecordedMessage(
+                            key, message.log_time, message.publish_time, msg, data=data, layout=layout
+                        )
+                        by_key[key].append(recorded)
                 if n % PROGRESS_EVERY == 0:
                     bar.show(f.tell(), f"{f.tell() / 2**20:.0f}/{size / 2**20:.0f} MiB")
             bar.show(size, f"{size / 2**20:.0f} MiB", final=True)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -24,6 +25,8 @@ __all__ = [
     "TrackedPath",
     "analysis_keys",
     "error_key",
+    "in_place",
+    "joint_samples",
     "paired_reference",
     "realtime_of",
     "stamped_positions",
@@ -93,11 +96,24 @@ def convergence_time(t: Vector, err: Vector, threshold: float = CONVERGENCE_THRE
     return float(t[last + 1]) if last + 1 < t.size else None
 
 
+def in_place(messages: list[RecordedMessage]) -> tuple[npt.NDArray[np.int64], Vector] | None:
+    """(header stamps in ns, values) of messages that all have one fixed layout (`read_by_key`), read
+    at once from their payloads without decoding each; None for any other list."""
+    layout = messages[0].layout if messages else None
+    if layout is None or any(m.layout is not layout for m in messages):
+        return None
+    return layout.decode_many([m.data for m in messages])
+
+
 def stamped_positions(messages: list[RecordedMessage]) -> tuple[Vector, Vector]:
     """(header stamps in ns, positions) of pose messages with a finite position, in stamp order."""
-    t = np.array([stamp_ns(m.msg) for m in messages], dtype=np.float64)
-    x = np.array([(p.x, p.y, p.z) for p in (m.msg.pose.position for m in messages)], dtype=np.float64)
-    x = x.reshape(-1, 3)
+    read = in_place(messages)
+    if read is not None:
+        t, x = read[0].astype(np.float64), np.ascontiguousarray(read[1][:, :3])
+    else:
+        t = np.array([stamp_ns(m.msg) for m in messages], dtype=np.float64)
+        x = np.array([(p.x, p.y, p.z) for p in (m.msg.pose.position for m in messages)], dtype=np.float64)
+        x = x.reshape(-1, 3)
     finite = np.isfinite(x).all(axis=1)
     order = np.argsort(t[finite], kind="stable")
     return t[finite][order], x[finite][order]
@@ -212,19 +228,36 @@ def joint_speed_ratio(path: str | Path, keys: Keys) -> float | None:
     return _joint_speed_ratio(recorded[keys.robot_description], recorded[keys.joints])
 
 
-def _joint_speed_ratio(descriptions: list[RecordedMessage], joints: list[RecordedMessage]) -> float | None:
-    arm = ArmSpec.from_urdf(descriptions[0].msg.data if descriptions else read_urdf())
+def joint_samples(messages: list[RecordedMessage], joint_names: Sequence[str]) -> tuple[Vector, Vector]:
+    """(header stamps in ns, positions in the arm's joint order) of the joint states that fit the arm
+    (`joint_positions`), in stamp order."""
+    read = in_place(messages)
+    if read is not None:
+        names = list(messages[0].msg.name)  # every message has the first's names and lengths
+        if len(names) == len(joint_names) and sorted(names) == sorted(joint_names):
+            order = [names.index(n) for n in joint_names]
+            q = read[1][:, : len(names)][:, order]
+            finite = np.isfinite(q).all(axis=1)
+            stamps = read[0][finite]
+            keep = np.argsort(stamps, kind="stable")  # by the exact stamps, as the sort below
+            return stamps[keep].astype(np.float64), q[finite][keep]
     samples = []
-    for m in joints:
+    for m in messages:
         try:
-            samples.append((stamp_ns(m.msg), joint_positions(m.msg, arm.joint_names)))
+            samples.append((stamp_ns(m.msg), joint_positions(m.msg, joint_names)))
         except MessageError:
             continue
-    if len(samples) < 2:
-        return None
     samples.sort(key=lambda s: s[0])
-    t = np.array([s[0] for s in samples], dtype=np.float64) * 1e-9
-    q = np.array([s[1] for s in samples])
+    t = np.array([s[0] for s in samples], dtype=np.float64)
+    return t, np.array([s[1] for s in samples], dtype=np.float64).reshape(-1, len(joint_names))
+
+
+def _joint_speed_ratio(descriptions: list[RecordedMessage], joints: list[RecordedMessage]) -> float | None:
+    arm = ArmSpec.from_urdf(descriptions[0].msg.data if descriptions else read_urdf())
+    t_ns, q = joint_samples(joints, arm.joint_names)
+    if t_ns.size < 2:
+        return None
+    t = t_ns * 1e-9
     dt = np.diff(t)
     keep = dt > 0
     speeds = np.abs(np.diff(q, axis=0)[keep]) / dt[keep, None]
