@@ -49,12 +49,13 @@ def up_in_virtual_time(record: Path, *extra: str) -> None:
 
 
 def test_composed_and_separate_runs_in_virtual_time_are_the_same_to_the_byte(tmp_path: Path) -> None:
-    """Every service in one container; and all but the recorder, which then receives the container's
-    traffic from another process: both record what the separate processes publish, every key, every byte,
-    every log time and sequence number."""
+    """Every service in one container; and the controller and the arm alone in one (what `hil experiment`
+    composes for one run at a time), the recorder receiving their traffic from another process: both
+    record what the separate processes publish, every key, every byte, every log time and sequence
+    number."""
     up_in_virtual_time(tmp_path / "separate.mcap")
     up_in_virtual_time(tmp_path / "all.mcap", "--compose", "all")
-    up_in_virtual_time(tmp_path / "apart.mcap", "--compose", "trajectory+emulator+controller+clock")
+    up_in_virtual_time(tmp_path / "apart.mcap", "--compose", "controller+emulator")
     separate = recorded(tmp_path / "separate.mcap")
     assert sum(len(v) for v in separate.values()) > 10_000
     assert recorded(tmp_path / "all.mcap") == separate

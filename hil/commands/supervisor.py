@@ -168,7 +168,8 @@ class Run:
     def start(self, name: str, argv: list[str] | None = None) -> Child:
         """Start `hil ARGV` (the plan's command line for `name` by default, or for the container that holds
         it, if that is not running already) in its own process group, as a child that ends with this
-        process (`hil.lifetime`); the log of a restarted service goes on after its earlier lives'."""
+        process (`hil.lifetime`); the log of a restarted service goes on after its earlier lives'. One
+        started ahead (`prestart`) is given its turn instead."""
         unit = self.unit_of(name)
         if unit in self._held and argv is None:
             self._held.discard(unit)
