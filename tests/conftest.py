@@ -9,7 +9,7 @@ Waits that end on an event have generous timeouts, all multiplied by `HIL_TEST_T
 
 Under pytest-xdist (`./hilw test` runs one worker per CPU) the tests share the machine, as they would share
 a slower one, except those marked `alone`: they measure how well this machine keeps real time, and run
-with no other test beside them (`machine_share`).
+first, one after another on one worker, with no other test beside them (`machine_share`).
 """
 
 from __future__ import annotations

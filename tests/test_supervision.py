@@ -106,16 +106,14 @@ def test_a_service_started_ahead_joins_the_bus_only_at_its_turn(
     assert processes.log("bad").startswith("ERROR: ") and "missing.csv" in processes.log("bad")
 
 
-ALONE = pytest.mark.alone  # what a recorder misses when it is killed is this machine's restart time
-
-
+@pytest.mark.alone  # what a recorder misses at a kill, and the pauses in what it receives, are this machine's
 @pytest.mark.parametrize(
     "victims, standby",
     [
         pytest.param(("controller", "trajectory"), False, id="controller+trajectory"),
         pytest.param(("router", "emulator"), False, id="router+emulator"),
-        pytest.param(("recorder",), False, id="recorder", marks=ALONE),
-        pytest.param(("recorder",), True, id="recorder-with-standby", marks=ALONE),
+        pytest.param(("recorder",), False, id="recorder"),
+        pytest.param(("recorder",), True, id="recorder-with-standby"),
         pytest.param(("controller+emulator",), False, id="container-controller+emulator"),
     ],
 )
@@ -187,7 +185,8 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(
     if "emulator" in killed:  # the restarted emulator held the arm where it was, from its state file
         joints = recorded_path[keys.joints]
         t = np.array([m.log_time_ns for m in joints]) * 1e-9
-        (outage,) = np.flatnonzero(np.diff(t) > 0.3)
+        outage = int(np.argmax(np.diff(t)))  # the longest pause: a busy machine may have made others
+        assert t[outage + 1] - t[outage] > 0.3, "no outage in the joint states"
         names = [f"iiwa_joint_{i}" for i in range(1, 8)]
         q = np.array([joint_positions(m.msg, names) for m in joints])
         # its first joint state is one the killed emulator published shortly before it died (the file is
