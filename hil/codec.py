@@ -177,11 +177,9 @@ class FixedLayout:
     def decode(self, payload: bytes) -> tuple[int, npt.NDArray[np.float64]] | None:
         """(stamp, values) of a message of exactly this shape, read in place; None for any other
         payload (other names, frame or lengths, a stamp out of range), which the codec must then decode."""
-        if len(payload) != len(self._prototype) or any(payload[a:b] != fixed for a, b, fixed in self._fixed):
+        if not self.matches(payload):
             return None
         sec, nanosec = _STAMP.unpack_from(payload, 4)
-        if nanosec >= 1_000_000_000:
-            return None
         if self._single is not None:
             values = np.frombuffer(payload, "<f8", self.size, self._single[0]).astype(np.float64)
         else:

@@ -52,7 +52,7 @@ class Polyline:
         if self.periodic and self.times[-1] <= self.times[0]:
             raise ConfigError("waypoints", "a periodic path needs a positive duration")
         # np.interp's segments, found and evaluated once per sample instead of once per axis: the same
-        # float64 operations (slope, then slope * (t - t_j) + x_j), so the same bits, 10x faster
+        # float64 operations (slope, then slope * (t - t_j) + x_j), so the same bits, 4x faster
         object.__setattr__(self, "_knots", self.times.tolist())
         object.__setattr__(self, "_slopes", np.diff(self.points, axis=0) / np.diff(self.times)[:, None])
 
