@@ -18,6 +18,7 @@ from hil.settings import override
 from services.arm_emulator.profile import PROFILES, EmulatorProfile
 from services.controller.interface import Measurement, Objective, joint_limit_pull
 from services.controller.registry import CONTROLLERS, MODEL_FREE, ControllerSettings, make_controller
+from services.controller.secant import BaornnSecant
 from services.controller.service import ReferenceVelocity
 from services.simulation import SimulationResult, simulate
 from services.trajectory.paths import circle, rectangle
@@ -77,6 +78,20 @@ def test_each_controller_tracks_the_rectangle_within_its_target(name: str, profi
 def test_the_secant_variant_wastes_little_motion() -> None:
     result = run("baornn-secant", PROFILES["default"])
     assert result.motions / result.steps < 1.5  # against 3.5 for Algorithm 1
+
+
+def test_the_secant_variants_noise_estimate_is_the_median_of_its_latest_residuals() -> None:
+    """It keeps its residuals sorted as they come (`_noise` per step, no sort): the same as np.median of
+    the latest 200, to the bit, duplicates and all."""
+    secant = make_controller("baornn-secant", ControllerSettings(), ARM, 0)
+    assert isinstance(secant, BaornnSecant)
+    latest = list(secant.residuals)
+    rng = np.random.default_rng(1)
+    for i in range(600):
+        residual = 2e-7 if i % 7 == 0 else float(rng.random() * 1e-6)
+        secant._add_residual(residual)
+        latest = [*latest, residual][-200:]
+        assert secant._noise() == math.sqrt(float(np.median(latest)) / 0.455), i
 
 
 def test_the_twin_corrects_its_calibration_bias() -> None:

@@ -154,6 +154,10 @@ class LimitPull:
             if not (math.isfinite(value) and 0.0 <= value <= high):
                 raise ConfigError(name, f"must be within [0, {high}], got {value}")
 
+    def active(self, arm: ArmSpec, theta: Vector) -> bool:
+        """Whether `step` would move anything: the pull is on and a joint is within its margin."""
+        return self.gain > 0 and bool(joint_limit_pull(arm, theta, self.margin_rad).any())
+
     def step(self, arm: ArmSpec, theta: Vector, J: npt.NDArray[np.float64], J_plus: npt.NDArray[np.float64]) -> Vector:
         """The null-space motion (I - J^+ J) gain pull."""
         if self.gain == 0:

@@ -19,7 +19,9 @@ costs time:
 
 from __future__ import annotations
 
+import bisect
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -42,6 +44,7 @@ __all__ = ["BaornnSecant", "SecantParams"]
 _CHI2_MEDIAN = 0.455  # median of a chi-squared variable with one degree of freedom
 _TYPICAL_SENSITIVITY = 0.5  # m/rad: flange displacement per radian along a random direction, before any is measured
 _HOLD = 10.0  # weight of a held joint's row in the step's least squares, m/rad
+_RESIDUALS_HELD = 200  # tiny steps' residuals the noise is estimated from
 
 
 @dataclass(frozen=True)
@@ -105,7 +108,9 @@ class BaornnSecant:
         self.directions: list[Vector] = []
         self.images: list[Vector] = []
         self.probe_next = True
-        self.residuals = [p.noise_prior_m**2 * _CHI2_MEDIAN] * 20
+        self.residuals = deque([p.noise_prior_m**2 * _CHI2_MEDIAN] * 20)
+        """Squared prediction residuals of the latest tiny steps, oldest first."""
+        self._sorted = sorted(self.residuals)  # the same, in order: the median without a sort per step
         self.antenna = p.min_antenna_rad
 
     def _remember(self, direction: Vector, image: Vector) -> None:
@@ -131,7 +136,15 @@ class BaornnSecant:
 
     def _noise(self) -> float:
         """Sensor noise per axis estimated from the residuals of tiny steps, m."""
-        return math.sqrt(float(np.median(self.residuals)) / _CHI2_MEDIAN)
+        s, n = self._sorted, len(self._sorted)
+        median = s[n // 2] if n % 2 else (s[n // 2 - 1] + s[n // 2]) / 2  # as np.median gives it
+        return math.sqrt(median / _CHI2_MEDIAN)
+
+    def _add_residual(self, residual: float) -> None:
+        self.residuals.append(residual)
+        bisect.insort(self._sorted, residual)
+        if len(self.residuals) > _RESIDUALS_HELD:
+            del self._sorted[bisect.bisect_left(self._sorted, self.residuals.popleft())]
 
     def _new_direction(self) -> Vector:
         b = self.rng.standard_normal(self.arm.dof)
@@ -177,7 +190,7 @@ class BaornnSecant:
             theta, r, self._theta, self.m = probe, r_probe, probe, m
         B, D = np.array(self.directions).T, np.array(self.images).T
         dtheta = self._solve(B, D, r, theta)
-        if p.limits.gain > 0:  # Remark 2's joint-limit margin, in the estimated null space
+        if p.limits.active(arm, theta):  # Remark 2's joint-limit margin, in the estimated null space
             J = D @ np.linalg.pinv(B)
             dtheta = dtheta + p.limits.step(arm, theta, J, np.linalg.pinv(J))
         target = P(theta + trust_region(dtheta, p.max_step_rad))
@@ -190,8 +203,7 @@ class BaornnSecant:
         predicted = D @ np.linalg.lstsq(B, moved, rcond=None)[0] if length > 0 else np.zeros_like(r)
         miss = actual - predicted
         if 0 < length < p.tiny_step_rad:  # the residual is mostly noise: two samples, three axes
-            self.residuals.append(float(miss[:3] @ miss[:3]) / 6.0)
-            del self.residuals[:-200]
+            self._add_residual(float(miss[:3] @ miss[:3]) / 6.0)
         # probe again when the step went elsewhere than predicted by more than noise explains
         missed_by = float(np.linalg.norm(miss))
         self.probe_next = (
