@@ -9,6 +9,7 @@ import signal
 import time
 from pathlib import Path
 
+from hil.commands.bench.cluster import BenchOptions
 from services.controller.registry import CONTROLLERS
 from tests.conftest import Processes, hil_command, scaled
 
@@ -49,7 +50,7 @@ def test_the_quick_bench_measures_every_figure(processes: Processes, tmp_path: P
     (scale,) = r["composed_scale_runs"]
     assert scale["lost"] == 0 and scale["failed"] == {} and r["composed_max_arms"] in (0, 1)
     sim = r["sim_rectangle_s"]
-    assert sim["virtual"] == 3.0 and all(
+    assert sim["virtual"] == BenchOptions.quick().sim_s and all(
         0 < sim[f"{k}clock"] < sim[f"{k}up"] for k in ("", "composed_", "composed_pair_")
     )
     view = r["view"]  # a client on every channel of the live view got messages, and the run went on

@@ -96,14 +96,14 @@ class BenchOptions:
             step_run_s=3.0,
             compute_s=1.0,
             recorder_rates=(2_000,),
-            recorder_s=1.0,
+            recorder_s=0.5,
             writer_messages=20_000,
             max_arms=1,
-            scale_s=2.0,
+            scale_s=1.0,
             relay_s=0.5,
-            sim_s=3.0,
+            sim_s=1.0,
             view_pairs=1,
-            view_run_s=3.0,
+            view_run_s=1.5,
         )
 
 
