@@ -11,7 +11,7 @@ import threading
 import time
 import zlib
 from collections.abc import Callable, Iterable
-from typing import Any, Final
+from typing import Any, Final, Protocol
 
 import zenoh
 import zenoh.ext
@@ -32,10 +32,12 @@ __all__ = [
     "Alive",
     "FaultReporter",
     "HealthReporter",
+    "Matchable",
     "SeqPublisher",
     "declare_alive",
     "open_clock",
     "payload_of",
+    "publisher_matched",
     "set_on_signal",
     "setup_logging",
     "stop_on_signals",
@@ -153,8 +155,11 @@ class SeqPublisher:
         self.seq = 0
         self._clock = clock if clock is not None and clock.virtual else None
         """In virtual time: the samples are counted for the clock's rounds and carry their time."""
+        self._deferred_to: SimClock | None = None
+        """In virtual time: the clock that puts the samples, together, before it counts them."""
         if isinstance(self._clock, SimClock):
             self._clock.track(self)
+            self._deferred_to = self._clock
         self.injected: Deliverer[tuple[bytes, bytes]] | None = None
         """With `inject`, the samples go through bus faults on their way out (numbered before them)."""
         if inject is not None and inject.active:
@@ -162,8 +167,7 @@ class SeqPublisher:
 
     def matched(self) -> bool:
         """Whether this session knows of a subscriber to the key."""
-        status = getattr(self._pub, "matching_status", None)  # a MatchingStatus, though the stubs say bool
-        return bool(getattr(status, "matching", status))
+        return publisher_matched(self._pub)
 
     def _put(self, sample: tuple[bytes, bytes]) -> None:
         self._pub.put(sample[0], attachment=sample[1])
@@ -181,15 +185,27 @@ class SeqPublisher:
         else:  # rmw_zenoh counts from 1; the source timestamp is the publish time (virtual, in virtual time)
             stamp = at if at is not None else (at_ns if at_ns is not None else time.time_ns())
             attachment = rmw.RmwAttachment(self.seq + 1, stamp, self._gid).to_bytes()
-        if self.injected is None:
+        if self._deferred_to is not None:
+            self._deferred_to.defer(self._pub, payload, attachment)
+        elif self.injected is None:
             self._pub.put(payload, attachment=attachment)
         else:
             self.injected.push((payload, attachment))
         self.seq += 1
 
 
+def publisher_matched(publisher: zenoh.Publisher) -> bool:
+    """Whether the publisher's session knows of a subscriber to its key."""
+    status = getattr(publisher, "matching_status", None)  # a MatchingStatus, though the stubs say bool
+    return bool(getattr(status, "matching", status))
+
+
+class Matchable(Protocol):
+    def matched(self) -> bool: ...
+
+
 def wait_for_listeners(
-    publishers: Iterable[SeqPublisher], stop: threading.Event, timeout_s: float = LISTENERS_WAIT_S
+    publishers: Iterable[Matchable], stop: threading.Event, timeout_s: float = LISTENERS_WAIT_S
 ) -> None:
     """Until this session knows of a subscriber to one of the publishers' keys, for at most `timeout_s`.
 

@@ -115,6 +115,7 @@ class PairClock(SimClock):
 
     def _publish_soon(self) -> None:
         """What `soon` holds: after a hand-over, while the other end works, or before a round ends."""
+        self.flush()
         for publish in self._soon:
             publish()
         self._soon.clear()
@@ -151,6 +152,7 @@ class PairClock(SimClock):
     def _turn(self, until_ns: int = 0) -> Turn:
         """The turn this end hands over, having run to `local_ns`: what it has published by then."""
         assert self.grant is not None
+        self.flush()  # the samples it counts go out before it
         return Turn(self.grant.round, self.local_ns, self._published(), until_ns, self.acknowledged)
 
     def _hand_over(self, until_ns: int = 0) -> None:

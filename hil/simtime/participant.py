@@ -3,11 +3,13 @@ the rounds before, does what is due, and reports."""
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
-from typing import Final, Protocol
+from typing import Any, Final, Protocol
 
 import zenoh
 
@@ -32,8 +34,11 @@ class SimClock(Clock):
     """A participant's virtual clock: `now_ns` is the time granted, waiting is waiting for grants.
 
     Its subscriptions note each sample with `received(key)`; its publishers are counted through
-    `track`. With `observer`, it takes grants but reports nothing (the recorder: the loop never waits
-    for it).
+    `track`, and hand it their samples (`defer`) to put together just before it next counts them. A
+    sample's time is the virtual time it carries, not when it goes out: put one by one, each woke
+    Zenoh's sending thread, which on a loaded machine took the CPU from the loop (the 30 s rectangle,
+    composed: 10% more wall time, 40% more system time). With `observer`, it takes grants but reports
+    nothing (the recorder: the loop never waits for it).
     """
 
     virtual = True
@@ -53,6 +58,9 @@ class SimClock(Clock):
         self._listens: list[zenoh.KeyExpr] = []
         self._listened_keys: dict[str, bool] = {}
         self._tracked: list[Counted] = []
+        self._deferred: deque[tuple[Any, bytes, bytes]] = deque()
+        """(publisher, payload, attachment) of the samples counted and not put yet, in order."""
+        self._last_ready = b""
         self.grant: Grant | None = None
         """The grant being run; None before the first."""
         self._ready_pub = session.declare_publisher(
@@ -79,6 +87,18 @@ class SimClock(Clock):
 
     def track(self, publisher: Counted) -> None:
         self._tracked.append(publisher)
+
+    def defer(self, publisher: Any, payload: bytes, attachment: bytes) -> None:
+        """Put the sample with the others before they are next counted (a tracked publisher's `put`)."""
+        self._deferred.append((publisher, payload, attachment))
+
+    def flush(self) -> None:
+        """Put every deferred sample, in the order they were published. Never called holding the lock, which
+        Zenoh's threads take: a put that blocks must not stop the one that would unblock it."""
+        deferred = self._deferred
+        while deferred:
+            publisher, payload, attachment = deferred.popleft()
+            publisher.put(payload, attachment=attachment)
 
     def drained_by(self, drain: Callable[[], None]) -> None:
         """A subscription whose samples wait in a channel until `drain`, called in the participant's
@@ -110,7 +130,7 @@ class SimClock(Clock):
         with self._lock:
             if self.grant is not None and grant.round <= self.grant.round:
                 if grant.round == self.grant.round and self._reported == grant.round:
-                    self._send_ready()  # the owner asks again: the report was lost
+                    self._ready_pub.put(self._last_ready)  # the owner asks again: the report was lost
                 return
             if any(g.round >= grant.round for g in self._grants):
                 return  # asked again before this participant got to it
@@ -118,7 +138,7 @@ class SimClock(Clock):
             self._lock.notify_all()
 
     def _published(self) -> dict[str, int]:
-        """Samples this participant has published so far, per key."""
+        """Samples this participant has published so far, per key (put, once `flush` has run)."""
         published: dict[str, int] = {}
         for pub in self._tracked:
             published[pub.key] = published.get(pub.key, 0) + pub.seq
@@ -126,7 +146,8 @@ class SimClock(Clock):
 
     def _send_ready(self) -> None:
         assert self.grant is not None
-        self._ready_pub.put(Ready(self.grant.round, self.name, self._published(), self._next_ns).encode())
+        self._last_ready = Ready(self.grant.round, self.name, self._published(), self._next_ns).encode()
+        self._ready_pub.put(self._last_ready)
 
     def _listened(self, key: str) -> bool:
         if key not in self._listened_keys:
@@ -150,6 +171,7 @@ class SimClock(Clock):
         return self._take_grant()
 
     def _report(self, next_ns: int | None) -> None:
+        self.flush()
         with self._lock:
             if self.grant is not None and not self._observer:
                 self._next_ns = next_ns
@@ -161,7 +183,7 @@ class SimClock(Clock):
             warned = time.monotonic() + BARRIER_WARN_S
             while True:
                 if self._stop.is_set():
-                    return None
+                    break
                 if self._grants:
                     self._waiting_for = self._grants[0].expected  # before the check: no wake-up is lost
                     if not self._missing(self._grants[0].expected):
@@ -172,10 +194,14 @@ class SimClock(Clock):
                     waiting = self._grants[0]
                     self._log.warning("round %d waits for samples: %s", waiting.round, self._missing(waiting.expected))
                     warned = time.monotonic() + BARRIER_WARN_S
-            self.grant = self._grants.pop(0)
-            if self.grant.end:
-                self._stop.set()
-                return None
+            if not self._stop.is_set():
+                self.grant = self._grants.pop(0)
+                if self.grant.end:
+                    self._stop.set()
+        if self._stop.is_set():
+            with contextlib.suppress(zenoh.ZError):  # what was published last still goes out
+                self.flush()
+            return None
         for callback in self._on_round:
             callback()
         return self.grant

@@ -29,7 +29,7 @@ from hil.errors import ConfigError, RecordingError
 from hil.keys import DEFAULT_NS, TOPICS, Keys
 from hil.progress import ProgressBar
 from hil.recording import read_summary
-from hil.runtime import Alive, SeqPublisher, open_clock
+from hil.runtime import Alive, SeqPublisher, open_clock, publisher_matched, wait_for_listeners
 from hil.simtime import LOOKAHEAD_NS, SimClock
 from services.replay.plan import RawMessage, ReplayPlan
 
@@ -242,6 +242,9 @@ class _Recorded:
     def put(self, payload: bytes, sequence: int) -> None:
         self._publisher.put(payload, attachment=Attachment(sequence).to_bytes())
 
+    def matched(self) -> bool:
+        return publisher_matched(self._publisher)
+
 
 class _Numbered:
     """On the rmw_zenoh wire: the replay's own numbers, in rmw_zenoh's attachment."""
@@ -251,6 +254,9 @@ class _Numbered:
 
     def put(self, payload: bytes, sequence: int) -> None:
         self._publisher.put_raw(payload)
+
+    def matched(self) -> bool:
+        return self._publisher.matched()
 
 
 def prepare(config: ReplayConfig, bus: BusConfig) -> Component:
@@ -297,6 +303,7 @@ def prepare(config: ReplayConfig, bus: BusConfig) -> Component:
         messages = _read_ahead(_messages(config.recording, selected), stop)
         _alive = Alive(session, bus, Keys(bus.ns).alive(name))  # once ready
         log.info("replaying %s: %d keys at rate %g", config.recording, len(publishers), plan.rate)
+        wait_for_listeners(publishers.values(), stop)  # its first messages reach those already listening
         progress = ProgressBar("replay", total_s, config.progress)
         count, lateness = 0, array.array("d")
         while True:
