@@ -361,6 +361,7 @@ def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
 
 _ATTACHMENT = struct.Struct("<qq")
 _TIMED_ATTACHMENT = struct.Struct("<qqq")
+_TIME = struct.Struct("<q")  # the timed attachment's third field
 
 
 @dataclass(frozen=True, slots=True)
@@ -382,9 +383,22 @@ class Attachment:
     `seq` is its sequence number, `time_ns` its source timestamp, and no command is acknowledged)."""
 
     def to_bytes(self) -> bytes:
-        if self.time_ns is None:
-            return _ATTACHMENT.pack(self.seq, self.command_seq)
-        return _TIMED_ATTACHMENT.pack(self.seq, self.command_seq, self.time_ns)
+        return self.pack(self.seq, self.command_seq, self.time_ns)
+
+    @staticmethod
+    def pack(seq: int, command_seq: int = -1, time_ns: int | None = None) -> bytes:
+        """`Attachment(seq, command_seq, time_ns).to_bytes()` without the object, for every sample put."""
+        if time_ns is None:
+            return _ATTACHMENT.pack(seq, command_seq)
+        return _TIMED_ATTACHMENT.pack(seq, command_seq, time_ns)
+
+    @staticmethod
+    def time_of(data: bytes | None) -> int | None:
+        """`from_bytes(data).time_ns` without the object, for every sample taken in."""
+        if data is not None and len(data) == _TIMED_ATTACHMENT.size:
+            return int(_TIME.unpack_from(data, 16)[0])
+        att = Attachment.from_bytes(data)
+        return None if att is None else att.time_ns
 
     @classmethod
     def from_bytes(cls, data: bytes | None) -> Attachment | None:

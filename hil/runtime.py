@@ -181,7 +181,7 @@ class SeqPublisher:
         """Publish `payload`; in virtual time stamped as published at `at_ns` (default: now)."""
         at = None if self._clock is None else (self._clock.now_ns() if at_ns is None else at_ns)
         if self._gid is None:
-            attachment = Attachment(self.seq, command_seq, at).to_bytes()
+            attachment = Attachment.pack(self.seq, command_seq, at)
         else:  # rmw_zenoh counts from 1; the source timestamp is the publish time (virtual, in virtual time)
             stamp = at if at is not None else (at_ns if at_ns is not None else time.time_ns())
             attachment = rmw.RmwAttachment(self.seq + 1, stamp, self._gid).to_bytes()

@@ -272,8 +272,7 @@ class VirtualNewest(Newest):
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         payload, attachment = payload_of(sample)
-        att = Attachment.from_bytes(attachment)
-        published = att.time_ns if att is not None and att.time_ns is not None else 0
+        published = Attachment.time_of(attachment) or 0
         due = max(header_stamp_ns(payload) or 0, published + self._sim.delay_ns)
         self._held.append((self._count, due, payload, attachment))
         self._count += 1
