@@ -36,9 +36,9 @@ class SimClock(Clock):
     Its subscriptions note each sample with `received(key)`; its publishers are counted through
     `track`, and hand it their samples (`defer`) to put together just before it next counts them. A
     sample's time is the virtual time it carries, not when it goes out: put one by one, each woke
-    Zenoh's sending thread, which on a loaded machine took the CPU from the loop (the 30 s rectangle,
-    composed: 10% more wall time, 40% more system time). With `observer`, it takes grants but reports
-    nothing (the recorder: the loop never waits for it).
+    Zenoh's sending thread, which on a loaded machine took the CPU from the loop (docs/performance.md
+    has the figures). With `observer`, it takes grants but reports nothing (the recorder: the loop
+    never waits for it).
     """
 
     virtual = True
