@@ -576,6 +576,7 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
                 until = run_turn(sim, turn)
                 sim.give_turn(until)  # which publishes what `soon` held: the truth and TF, read by no one in the loop
                 run_ahead(until)
+                sim.flush()  # what it ran ahead goes out while the controller computes
 
         def hosted_turn(turn: Turn) -> Turn | None:
             """The same, on the controller's thread: the turn is handed over and back by a call."""
