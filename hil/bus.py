@@ -361,7 +361,6 @@ def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
 
 _ATTACHMENT = struct.Struct("<qq")
 _TIMED_ATTACHMENT = struct.Struct("<qqq")
-_TIME = struct.Struct("<q")  # the timed attachment's third field
 
 
 @dataclass(frozen=True, slots=True)
@@ -396,7 +395,7 @@ class Attachment:
     def time_of(data: bytes | None) -> int | None:
         """`from_bytes(data).time_ns` without the object, for every sample taken in."""
         if data is not None and len(data) == _TIMED_ATTACHMENT.size:
-            return int(_TIME.unpack_from(data, 16)[0])
+            return int(_TIMED_ATTACHMENT.unpack(data)[2])
         att = Attachment.from_bytes(data)
         return None if att is None else att.time_ns
 

@@ -154,16 +154,24 @@ class LimitPull:
             if not (math.isfinite(value) and 0.0 <= value <= high):
                 raise ConfigError(name, f"must be within [0, {high}], got {value}")
 
-    def active(self, arm: ArmSpec, theta: Vector) -> bool:
-        """Whether `step` would move anything: the pull is on and a joint is within its margin."""
-        return self.gain > 0 and bool(joint_limit_pull(arm, theta, self.margin_rad).any())
+    def pull(self, arm: ArmSpec, theta: Vector) -> Vector | None:
+        """The pull out of the margins (`joint_limit_pull`); None when it is off or no joint is in a margin,
+        so that a caller need not build the Jacobian `along` takes."""
+        if self.gain == 0:
+            return None
+        pull = joint_limit_pull(arm, theta, self.margin_rad)
+        return pull if pull.any() else None
+
+    def along(self, pull: Vector, J: npt.NDArray[np.float64], J_plus: npt.NDArray[np.float64]) -> Vector:
+        """`pull`, in the null space of the task (I - J^+ J), times the gain."""
+        null = np.eye(pull.size) - J_plus @ J
+        return np.asarray(self.gain * (null @ pull), dtype=np.float64)
 
     def step(self, arm: ArmSpec, theta: Vector, J: npt.NDArray[np.float64], J_plus: npt.NDArray[np.float64]) -> Vector:
         """The null-space motion (I - J^+ J) gain pull."""
         if self.gain == 0:
             return np.zeros(arm.dof)
-        null = np.eye(arm.dof) - J_plus @ J
-        return np.asarray(self.gain * (null @ joint_limit_pull(arm, theta, self.margin_rad)), dtype=np.float64)
+        return self.along(joint_limit_pull(arm, theta, self.margin_rad), J, J_plus)
 
 
 def joint_limit_pull(arm: ArmSpec, theta: Vector, margin_rad: float) -> Vector:

@@ -190,9 +190,9 @@ class BaornnSecant:
             theta, r, self._theta, self.m = probe, r_probe, probe, m
         B, D = np.array(self.directions).T, np.array(self.images).T
         dtheta = self._solve(B, D, r, theta)
-        if p.limits.active(arm, theta):  # Remark 2's joint-limit margin, in the estimated null space
+        if (pull := p.limits.pull(arm, theta)) is not None:  # Remark 2's margin, in the estimated null space
             J = D @ np.linalg.pinv(B)
-            dtheta = dtheta + p.limits.step(arm, theta, J, np.linalg.pinv(J))
+            dtheta = dtheta + p.limits.along(pull, J, np.linalg.pinv(J))
         target = P(theta + trust_region(dtheta, p.max_step_rad))
         m = yield target
         motions += 1
