@@ -57,6 +57,8 @@ def scale_with(
         if not composed:
             for arm in names:
                 c.start(f"{arm}-trajectory", "trajectory", f"{NS}/{arm}", "--scenario", "circle")
+        for arm in names:  # a trajectory still starting when the window opens would leave its arm idle in it
+            c.wait_alive(session, f"{NS}/{arm}", ["trajectory"])
         time.sleep(1.0)  # every loop running
         window = (time.time_ns(), time.time_ns() + round(options.scale_s * 1e9))
         pids = {name: child.process.pid for name, child in c.run.children.items()}
