@@ -21,7 +21,9 @@ __all__ = [
     "MsgType",
     "codec",
     "header_stamp_ns",
+    "jazzy_typestore",
     "msgdef",
+    "store_of",
     "typestore",
     "with_header_stamp",
 ]
@@ -46,13 +48,33 @@ class MsgType:
 
 @functools.cache
 def typestore() -> Typestore:
-    """ROS 2 Jazzy's standard types plus the project's `hil_msgs`."""
+    """The types the bus carries, from their `.msg` files (`schemas`): the ROS 2 Jazzy standard ones
+    the services send and the project's `hil_msgs`. Loading rosbags' whole Jazzy store instead would
+    cost every process about 0.2 s of CPU at start; `store_of` falls back to it for any other type."""
+    store = get_typestore(Stores.EMPTY)
+    store.register(_project_types())
+    return store
+
+
+@functools.cache
+def jazzy_typestore() -> Typestore:
+    """Every ROS 2 Jazzy type rosbags knows, plus the project's `hil_msgs`: for recordings of other systems."""
     store = get_typestore(Stores.ROS2_JAZZY)
+    store.register({name: spec for name, spec in _project_types().items() if name.startswith("hil_msgs/")})
+    return store
+
+
+def store_of(typename: str) -> Typestore:
+    """The store to encode, decode or describe `typename` with: `typestore()` if it holds the type."""
+    store = typestore()
+    return store if typename in store.fielddefs else jazzy_typestore()
+
+
+def _project_types() -> dict[str, Any]:
     types: dict[str, Any] = {}
     for name, text in msg_files().items():
         types.update(get_types_from_msg(text, name))
-    store.register(types)
-    return store
+    return types
 
 
 class Codec:
@@ -60,7 +82,7 @@ class Codec:
 
     def __init__(self, typename: str) -> None:
         self.typename = typename
-        self._store = typestore()
+        self._store = store_of(typename)
         self.cls: Any = self._store.types[typename]
 
     def encode(self, msg: object) -> bytes:
@@ -82,7 +104,7 @@ def codec(typename: str) -> Codec:
 @functools.cache
 def msgdef(typename: str) -> str:
     """The concatenated ROS 2 definition of `typename`, as an MCAP `ros2msg` schema holds it."""
-    text, _ = typestore().generate_msgdef(typename, ros_version=2)
+    text, _ = store_of(typename).generate_msgdef(typename, ros_version=2)
     return text
 
 

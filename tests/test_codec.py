@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 from mcap.records import Schema
 from mcap_ros2.decoder import DecoderFactory
+from rosbags.typesys import Stores, get_typestore
 from zenoh import ZBytes
 from zenoh.ext import Int64, z_deserialize, z_serialize
 
 from hil.bus import Attachment
-from hil.codec import FixedLayout, MsgType, codec, msgdef
+from hil.codec import FixedLayout, MsgType, codec, jazzy_typestore, msgdef, store_of, typestore
 from hil.errors import DecodeError, MessageError
 from hil.keys import TOPICS
 from hil.messages import (
@@ -29,6 +30,7 @@ from hil.messages import (
     read_pose,
     stamp_ns,
 )
+from schemas import msg_files
 
 
 def ros2_decoder(typename: str):  # type: ignore[no-untyped-def]
@@ -53,6 +55,22 @@ def test_pose_round_trips_and_an_independent_decoder_reads_it() -> None:
 @pytest.mark.parametrize("typename", sorted({t.typename for t in TOPICS}))
 def test_every_contract_type_has_a_schema_the_ros2_decoder_accepts(typename: str) -> None:
     assert ros2_decoder(typename) is not None
+
+
+def test_the_bus_types_are_rosbags_own_jazzy_types_loaded_from_their_msg_files() -> None:
+    """The store every process starts with holds only the bus's types (schemas/ros2_jazzy/, written by
+    scripts/ros2-msgs): each field, constant, schema text and RIHS01 hash as rosbags' Jazzy store has it."""
+    small, full = typestore(), jazzy_typestore()
+    empty = set(get_typestore(Stores.EMPTY).fielddefs)  # rosbags' own: builtin_interfaces' Time and Duration
+    assert set(small.fielddefs) == empty | set(msg_files()) and {t.typename for t in TOPICS} <= set(small.fielddefs)
+    for name in small.fielddefs:
+        assert small.fielddefs[name] == full.fielddefs[name], name
+        assert small.generate_msgdef(name, ros_version=2) == full.generate_msgdef(name, ros_version=2), name
+        assert small.hash_rihs01(name) == full.hash_rihs01(name), name
+    assert store_of(MsgType.JOINT_STATE) is small
+    assert store_of("std_msgs/msg/Int64") is full and "std_msgs/msg/Int64" not in small.fielddefs
+    other = codec("std_msgs/msg/Int64")  # a type of another system's recording still decodes
+    assert other.decode(other.encode(full.types["std_msgs/msg/Int64"](data=-7))).data == -7
 
 
 def test_fault_codes_are_the_constants_of_fault_msg() -> None:

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Final
 
-from hil.codec import MsgType, typestore
+from hil.codec import MsgType, store_of
 from hil.errors import ConfigError
 from hil.keys import SERVICE_ROLES, Role
 
@@ -111,7 +111,7 @@ def ros_type_name(dds: str) -> str | None:
 @functools.cache
 def type_hash(typename: str) -> str:
     """RIHS01 hash of `typename`'s ROS 2 Jazzy definition (rosbags computes it)."""
-    return str(typestore().hash_rihs01(typename))
+    return str(store_of(typename).hash_rihs01(typename))
 
 
 def mangle(name: str) -> str:

@@ -10,7 +10,7 @@ from mcap.writer import CompressionType, Writer
 
 import hil
 from hil.channels import MESSAGE_ENCODING, SCHEMA_ENCODING, channel_spec
-from hil.codec import header_stamp_ns, typestore
+from hil.codec import header_stamp_ns, store_of
 from hil.keys import TOPICS, Keys
 
 __all__ = ["RECORDED_METADATA", "KeyStats", "McapSink"]
@@ -25,7 +25,7 @@ a quarter of a second of one arm at full rate."""
 
 def _has_header(typename: str) -> bool:
     """Whether the type's first field is a std_msgs/Header, so its stamp opens the CDR payload."""
-    _, fields = typestore().fielddefs[typename]
+    _, fields = store_of(typename).fielddefs[typename]
     return bool(fields) and fields[0][1][1] == "std_msgs/msg/Header"
 
 
