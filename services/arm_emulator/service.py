@@ -479,6 +479,8 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
         def publish_tf(now: int, q: Vector) -> None:
             pub_tf.put(tf_message(now, links, nominal.link_poses(q)), -1, now)
 
+        previous_tick: list[Vector | None] = [None]  # the joint positions the last tick published
+
         def run_due(now: int) -> int:
             """Everything due at `now`; the next time something is."""
             nonlocal t_tick, t_tf, t_description, t_state
@@ -487,9 +489,12 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
                 sample(now)
                 pacer.ran(t_tick, now)
                 q = motion.position(now)
-                if state_file is not None and now >= t_state:  # a state it has published: where it was
-                    hold_position(state_file, q)
+                if state_file is not None and now >= t_state and previous_tick[0] is not None:
+                    # where it was: the state of the tick before, whose sample has left; this tick's may
+                    # still be in Zenoh's queue when a kill -9 comes, and then no one ever received it
+                    hold_position(state_file, previous_tick[0])
                     t_state = now + STATE_PERIOD_NS
+                previous_tick[0] = q
                 if tf_period and now >= t_tf:
                     clock.soon(functools.partial(publish_tf, now, q))
                     t_tf = max(t_tf + tf_period, now)
