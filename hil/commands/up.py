@@ -4,11 +4,13 @@ summarised. The processes come from `hil.commands.launch`; `hil.commands.supervi
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
 import os
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -342,7 +344,8 @@ def _run_virtual(processes: Run, progress: Progress, duration_s: float, stop: th
             if child.process.poll() not in (None, 0):
                 raise ServiceDiedError(child)
         progress.show(time.monotonic() - started, duration_s, virtual=True)
-        stop.wait(0.1)
+        with contextlib.suppress(subprocess.TimeoutExpired):  # back as soon as time has ended
+            clock.process.wait(0.1)
     progress.show(time.monotonic() - started, duration_s, final=True, virtual=True)
     if clock.process.poll() is None:
         return 130
@@ -356,8 +359,9 @@ def _run_virtual(processes: Run, progress: Progress, duration_s: float, stop: th
     deadline = time.monotonic() + LEAVE_TIMEOUT_S
     for name in ("recorder", *SIM_PARTICIPANTS):
         child = processes.child(name)
-        while child.process.poll() is None and time.monotonic() < deadline and not stop.wait(0.05):
-            pass
+        while child.process.poll() is None and time.monotonic() < deadline and not stop.is_set():
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                child.process.wait(0.05)
         if child.process.poll() not in (None, 0):
             raise ServiceDiedError(child)
     return 130 if stop.is_set() else 0

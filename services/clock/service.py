@@ -23,6 +23,8 @@ __all__ = ["ClockConfig", "add_arguments", "config_from_args", "prepare"]
 NAME = "clock"
 RESEND_S = 1.0
 """A round that no one answers within this much real time is granted again (a sample lost at start-up)."""
+LEAVE_S = 5.0
+"""Once time has ended, how long the clock waits at most for everyone to leave before it closes its session."""
 SETTLE_S = 0.3
 """Wait after the last participant joins, so the bus knows every subscription before the first sample."""
 
@@ -141,8 +143,7 @@ def prepare(config: ClockConfig, bus: BusConfig) -> Component:
         with lock:
             send(schedule.first({keys.clock: last.clock_samples}))
         log.info("granting virtual time%s", f" for {config.duration_s:g} s" if until else "")
-        while not stop.is_set() and not ended.is_set():
-            stop.wait(0.1)
+        while not stop.is_set() and not ended.wait(0.1):
             with lock:  # a round no one answers is asked again (a sample lost while the bus settled)
                 if last.grant is not None and time.monotonic() - last.sent_at > RESEND_S:
                     pub_grant.put(last.grant.encode())
@@ -154,7 +155,7 @@ def prepare(config: ClockConfig, bus: BusConfig) -> Component:
             "granted %.3f s of virtual time in %.3f s (%.2f x real time), %d rounds",
             virtual, elapsed, virtual / elapsed if elapsed > 0 else math.inf, schedule.round,
         )  # fmt: skip
-        stop.wait(0.3)  # the last grant reaches everyone before the session closes
+        _wait_for_everyone_to_leave(session, bus.ns, config, stop)  # the last grant reached them all
         return 0
 
     return run
@@ -174,6 +175,18 @@ def _wait_for_participants(session: zenoh.Session, ns: str, config: ClockConfig,
             missing = sorted(p for p in names if participant_key(ns, p) not in joined)
             raise HilError(f"participants did not join within {config.join_timeout_s:.0f} s: {', '.join(missing)}")
         stop.wait(0.05)
+
+
+def _wait_for_everyone_to_leave(session: zenoh.Session, ns: str, config: ClockConfig, stop: threading.Event) -> None:
+    """Until no participant's or observer's token is left on the bus, at most `LEAVE_S`: each leaves
+    once it has the last grant, so the session may then close without losing it."""
+    deadline = time.monotonic() + LEAVE_S
+    wanted = {participant_key(ns, p) for p in config.participants + config.observers}
+    while not stop.is_set() and time.monotonic() < deadline:
+        replies = session.liveliness().get(participant_key(ns, "*"), timeout=0.5)
+        if not wanted & {str(r.ok.key_expr) for r in replies if r.ok}:
+            return
+        stop.wait(0.02)
 
 
 def _clock_payload(sec: int, nanosec: int) -> bytes:
