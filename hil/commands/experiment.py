@@ -69,7 +69,7 @@ class Cell:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from services.arm_emulator.profile import PROFILES
-    from services.controller.registry import CONTROLLERS
+    from services.controller.names import CONTROLLERS
 
     parser.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated (default: all)")
     parser.add_argument("--scenarios", default="rectangle,circle", help="comma-separated rectangle, circle, FILE.csv")
@@ -258,7 +258,7 @@ def run(args: argparse.Namespace) -> int:
         )  # fmt: skip
     from hil.commands.launch import compose_groups
     from services.arm_emulator.profile import load_profile
-    from services.controller.registry import CONTROLLERS
+    from services.controller.names import CONTROLLERS
     from services.trajectory.paths import load_scenario
 
     compose = args.compose or (("all" if args.jobs > 1 else "controller+emulator") if args.clock == "sim" else "none")

@@ -17,7 +17,7 @@ from hil.bus import (
 from hil.container import SEPARATOR, prefixed
 from hil.errors import ConfigError
 from hil.keys import DEFAULT_NS
-from services.controller.registry import DEFAULT_CONTROLLER
+from services.controller.names import DEFAULT_CONTROLLER
 
 __all__ = [
     "COMPOSABLE",

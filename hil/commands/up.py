@@ -55,7 +55,7 @@ from hil.simtime import SIM_EPOCH_NS
 from hil.summary import RunSummary, summarize
 from services.arm_emulator.profile import PROFILES, load_profile
 from services.controller.matching import MATCHING
-from services.controller.registry import CONTROLLERS, DEFAULT_CONTROLLER, ControllerSettings
+from services.controller.names import CONTROLLERS, DEFAULT_CONTROLLER
 from services.recorder.segments import join
 from services.recorder.service import STANDBY, RecorderConfig, resolve_output
 from services.recorder.sink import RECORDED_METADATA, KeyStats
@@ -381,6 +381,8 @@ def run(args: argparse.Namespace) -> int:
     if args.arm == "emulator":
         load_profile(args.profile, args.config)  # refuse a bad profile before starting anything
     if args.controller_config:
+        from services.controller.registry import ControllerSettings  # the controllers, only to check these
+
         override(ControllerSettings(), read_settings(args.controller_config))  # and bad hyper-parameters
     inject_state, inject_commands = injection.from_args(args)  # and bad fault specifications
     if args.require_realtime and (inject_state.active or inject_commands.active):
@@ -482,7 +484,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         processes.start("router")
         # the rest load beside it, and each joins the bus at its turn below
-        processes.prestart(["recorder", *(SIM_PARTICIPANTS if virtual else _arm_side(plan))])
+        processes.prestart(["recorder", *((*SIM_PARTICIPANTS, "clock") if virtual else _arm_side(plan))])
         wait_for_router(plan.router_listen, processes, stop)
         with open_session(bus) as session:
             check_namespace_free(session, keys, plan)

@@ -12,13 +12,15 @@ from collections.abc import Sequence
 from typing import Final, Protocol
 
 import numpy as np
+import numpy.typing as npt
 
 from hil.bus import Attachment
 from hil.clock import Clock, RealClock
 from hil.codec import MsgType, codec, header_stamp_ns
 from hil.errors import DecodeError, MessageError
 from hil.messages import joint_positions
-from services.controller.interface import Vector
+
+Vector = npt.NDArray[np.float64]
 
 __all__ = ["MATCHING", "AckMatcher", "Matcher", "SettleMatcher"]
 

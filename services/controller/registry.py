@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Final
 
 import numpy as np
 
@@ -14,15 +13,11 @@ from hil.robot import ArmSpec, read_urdf
 from services.controller.baornn import Baornn, BaornnParams
 from services.controller.interface import Controller
 from services.controller.jacobian import Broyden, BroydenParams, ResolvedRate, ResolvedRateParams
+from services.controller.names import CONTROLLERS, DEFAULT_CONTROLLER, MODEL_FREE
 from services.controller.secant import BaornnSecant, SecantParams
 from services.controller.twin import BaornnTwin, TwinParams
 
 __all__ = ["CONTROLLERS", "DEFAULT_CONTROLLER", "MODEL_FREE", "ControllerSettings", "make_controller"]
-
-CONTROLLERS: Final = ("baornn", "baornn-secant", "baornn-twin", "pinv", "dls", "broyden")
-MODEL_FREE: Final = frozenset({"baornn", "baornn-secant", "broyden"})
-"""Controllers that use no kinematic model: joint names and limits only, and the measured pose."""
-DEFAULT_CONTROLLER: Final = "baornn-secant"
 
 
 @dataclass(frozen=True)

@@ -36,7 +36,7 @@ from hil.commands.bench.view import view_cost
 from hil.errors import ConfigError
 from hil.runtime import stop_on_signals
 from services.arm_emulator.profile import PROFILES
-from services.controller.registry import CONTROLLERS, DEFAULT_CONTROLLER
+from services.controller.names import CONTROLLERS, DEFAULT_CONTROLLER
 
 __all__ = ["ROWS", "add_arguments", "measure", "run", "table"]
 

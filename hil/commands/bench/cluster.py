@@ -27,7 +27,7 @@ from hil.errors import HilError
 from hil.keys import Keys
 from hil.lifetime import spawn
 from hil.messages import pose_stamped
-from services.controller.registry import DEFAULT_CONTROLLER
+from services.controller.names import DEFAULT_CONTROLLER
 
 __all__ = [
     "BenchInterruptedError",

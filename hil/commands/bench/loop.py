@@ -38,7 +38,7 @@ from hil.keys import Keys
 from hil.messages import joint_state_layout
 from hil.robot import ArmSpec, read_urdf
 from hil.runtime import SeqPublisher
-from services.controller.registry import CONTROLLERS
+from services.controller.names import CONTROLLERS
 
 __all__ = [
     "baornn_steps",
