@@ -19,7 +19,7 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from hil.bus import BusConfig, zenoh_config
+from hil.bus import BusConfig, open_session, zenoh_config
 from hil.commands.launch import Plan
 from hil.commands.supervisor import RestartPolicy, Run
 from hil.errors import HilError
@@ -30,7 +30,7 @@ from hil.runtime import DUMP_SIGNAL
 from hil.summary import tracked_path
 from services.recorder.sink import RECORDED_METADATA, KeyStats
 from services.trajectory.paths import circle
-from tests.conftest import Processes, free_port, hil_command, pids_of, scaled, wait_alive
+from tests.conftest import Processes, free_port, hil_command, pids_of, scaled, wait_alive, wait_for_port
 
 UNREACHABLE = ["--connect", "tcp/127.0.0.1:9", "--connect-timeout", "0.2"]
 
@@ -233,24 +233,34 @@ def _missing_runs(record: Path, key: str) -> list[tuple[int, int]]:
 
 def test_every_service_exits_within_a_second_of_sigterm(tmp_path: Path) -> None:
     run = Run(Plan(), tmp_path)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
     bus = ["--connect", endpoint]
+    keys = Keys()
     try:
         run.start("router", ["router", "--listen", endpoint])
-        for name, argv in {
-            "recorder": ["recorder", *bus, "--out", str(tmp_path / "run.mcap")],
-            "emulator": ["emulator", *bus],
-            "controller": ["controller", *bus],
-            "trajectory": ["trajectory", *bus],
-        }.items():
-            time.sleep(0.5)
-            run.start(name, argv)
-        time.sleep(4.0)  # every loop running: the controller steps, the recorder writes
+        wait_for_port(port)
+        with open_session(BusConfig(connect=(endpoint,))) as session:
+            steps = session.declare_subscriber(keys.status, zenoh.handlers.RingChannel(1))
+            for name, argv in {
+                "recorder": ["recorder", *bus, "--out", str(tmp_path / "run.mcap")],
+                "emulator": ["emulator", *bus],
+                "controller": ["controller", *bus],
+                "trajectory": ["trajectory", *bus],
+            }.items():
+                run.start(name, argv)
+                wait_alive(session, keys.alive(name))
+            deadline = time.monotonic() + scaled(30)
+            while steps.try_recv() is None:  # every loop running: the controller steps, the recorder writes
+                assert time.monotonic() < deadline, "the controller made no step"
+                time.sleep(0.05)
         for child in run.children.values():  # asked where it is, each writes its threads' stacks and goes on
             os.killpg(child.process.pid, DUMP_SIGNAL)
-        time.sleep(0.5)
         for child in run.children.values():
-            assert "(most recent call first)" in child.log_path.read_text(errors="replace"), child.name
+            deadline = time.monotonic() + scaled(10)
+            while "(most recent call first)" not in child.log_path.read_text(errors="replace"):
+                assert time.monotonic() < deadline, child.name
+                time.sleep(0.05)
         for name in ("trajectory", "controller", "emulator", "recorder", "router"):
             process = run.children[name].process
             assert process.poll() is None, f"{name} died: {run.children[name].last_log_line()}"
