@@ -13,6 +13,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
 from hil.errors import DecodeError
+from hil.msgtypes import MsgType
 from schemas import msg_files
 
 __all__ = [
@@ -31,19 +32,6 @@ __all__ = [
 
 _STAMP = struct.Struct("<iI")
 _CDR_LE: Final = b"\x00\x01"
-
-
-class MsgType:
-    """ROS 2 names of the types that cross the bus."""
-
-    POSE_STAMPED: Final = "geometry_msgs/msg/PoseStamped"
-    JOINT_STATE: Final = "sensor_msgs/msg/JointState"
-    STRING: Final = "std_msgs/msg/String"
-    CONTROLLER_STATUS: Final = "hil_msgs/msg/ControllerStatus"
-    FAULT: Final = "hil_msgs/msg/Fault"
-    TF: Final = "tf2_msgs/msg/TFMessage"
-    CLOCK: Final = "rosgraph_msgs/msg/Clock"
-    DIAGNOSTICS: Final = "diagnostic_msgs/msg/DiagnosticArray"
 
 
 @functools.cache

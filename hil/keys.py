@@ -12,8 +12,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Final
 
-from hil.codec import MsgType
 from hil.errors import ConfigError
+from hil.msgtypes import MsgType
 
 if TYPE_CHECKING:
     from hil.rmw import RosNames

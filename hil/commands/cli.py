@@ -121,7 +121,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace, members_args: dict[str, argparse.Namespace] | None = None) -> int:
     """Run the parsed command: a command module's `run(args)`, or the components of a container."""
-    from hil.runtime import setup_logging, stop_on_signals
+    from hil.process import setup_logging, stop_on_signals
 
     if args.command in COMMAND_MODULES:
         module: Any = importlib.import_module(f"hil.commands.{args.command}")

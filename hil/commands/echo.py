@@ -13,7 +13,7 @@ from typing import Final
 import zenoh
 
 from hil.bus import BusConfig, add_bus_arguments, bus_config_from_args, open_session
-from hil.runtime import setup_logging, stop_on_signals
+from hil.process import setup_logging, stop_on_signals
 
 __all__ = ["NAME", "add_arguments", "main", "ping_key", "pong_key", "run"]
 

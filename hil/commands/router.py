@@ -8,7 +8,7 @@ import threading
 from typing import Final
 
 from hil.bus import BusConfig, add_bus_arguments, bus_config_from_args, open_session
-from hil.runtime import Alive, setup_logging, stop_on_signals
+from hil.process import Alive, setup_logging, stop_on_signals
 
 __all__ = ["NAME", "add_arguments", "main", "run"]
 

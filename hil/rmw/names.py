@@ -9,9 +9,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Final
 
-from hil.codec import MsgType, store_of
 from hil.errors import ConfigError
 from hil.keys import SERVICE_ROLES, Role
+from hil.msgtypes import MsgType
 
 __all__ = [
     "ADMIN_SPACE",
@@ -111,6 +111,8 @@ def ros_type_name(dds: str) -> str | None:
 @functools.cache
 def type_hash(typename: str) -> str:
     """RIHS01 hash of `typename`'s ROS 2 Jazzy definition (rosbags computes it)."""
+    from hil.codec import store_of  # rosbags and numpy only where a type is hashed, not in every process
+
     return str(store_of(typename).hash_rihs01(typename))
 
 
