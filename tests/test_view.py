@@ -177,7 +177,14 @@ def test_the_live_view_serves_a_run_to_a_foxglove_client(tmp_path: Path) -> None
     assert f"live view for Foxglove on ws://127.0.0.1:{view_port}" in output
     summary = json.loads(record.with_suffix(".json").read_text())
     derived = [json.loads(payload) for _, payload in client.messages[tracking]]
-    assert len(derived) > 50 and all(d["pose"] == "hil/iiwa14/truth/ee_pose" for d in derived)
+    # the measured pose until the true one comes (the emulator publishes the truth once its thread is
+    # idle: later than the measured pose on a busy machine), then the truth and nothing else
+    sources = [d["pose"] for d in derived]
+    truth_from = sources.index("hil/iiwa14/truth/ee_pose")
+    assert set(sources[:truth_from]) <= {"hil/iiwa14/state/ee_pose"}, sources
+    assert set(sources[truth_from:]) == {"hil/iiwa14/truth/ee_pose"}, sources
+    derived = derived[truth_from:]
+    assert len(derived) > 50
     keys = Keys()
     recorded = read_by_key(record, [keys.reference_pose, keys.truth_ee_pose])
     path = tracked_path(recorded, keys.reference_pose, keys.truth_ee_pose)  # as the summary computes it
