@@ -248,7 +248,8 @@ def test_every_service_exits_within_a_second_of_sigterm(tmp_path: Path) -> None:
                 "controller": ["controller", *bus],
                 "trajectory": ["trajectory", *bus],
             }.items():
-                run.start(name, argv)
+                run.start(name, argv)  # they start side by side, and each waits for what it needs
+            for name in ("recorder", "emulator", "controller", "trajectory"):
                 wait_alive(session, keys.alive(name))
             deadline = time.monotonic() + scaled(30)
             while steps.try_recv() is None:  # every loop running: the controller steps, the recorder writes
