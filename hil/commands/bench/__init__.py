@@ -147,9 +147,9 @@ def measure(options: BenchOptions, work: Path, stop: threading.Event, say: Calla
     )
     stage("(4) compute per step")
     results["compute_us_per_step"] = compute_per_step(options)
-    with cluster(work / "replay-logs", stop) as c, open_session(c.bus()) as session:
+    with cluster(work / "replay-logs", stop) as c:
         stage("(6) replay at rate 0")
-        replay = replay_rate(c, session, Path(steps["ideal"]["recording"]), stop)
+        replay = replay_rate(c, Path(steps["ideal"]["recording"]), stop)
     results["replay"] = replay
     results["replay_msgs_per_s"] = replay["msgs_per_s"]
     for composed, prefix in ((False, ""), (True, "composed_")):

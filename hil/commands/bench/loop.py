@@ -53,6 +53,9 @@ __all__ = [
 
 
 ROUND_TRIP_TIMEOUT_S: Final = 1.0
+ROUND_TRIP_TRIES: Final = 3
+"""A round trip with no answer is tried again, this often in all: the emulator refuses a command that
+came past its 50 ms expiry, as one does when the machine stalls between its stamp and its check."""
 
 
 def round_trips(
@@ -93,10 +96,15 @@ def round_trips(
         for i in range(warmup + n):
             got.clear()
             expected = i
-            t0 = time.perf_counter_ns()
-            send(i)
-            if not wait(ROUND_TRIP_TIMEOUT_S):
-                raise HilError(f"no answer on {answer_key} within {ROUND_TRIP_TIMEOUT_S:.0f} s")
+            for _ in range(ROUND_TRIP_TRIES):  # one a stalled machine made stale is refused: sent again
+                t0 = time.perf_counter_ns()
+                send(i)
+                if wait(ROUND_TRIP_TIMEOUT_S):
+                    break
+            else:
+                raise HilError(
+                    f"no answer on {answer_key} within {ROUND_TRIP_TIMEOUT_S:.0f} s, {ROUND_TRIP_TRIES} times"
+                )
             if i >= warmup:
                 times.append((time.perf_counter_ns() - t0) * 1e-3)
     finally:
@@ -186,7 +194,7 @@ def _command_round_trips(
     home, moved = np.zeros(arm.dof), np.full(arm.dof, 0.01)
 
     def send(i: int) -> None:
-        command.put_raw(layout.encode(time.time_ns(), moved if i % 2 else home), command_seq=command.seq)
+        command.put_raw(layout.encode(time.time_ns(), moved if i % 2 else home), command_seq=i)
 
     def acknowledges(sample: zenoh.Sample, i: int) -> bool:
         raw = sample.attachment

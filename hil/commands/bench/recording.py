@@ -4,6 +4,7 @@ at rate 0."""
 from __future__ import annotations
 
 import io
+import subprocess
 import threading
 import time
 from pathlib import Path
@@ -11,8 +12,9 @@ from typing import Any, Final
 
 import zenoh
 
+from hil.bus import BusConfig, open_session
 from hil.codec import MsgType
-from hil.commands.bench.cluster import IN_FLIGHT_S, NS, BenchInterruptedError, Cluster, pose_payload
+from hil.commands.bench.cluster import IN_FLIGHT_S, NS, BenchInterruptedError, Cluster, free_endpoint, pose_payload
 from hil.errors import HilError
 from hil.recording import message_counts, metadata
 from hil.runtime import SeqPublisher
@@ -93,16 +95,30 @@ def raw_writer_rate(messages: int) -> float:
     return messages / (time.perf_counter() - t0)
 
 
-def replay_rate(c: Cluster, session: zenoh.Session, recording: Path, stop: threading.Event) -> dict[str, Any]:
-    """(6) `hil replay --rate 0` of a whole run's recording, counted by a subscriber on the bus."""
+def replay_rate(c: Cluster, recording: Path, stop: threading.Event) -> dict[str, Any]:
+    """(6) `hil replay --rate 0` of a whole run's recording, counted by a subscriber on the bus.
+
+    The replay connects to the counting session as well as to the router, so their direct link is
+    there from its start: a replay at rate 0 publishes from its first millisecond, and samples in flight
+    while Zenoh moves a new peer's route from the router to a direct link can be lost (1 in about 20,000
+    here, twice), which is Zenoh's start-up and not the replay's rate."""
     ns = f"{NS}/replay"
     times: list[int] = []
 
     def count(sample: zenoh.Sample) -> None:
         times.append(time.perf_counter_ns())
 
-    _subscriber = session.declare_subscriber(f"{ns}/**", count)
-    replay = c.start("replay", "replay", ns, str(recording), "--rate", "0", "--no-progress")
+    listen = free_endpoint()
+    with open_session(BusConfig(ns=ns, connect=(c.endpoint,), listen=(listen,))) as session:
+        _subscriber = session.declare_subscriber(f"{ns}/**", count)
+        replay = c.start("replay", "replay", ns, str(recording), "--rate", "0", "--no-progress", "--connect", listen)
+        return _counted(replay, recording, times, stop)
+
+
+def _counted(
+    replay: subprocess.Popen[bytes], recording: Path, times: list[int], stop: threading.Event
+) -> dict[str, Any]:
+    """Once the replay has ended and its samples have come (or stopped coming): how many, how fast."""
     deadline = time.monotonic() + REPLAY_TIMEOUT_S
     while replay.poll() is None:
         if stop.wait(0.1):
@@ -113,6 +129,5 @@ def replay_rate(c: Cluster, session: zenoh.Session, recording: Path, stop: threa
     arrived = time.monotonic() + IN_FLIGHT_S * 10  # the last samples in flight, held up on a busy machine
     while len(times) < expected and time.monotonic() < arrived:
         time.sleep(0.01)
-    _subscriber.undeclare()  # type: ignore[no-untyped-call]
     span_s = (times[-1] - times[0]) * 1e-9 if len(times) > 1 else float("nan")
     return {"messages": expected, "received": len(times), "msgs_per_s": len(times) / span_s}
