@@ -23,8 +23,10 @@ __all__ = ["ClockConfig", "add_arguments", "config_from_args", "prepare"]
 NAME = "clock"
 RESEND_S = 1.0
 """A round that no one answers within this much real time is granted again (a sample lost at start-up)."""
-LEAVE_S = 5.0
-"""Once time has ended, how long the clock waits at most for everyone to leave before it closes its session."""
+LEAVE_S = 0.3
+"""Once time has ended, how long the clock waits at most for everyone to leave before it closes its session:
+the last grant's time to reach them. Participants in the clock's own container keep their tokens until
+it ends, and are waited for this long."""
 SETTLE_S = 0.3
 """Wait after the last participant joins, so the bus knows every subscription before the first sample."""
 
