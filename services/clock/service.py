@@ -184,8 +184,8 @@ def _wait_for_everyone_to_leave(session: zenoh.Session, ns: str, config: ClockCo
     once it has the last grant, so the session may then close without losing it."""
     deadline = time.monotonic() + LEAVE_S
     wanted = {participant_key(ns, p) for p in config.participants + config.observers}
-    while not stop.is_set() and time.monotonic() < deadline:
-        replies = session.liveliness().get(participant_key(ns, "*"), timeout=0.5)
+    while not stop.is_set() and (left := deadline - time.monotonic()) > 0:
+        replies = session.liveliness().get(participant_key(ns, "*"), timeout=left)  # within the bound too
         if not wanted & {str(r.ok.key_expr) for r in replies if r.ok}:
             return
         stop.wait(0.02)
