@@ -110,8 +110,7 @@ def test_a_service_started_ahead_joins_the_bus_only_at_its_turn(
 @pytest.mark.parametrize(
     "victims, standby",
     [
-        pytest.param(("controller", "trajectory"), False, id="controller+trajectory"),
-        pytest.param(("router", "emulator"), False, id="router+emulator"),
+        pytest.param(("controller", "trajectory", "router", "emulator"), False, id="every-service-but-the-recorder"),
         pytest.param(("recorder",), False, id="recorder"),
         pytest.param(("recorder",), True, id="recorder-with-standby"),
         pytest.param(("controller+emulator",), False, id="container-controller+emulator"),
@@ -122,7 +121,10 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(
 ) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     record, summary_path = tmp_path / "run.mcap", tmp_path / "run.json"
-    argv = ["up", "--profile", "ideal", "--scenario", "circle", "--duration", "14"]
+    # the kills 2 s apart from the first step on, and 8 s of the run after the last: a restart, from kill
+    # to tracking again, takes about 2 s on this machine
+    duration_s = 8 + 2 * len(victims)
+    argv = ["up", "--profile", "ideal", "--scenario", "circle", "--duration", str(duration_s)]
     argv += ["--recorder-standby"] if standby else []
     argv += [a for v in victims if "+" in v for a in ("--compose", v)]  # a container, killed as one
     killed = {name for victim in victims for name in victim.split("+")}
@@ -215,7 +217,7 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(
     # and the restarted controller tracked it again: the error of the last 2 s, by its median (one stall
     # of this machine's scheduler makes a spike, not a loss of track), is back under 10 mm
     tracked = tracked_path(recorded_path, keys.reference_pose, keys.truth_ee_pose)
-    assert tracked is not None and tracked.duration_s > 12.0
+    assert tracked is not None and tracked.duration_s > duration_s - 2.0
     last = tracked.error[tracked.t_s > tracked.duration_s - 2.0]
     print(
         f"killed {'+'.join(victims)}: error in the last 2 s, median {1e3 * float(np.median(last)):.2f} mm, "
