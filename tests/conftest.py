@@ -315,8 +315,24 @@ DURATION_S = "10"
 @pytest.fixture(scope="session")
 def pinv_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A real 10 s run, recorded, with its `hil up` summary beside it: `pinv` (whose error varies least
-    from run to run) on the rectangle, default profile."""
-    record = tmp_path_factory.mktemp("pinv_run") / "run.mcap"
+    from run to run) on the rectangle, default profile. Made once for all the workers of a run: the
+    first to need it makes it, the others wait for it and read the same files."""
+    shared = os.environ.get(SHARE_DIR_ENV)
+    if shared is None:  # a run without this suite's configuration: a recording of its own
+        return _record_pinv_run(tmp_path_factory.mktemp("pinv_run"))
+    folder = Path(shared) / "pinv_run"
+    with open(Path(shared) / "pinv_run.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (folder / "done").exists():  # none yet, or a worker's attempt that failed
+            shutil.rmtree(folder, ignore_errors=True)
+            folder.mkdir()
+            _record_pinv_run(folder)
+            (folder / "done").touch()
+    return folder / "run.mcap"
+
+
+def _record_pinv_run(folder: Path) -> Path:
+    record = folder / "run.mcap"
     result = subprocess.run(
         hil_command(
             "up", "--controller", "pinv", "--duration", DURATION_S, "--record", str(record),
