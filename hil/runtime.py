@@ -31,6 +31,7 @@ __all__ = [
     "FaultReporter",
     "HealthReporter",
     "Matchable",
+    "RemoteListeners",
     "SeqPublisher",
     "declare_alive",
     "open_clock",
@@ -134,6 +135,21 @@ def publisher_matched(publisher: zenoh.Publisher) -> bool:
 
 class Matchable(Protocol):
     def matched(self) -> bool: ...
+
+
+class RemoteListeners:
+    """Whether a session other than this one subscribes to one of `keys`: publishers that send nothing,
+    declared only to ask, for which this session's own subscribers do not count (`Locality.REMOTE`)."""
+
+    def __init__(self, session: zenoh.Session, keys: Iterable[str]) -> None:
+        self._pubs = [session.declare_publisher(k, allowed_destination=zenoh.Locality.REMOTE) for k in keys]
+
+    def matched(self) -> bool:
+        return any(publisher_matched(p) for p in self._pubs)
+
+    def close(self) -> None:
+        for pub in self._pubs:
+            pub.undeclare()  # type: ignore[no-untyped-call]
 
 
 def wait_for_listeners(

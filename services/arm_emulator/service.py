@@ -40,6 +40,7 @@ from hil.robot import ArmSpec, read_urdf
 from hil.runtime import (
     FaultReporter,
     HealthReporter,
+    RemoteListeners,
     SeqPublisher,
     declare_alive,
     open_clock,
@@ -349,8 +350,15 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
             sim.join()
         if sim is None and not hosted:
             # the first samples reach those already listening (in lockstep, nothing is sent before the first
-            # grant; hosted, the controller has subscribed before its thread first runs the arm)
+            # grant)
             wait_for_listeners([pub_joints, pub_pose], stop)
+        elif sim is None:
+            # hosted, the controller beside it listens already: the first samples wait for a listener
+            # elsewhere too (a recorder, a view), in another process or, for the truth, in this one.
+            # Else a restarted container's first state went to the controller alone
+            elsewhere = RemoteListeners(session, [pub_joints.key, pub_pose.key])
+            wait_for_listeners([elsewhere, pub_truth], stop)
+            elsewhere.close()
         started = clock.now_ns()
         if pub_tf_static is not None:  # the world -> base transform, latched
             pub_tf_static.put(tf_message(started, links[:1], nominal.link_poses(np.zeros(arm.dof))[:1]), -1, started)
