@@ -40,9 +40,13 @@ MESSAGE_DATA = 1
 class Client:
     """A Foxglove WebSocket client: the channels advertised, subscriptions, and the messages that came."""
 
-    def __init__(self, port: int, max_queue: int | None = 4096) -> None:
+    def __init__(self, port: int, max_queue: int | None = 4096, close_timeout_s: float = 10.0) -> None:
         self._connection = connect(
-            f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL], max_queue=max_queue, open_timeout=scaled(10)
+            f"ws://127.0.0.1:{port}",
+            subprotocols=[SUBPROTOCOL],
+            max_queue=max_queue,
+            open_timeout=scaled(10),
+            close_timeout=close_timeout_s,
         )
         self.ws: ClientConnection = self._connection.__enter__()
         assert self.ws.subprotocol == SUBPROTOCOL
@@ -209,19 +213,24 @@ def test_the_live_view_serves_a_run_to_a_foxglove_client(tmp_path: Path) -> None
 
 
 def _up(tmp_path: Path, name: str, *extra: str) -> dict[str, Any]:
-    return up_summary(tmp_path / f"{name}.mcap", "--controller", "pinv", "--duration", "10", *extra)
+    return up_summary(tmp_path / f"{name}.mcap", "--controller", "pinv", "--duration", "6", *extra)
 
 
 @pytest.mark.alone  # it compares the steps/s of two runs
 def test_a_stalled_client_costs_the_run_nothing(tmp_path: Path) -> None:
-    """A client that subscribes to everything and never reads, for a whole 10 s run: the server drops what
-    it cannot take, and the run records everything and steps as fast as without a view, within noise."""
+    """A client that subscribes to everything and never reads, for a whole 6 s run: the run records
+    everything and steps as fast as without a view, within noise. What the client does not read waits in
+    the kernel's socket buffers (the server's send queue grows by about 115 KB/s at the default rates,
+    up to 4 MB here: about 35 s), and then the server drops the oldest beyond its backlog; either way
+    nothing waits for the client."""
     view_port = free_port()
     stalled: list[Client] = []
 
     def stall() -> None:
         wait_for_port(view_port, timeout_s=60)
-        client = Client(view_port, max_queue=1)  # reads one frame ahead, then the socket is left unread
+        # it reads one frame ahead, then leaves the socket unread, so it never reads the server's close:
+        # closing it waits out its close timeout
+        client = Client(view_port, max_queue=1, close_timeout_s=0.5)
         client.wait_for_topics(_arm_topics("hil/iiwa14"))
         for topic in list(client.channels):
             client.subscribe(topic)
