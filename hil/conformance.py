@@ -521,15 +521,17 @@ class _Checker:
         after = endpoint.joint_samples(t_bad)
         rate_after = _rate([s for s, _, _ in after])[0]
         drift = float(np.max(np.abs(after[-1][1] - position))) if after else math.inf
+        # publishing on: a stopped or crashed arm gives no state. The floor is half the arm's idle rate, at
+        # most the contract's own (100 Hz): a machine busy beside a 1 kHz arm halved what it published in
+        # this 1 s window once (419 against 879 Hz), which is for state_rates and realtime to judge
+        floor_hz = min(0.5 * self.rate_j, MIN_SENSOR_RATE_HZ)
         self.add(
             "bad_commands",
-            # publishing on: half the rate at least; a stopped or crashed arm gives none, and one scheduling
-            # stall of a loaded machine within the 1 s window may cost a quarter (state_rates judges steadiness)
-            not missing and rate_after >= 0.5 * self.rate_j and drift <= self.tol,
+            not missing and rate_after >= floor_hz and drift <= self.tol,
             f"faults for {len(cases) - len(missing)}/{len(cases)}"
             + (f" (not one each: {', '.join(missing)})" if missing else "")
             + f"; still {rate_after:.0f} Hz, moved {drift:.1e} rad",
-            "one fault each, publishing on, holding the last valid configuration",
+            f"one fault each, publishing on (>= {floor_hz:.0f} Hz), holding the last valid configuration",
         )
 
     def stale_command(self) -> None:
