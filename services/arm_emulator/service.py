@@ -357,8 +357,10 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
             # elsewhere too (a recorder, a view), in another process or, for the truth, in this one.
             # Else a restarted container's first state went to the controller alone
             elsewhere = RemoteListeners(session, [pub_joints.key, pub_pose.key])
-            wait_for_listeners([elsewhere, pub_truth], stop)
-            elsewhere.close()
+            try:
+                wait_for_listeners([elsewhere, pub_truth], stop)
+            finally:
+                elsewhere.close()
         started = clock.now_ns()
         if pub_tf_static is not None:  # the world -> base transform, latched
             pub_tf_static.put(tf_message(started, links[:1], nominal.link_poses(np.zeros(arm.dof))[:1]), -1, started)
