@@ -73,6 +73,13 @@ class Codec:
         self._store = store_of(typename)
         self.cls: Any = self._store.types[typename]
 
+    def prepare(self) -> Codec:
+        """Build the type's (de)serializers now. rosbags generates them at the type's first message, about
+        5 to 10 ms of Python holding the interpreter lock: for a type first sent mid-run (a fault, a
+        health report) that would stall every thread of the process at that moment, an arm's included."""
+        self._store.get_msgdef(self.typename)
+        return self
+
     def encode(self, msg: object) -> bytes:
         return bytes(self._store.serialize_cdr(msg, self.typename))
 

@@ -174,6 +174,8 @@ class FaultReporter:
         self, session: zenoh.Session, keys: Keys, source: str, log: logging.Logger, clock: Clock | None = None
     ) -> None:
         self.source = source
+        if clock is None or not clock.virtual:  # the first fault may come mid-run, on the arm's thread
+            codec(MsgType.FAULT).prepare()
         self._pub = SeqPublisher(session, keys.faults, MsgType.FAULT, clock=clock, node=source)
         self._log = log
         self._last_logged: dict[str, float] = {}
@@ -236,6 +238,7 @@ class HealthReporter:
         self._pub: SeqPublisher | None = None
         self._thread: threading.Thread | None = None
         if not clock.virtual:
+            codec(MsgType.DIAGNOSTICS).prepare()  # its first report comes a second into the run
             self._pub = SeqPublisher(session, keys.diagnostics, MsgType.DIAGNOSTICS, node=source)
             self._thread = threading.Thread(target=self._run, name=f"{source}-health", daemon=True)
             self._thread.start()
