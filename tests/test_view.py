@@ -313,7 +313,13 @@ def test_a_replay_is_served_live_and_ends_with_its_view(pinv_run: Path, router: 
     try:
         client.wait_for_topics({"/hil/iiwa14/state/joints"})
         sub = client.subscribe("/hil/iiwa14/state/joints")
-        client.read(scaled(2.0))
+        # the channel is there from the replay's start, its messages once it plays (it waits up to 1 s for
+        # a listener, then reads the file): 2 s from the first, of the 6 s it plays
+        deadline = time.monotonic() + scaled(15.0)
+        while not client.messages[sub] and not client.closed and time.monotonic() < deadline:
+            client.read(0.1)
+        assert client.messages[sub], "no joint state came"
+        client.read(2.0)
         assert len(client.messages[sub]) > 20
     finally:
         client.close()
