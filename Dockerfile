@@ -1,8 +1,11 @@
 # One image for every service of docker-compose.yml; the entry point is the `hil` tool.
 #
 #   docker build -t baornn-hil:0.1.0 .                           # packages from the Python package index
-#   pip wheel . "setuptools>=77" -w wheels && docker build -t baornn-hil:0.1.0 .   # offline, from ./wheels
+#   pip download --only-binary=:all: --require-hashes -r requirements/runtime.txt -d wheels \
+#       && docker build -t baornn-hil:0.1.0 .                    # offline, from ./wheels
 #
+# Either way it installs the lock's exact versions, each file checked against its hash
+# (requirements/runtime.txt, made by `./hilw lock`), then the project without resolving anything more.
 # With a ./wheels folder in the build context, nothing is fetched for Python: an air-gapped robot network
 # builds it the same. The base is an argument: any Debian-based image with Python 3.11 and its venv module.
 ARG BASE=python:3.11-slim
@@ -11,13 +14,14 @@ FROM ${BASE} AS build
 LABEL org.baornn-hil.stage=build
 WORKDIR /src
 # `wheel[s]` copies the wheelhouse when there is one, and nothing when there is none
-COPY pyproject.toml README.md wheel[s] /src/
+COPY pyproject.toml README.md requirements/runtime.txt wheel[s] /src/
 COPY hil hil
 COPY services services
 COPY schemas schemas
 RUN if ls /src/*.whl >/dev/null 2>&1; then index="--no-index --find-links /src"; else index=""; fi \
     && python3 -m venv /opt/hil \
-    && /opt/hil/bin/pip install --no-cache-dir --disable-pip-version-check $index /src \
+    && /opt/hil/bin/pip install --no-cache-dir --disable-pip-version-check $index --require-hashes -r /src/runtime.txt \
+    && /opt/hil/bin/pip install --no-cache-dir --disable-pip-version-check --no-deps --no-build-isolation /src \
     && /opt/hil/bin/pip uninstall --yes --quiet pip \
     && prefix=$(echo /opt/hil/lib/python3*/site-packages/cmeel.prefix) \
     && rm -rf "$prefix/include" "$prefix"/lib/*.a \
