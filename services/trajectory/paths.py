@@ -63,14 +63,12 @@ class Polyline:
         if not math.isfinite(t):
             return np.array([np.interp(t, times, self.points[:, k]) for k in range(3)])
         j = bisect.bisect_right(self._knots, t) - 1
-        x: Vector
+        # rows as [j, :]: numpy's stubs type a row so taken, where [j] alone is Any
         if j < 0:
-            x = self.points[0].copy()
-        elif j >= len(self._knots) - 1 or t == self._knots[j]:
-            x = self.points[j].copy()
-        else:
-            x = self._slopes[j] * (t - self._knots[j]) + self.points[j]
-        return x
+            return self.points[0, :].copy()
+        if j >= len(self._knots) - 1 or t == self._knots[j]:
+            return self.points[j, :].copy()
+        return self._slopes[j, :] * (t - self._knots[j]) + self.points[j, :]
 
     @classmethod
     def from_csv(cls, path: str | Path) -> Polyline:
