@@ -9,6 +9,9 @@ encoders, so that the two are checked against each other:
 - attachment_helpers.cpp: `AttachmentData::serialize_to_zbytes`, a zenoh::ext::Serializer of int64
   sequence number, int64 source timestamp and std::array<uint8_t, 16> gid; zenoh-ext writes an int64
   as 8 little-endian bytes and a std::array as a sequence (its LEB128 length, then each uint8);
+  releases before 0.2.4 (Jazzy) and 0.6.0 (Rolling) wrote a name before each field, a string as zenoh-ext
+  writes one (its LEB128 length, then its bytes): `ze_serializer_serialize_str(serializer,
+  "sequence_number")`, the int64, "source_timestamp", the int64, "source_gid", the 16 bytes as a buffer;
 - rmw_publisher_data.cpp: sequence numbers from 1, the source timestamp the system time in ns, a
   transient-local publisher an advanced publisher with a cache of its depth and publisher detection;
 - qos.cpp: the defaults a token leaves out (reliable, volatile, keep last 42).
@@ -56,6 +59,15 @@ def gid_of(token: str) -> bytes:
 
 def attachment(seq: int, stamp_ns: int, gid: bytes) -> bytes:
     return struct.pack("<qqB", seq, stamp_ns, 16) + gid
+
+
+def named_attachment(seq: int, stamp_ns: int, gid: bytes) -> bytes:
+    """The attachment of rmw_zenoh 0.2.0-0.2.3 and 0.3.0-0.5.0: each field after its name."""
+    return (
+        b"\x0fsequence_number" + struct.pack("<q", seq)
+        + b"\x10source_timestamp" + struct.pack("<q", stamp_ns)
+        + b"\x0asource_gid" + bytes([len(gid)]) + gid
+    )  # fmt: skip
 
 
 def read_attachment(data: bytes) -> tuple[int, int, bytes]:

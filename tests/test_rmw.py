@@ -25,7 +25,16 @@ from hil.kinematics import Kinematics, quat_xyzw
 from hil.robot import read_urdf
 from tests import ros2_node
 from tests.conftest import Processes, free_port, hil_command, scaled, wait_alive, wait_for_port
-from tests.ros2_node import LATCHED_QOS, STORE, Ros2Node, attachment, gid_of, read_attachment, topic_key
+from tests.ros2_node import (
+    LATCHED_QOS,
+    STORE,
+    Ros2Node,
+    attachment,
+    gid_of,
+    named_attachment,
+    read_attachment,
+    topic_key,
+)
 
 DESIGN_EXAMPLE = (
     "@ros2_lv/2/8b20917502ee955ac4476e0266340d5c/0/10/MP/%/%/talker/%chatter/std_msgs::msg::dds_::String_/"
@@ -104,6 +113,28 @@ def test_attachments_are_rmw_zenohs_33_bytes() -> None:
     assert parsed == Attachment(5, -1, 1_700_000_000_123_456_789, gid)  # no acknowledgement on this wire
     assert rmw.RmwAttachment.from_bytes(encoded[:-1]) is None
     assert rmw.RmwAttachment.from_bytes(encoded[:16] + b"\x0f" + encoded[17:]) is None
+
+
+def test_attachments_of_releases_before_0_2_4_are_read() -> None:
+    """rmw_zenoh 0.2.0-0.2.3 and 0.3.0-0.5.0 named each field (attachment_helpers.cpp before PRs #605, #601)."""
+    gid = bytes(range(16))
+    stamp = 1_700_000_000_000_000_000
+    written = named_attachment(5, stamp, gid)
+    assert written.hex() == (  # as those sources serialize it, byte by byte
+        "0f" + b"sequence_number".hex() + "0500000000000000"
+        + "10" + b"source_timestamp".hex() + "00002a36fe9c9717"
+        + "0a" + b"source_gid".hex() + "10" + gid.hex()
+    )  # fmt: skip
+    assert rmw.RmwAttachment.from_bytes(written) == rmw.RmwAttachment(5, stamp, gid)
+    assert Attachment.from_bytes(written) == Attachment(5, -1, stamp, gid)
+    renamed = written.replace(b"source_gid", b"source_xid")
+    assert rmw.RmwAttachment.from_bytes(renamed) is None
+    check = rmw.SampleCheck(rmw.RosNames().key(Role.COMMAND))
+    assert check.refusal(check.key, written) is None
+    assert check.refusal(check.key, named_attachment(6, stamp, gid)) is None
+    assert check.refusal(check.key, attachment(7, stamp, gid)) is None  # one publisher, either layout
+    code, reason = check.refusal(check.key, renamed)  # type: ignore[misc]
+    assert code == "bad_attachment" and "77 with named fields" in reason and "0.2.4" in reason
 
 
 def test_sample_check_refuses_what_rmw_zenoh_would_not_send() -> None:
@@ -278,7 +309,9 @@ def test_bad_input_on_the_ros2_wire_is_a_fault_and_the_arm_runs_on(
     assert "RIHS01_0000" in wrong.reason and "/joint_command" in wrong.reason
 
     target = [0.3, -0.2, 0.1, -0.4, 0.2, 0.3, -0.1]
-    array.publish(multiarray(target))  # as a forward_position_controller takes it: the arm goes there
+    # as a forward_position_controller on rmw_zenoh before 0.2.4 sends it, named fields and all: the arm goes there
+    target_cdr = bytes(STORE.serialize_cdr(multiarray(target), "std_msgs/msg/Float64MultiArray"))
+    array.publish_raw(target_cdr, attach=named_attachment(array.seq, time.time_ns(), array.gid))
     deadline = time.monotonic() + scaled(10)
     while time.monotonic() < deadline:
         if np.allclose(joints.messages()[-1].position, target, atol=1e-6):

@@ -1,14 +1,19 @@
-"""The live view against an independent client: the plain `websockets` library speaking Foxglove's
-WebSocket protocol (subprotocol `foxglove.sdk.v1`: JSON ops, then binary message frames of opcode 1,
-u32 subscription id, u64 log time and the payload), not foxglove-sdk's own client."""
+"""The live view against independent clients: the plain `websockets` library speaking Foxglove's
+WebSocket protocol (JSON ops, then binary message frames of opcode 1, u32 subscription id, u64 log time
+and the payload) under either of its names, `foxglove.sdk.v1` and `foxglove.websocket.v1`, and
+Foxglove's own protocol library, `@foxglove/ws-protocol`, under Node.js (tests/foxglove-client)."""
 
 from __future__ import annotations
 
+import fcntl
 import json
 import math
+import os
+import shutil
 import socket
 import struct
 import subprocess
+import tempfile
 import threading
 import time
 from collections import defaultdict
@@ -20,8 +25,9 @@ import pytest
 import zenoh
 from mcap.records import Schema
 from mcap_ros2.decoder import DecoderFactory
-from websockets.exceptions import ConnectionClosed
+from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
+from websockets.typing import Subprotocol
 
 from hil.bus import BusConfig
 from hil.codec import msgdef
@@ -29,27 +35,42 @@ from hil.keys import TOPICS, Keys
 from hil.recording import metadata, read_by_key
 from hil.summary import STEADY_STATE_FROM, tracked_path, tracking_error
 from services.recorder.sink import RECORDED_METADATA, KeyStats
+from services.view.front import Handshake, answer, handshake
 from services.view.layout import layout_json
 from services.view.tracking import Tracking
-from tests.conftest import Processes, free_port, hil_command, scaled, up_summary, wait_alive, wait_for_port
+from tests.conftest import (
+    SHARE_DIR_ENV,
+    Processes,
+    free_port,
+    hil_command,
+    scaled,
+    up_summary,
+    wait_alive,
+    wait_for_port,
+)
 
 SUBPROTOCOL = "foxglove.sdk.v1"
+LEGACY = "foxglove.websocket.v1"
+"""The protocol's name before foxglove-sdk, which Foxglove's own client library offers alone."""
 MESSAGE_DATA = 1
+NODE_CLIENT = Path(__file__).parent / "foxglove-client"
 
 
 class Client:
     """A Foxglove WebSocket client: the channels advertised, subscriptions, and the messages that came."""
 
-    def __init__(self, port: int, max_queue: int | None = 4096, close_timeout_s: float = 10.0) -> None:
+    def __init__(
+        self, port: int, max_queue: int | None = 4096, close_timeout_s: float = 10.0, subprotocol: str = SUBPROTOCOL
+    ) -> None:
         self._connection = connect(
             f"ws://127.0.0.1:{port}",
-            subprotocols=[SUBPROTOCOL],
+            subprotocols=[Subprotocol(subprotocol)],
             max_queue=max_queue,
             open_timeout=scaled(10),
             close_timeout=close_timeout_s,
         )
         self.ws: ClientConnection = self._connection.__enter__()
-        assert self.ws.subprotocol == SUBPROTOCOL
+        assert self.ws.subprotocol == subprotocol
         self.closed = False
         self.channels: dict[str, dict[str, Any]] = {}
         self.status: list[dict[str, Any]] = []
@@ -120,6 +141,32 @@ def test_the_shipped_layout_is_the_one_the_view_writes(tmp_path: Path) -> None:
     assert "/lbr/robot_description" in ros and "/lbr/view/joint_limits.fraction[6]" in ros
 
 
+def _request(*protocols: str) -> bytes:
+    lines = ["GET / HTTP/1.1", "Host: 127.0.0.1:8765", "Upgrade: websocket", "Connection: Upgrade"]
+    lines += ["Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==", "Sec-WebSocket-Version: 13"]
+    lines += [f"Sec-WebSocket-Protocol: {p}" for p in protocols]
+    return ("\r\n".join(lines) + "\r\n\r\n").encode()
+
+
+def test_the_front_hands_either_name_to_the_sdk_and_answers_with_the_clients() -> None:
+    for offered in (SUBPROTOCOL, f"{LEGACY}, {SUBPROTOCOL}", "foxglove.sdk.v1.1"):  # the SDK's: as it is
+        assert handshake(_request(offered)) == Handshake(_request(offered))
+    legacy = handshake(_request(LEGACY))
+    assert legacy.legacy and legacy.request is not None
+    kept = [line for line in _request(LEGACY).split(b"\r\n") if not line.startswith(b"Sec-WebSocket-Protocol")]
+    assert legacy.request.split(b"\r\n") == [*kept[:-2], b"Sec-WebSocket-Protocol: foxglove.sdk.v1", b"", b""]
+    two_headers = handshake(_request("foo", LEGACY))  # a header per name is a list too
+    assert two_headers.legacy
+    sdk_answer = (
+        b"HTTP/1.1 101 Switching Protocols\r\nsec-websocket-protocol: foxglove.sdk.v1\r\nupgrade: websocket\r\n\r\n"
+    )
+    assert answer(sdk_answer) == sdk_answer.replace(b"foxglove.sdk.v1", LEGACY.encode())
+    for offered in (("foxglove.websocket.v2",), (), ("Foxglove.SDK.v1",)):
+        refused = handshake(_request(*offered))
+        assert refused.request is None and refused.refusal.startswith(b"HTTP/1.1 400 Bad Request\r\n")
+        assert SUBPROTOCOL.encode() in refused.refusal and LEGACY.encode() in refused.refusal
+
+
 def test_tracking_sums_the_error_as_the_summary_does() -> None:
     rng = np.random.default_rng(3)
     t_ref = np.arange(0, 2_000_000_000, 1_000_000, dtype=np.int64) + 10**18
@@ -148,11 +195,15 @@ def test_the_live_view_serves_a_run_to_a_foxglove_client(tmp_path: Path) -> None
         ),
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
     )  # fmt: skip
-    client = None
+    client = legacy = None
     try:
         wait_for_port(view_port, timeout_s=60)
         client = Client(view_port)
+        legacy = Client(view_port, subprotocol=LEGACY)  # a second client, under the protocol's older name
         client.wait_for_topics(_arm_topics("hil/iiwa14"))
+        legacy.wait_for_topics(_arm_topics("hil/iiwa14"))
+        assert legacy.channels == client.channels
+        legacy_joints = legacy.subscribe("/hil/iiwa14/state/joints")
         for t in TOPICS:  # every key with the recorder's schema
             c = client.channels["/hil/iiwa14/" + t.suffix]
             assert (c["schemaName"], c["schemaEncoding"], c["encoding"]) == (t.typename, "ros2msg", "cdr")
@@ -164,6 +215,11 @@ def test_the_live_view_serves_a_run_to_a_foxglove_client(tmp_path: Path) -> None
         decode = client.decoder(joints_topic)
         positions = [decode(payload).position for _, payload in client.messages[joints][:5]]
         assert all(len(p) == 7 for p in positions)
+        legacy.read(0.5)
+        assert len(legacy.messages[legacy_joints]) > 20
+        assert all(len(decode(payload).position) == 7 for _, payload in legacy.messages[legacy_joints][:5])
+        legacy.close()
+        legacy = None
         client.unsubscribe(joints_topic)
         client.read(1.0)  # what was on its way
         stopped_at = len(client.messages[joints])
@@ -172,8 +228,9 @@ def test_the_live_view_serves_a_run_to_a_foxglove_client(tmp_path: Path) -> None
         assert len(client.messages[joints]) <= stopped_at + 1, "frames still came after unsubscribing"
         output = up.communicate(timeout=scaled(60))[0]
     finally:
-        if client is not None:
-            client.close()
+        for each in (client, legacy):
+            if each is not None:
+                each.close()
         if up.poll() is None:
             up.kill()
             up.wait()
@@ -219,10 +276,11 @@ def _up(tmp_path: Path, name: str, *extra: str) -> dict[str, Any]:
 @pytest.mark.alone  # it compares the steps/s of two runs
 def test_a_stalled_client_costs_the_run_nothing(tmp_path: Path) -> None:
     """A client that subscribes to everything and never reads, for a whole 6 s run: the run records
-    everything and steps as fast as without a view, within noise. What the client does not read waits in
-    the kernel's socket buffers (the server's send queue grows by about 115 KB/s at the default rates,
-    up to 4 MB here: about 35 s), and then the server drops the oldest beyond its backlog; either way
-    nothing waits for the client."""
+    everything and steps as fast as without a view, within noise. It offers the protocol's older name, so
+    the view's front relays it. What it does not read waits in the kernel's socket buffers toward it (the
+    send queue grows by about 115 KB/s at the default rates, up to 4 MB here: about 35 s), then the front
+    reads no more from the SDK's server than its 64 KB buffer holds, and the server drops the oldest
+    beyond its backlog; either way nothing waits for the client."""
     view_port = free_port()
     stalled: list[Client] = []
 
@@ -230,7 +288,7 @@ def test_a_stalled_client_costs_the_run_nothing(tmp_path: Path) -> None:
         wait_for_port(view_port, timeout_s=60)
         # it reads one frame ahead, then leaves the socket unread, so it never reads the server's close:
         # closing it waits out its close timeout
-        client = Client(view_port, max_queue=1, close_timeout_s=0.5)
+        client = Client(view_port, max_queue=1, close_timeout_s=0.5, subprotocol=LEGACY)  # through the front
         client.wait_for_topics(_arm_topics("hil/iiwa14"))
         for topic in list(client.channels):
             client.subscribe(topic)
@@ -261,7 +319,7 @@ def test_the_view_sees_arms_started_before_and_after_it_and_survives_garbage(
     port = free_port()
     processes.start("view", hil_command("view", "--connect", router, "--port", str(port)))
     wait_for_port(port, timeout_s=30)
-    client = Client(port)
+    client = Client(port, subprotocol=LEGACY)
     try:
         client.wait_for_topics(_arm_topics("hil/a"))
         processes.start("arm_b", hil_command("emulator", "--connect", router, "--ns", "hil/b", "--profile", "ideal"))
@@ -278,6 +336,72 @@ def test_the_view_sees_arms_started_before_and_after_it_and_survives_garbage(
         assert len(client.status) >= 2 and all(s["level"] == 2 for s in client.status)
     finally:
         client.close()
+    assert processes.children["view"].poll() is None
+
+
+@pytest.fixture(scope="session")
+def foxglove_client() -> Path:
+    """tests/foxglove-client/client.js, its packages installed from its lock (npm ci, once per lock, shared
+    by the run's workers); skips, naming what is missing, where Node.js or npm is not there."""
+    if shutil.which("node") is None:
+        pytest.skip("node is missing: Foxglove's client library runs under Node.js")
+    installed, lock = NODE_CLIENT / "node_modules" / ".package-lock.json", NODE_CLIENT / "package-lock.json"
+    with open(Path(os.environ.get(SHARE_DIR_ENV, tempfile.gettempdir())) / "foxglove-client.lock", "a") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        if not installed.exists() or installed.stat().st_mtime < lock.stat().st_mtime:
+            if shutil.which("npm") is None:
+                pytest.skip("npm is missing: it installs Foxglove's client library (tests/foxglove-client)")
+            result = subprocess.run(
+                ["npm", "ci", "--no-audit", "--no-fund", "--prefix", str(NODE_CLIENT)],
+                capture_output=True, text=True, timeout=scaled(300),
+            )  # fmt: skip
+            assert result.returncode == 0, result.stdout + result.stderr
+    return NODE_CLIENT / "client.js"
+
+
+def test_clients_of_either_protocol_name_share_one_view_and_others_get_a_reason(
+    router: str, session: zenoh.Session, processes: Processes, foxglove_client: Path
+) -> None:
+    """Foxglove's own client library as its example uses it (foxglove.websocket.v1), a client offering
+    only foxglove.sdk.v1 and one offering only foxglove.websocket.v1, on one view at once: each lists
+    the channels and receives joint states it decodes. A client offering neither gets HTTP 400 naming both."""
+    processes.start("emulator", hil_command("emulator", "--connect", router, "--profile", "ideal"))
+    wait_alive(session, "hil/iiwa14/alive/emulator")
+    port = free_port()
+    processes.start("view", hil_command("view", "--connect", router, "--port", str(port)))
+    wait_for_port(port, timeout_s=30)
+    topic, url = "/hil/iiwa14/state/joints", f"ws://127.0.0.1:{port}"
+    node = processes.start("node", ["node", str(foxglove_client), url, topic, str(scaled(5.0))])
+    clients = [Client(port), Client(port, subprotocol=LEGACY)]
+    try:
+        subscriptions = []
+        for client in clients:
+            client.wait_for_topics(_arm_topics("hil/iiwa14"))
+            subscriptions.append(client.subscribe(topic))
+        for client, sub in zip(clients, subscriptions, strict=True):
+            client.read(scaled(1.5))
+            assert len(client.messages[sub]) > 20
+            decode = client.decoder(topic)
+            assert all(len(decode(payload).position) == 7 for _, payload in client.messages[sub])
+    finally:
+        for client in clients:
+            client.close()
+    assert node.wait(timeout=scaled(30)) == 0, processes.log("node")
+    events = [json.loads(line) for line in processes.log("node").splitlines() if line.startswith("{")]
+    assert events[0] == {"event": "open", "protocol": LEGACY}, events
+    advertised = set().union(*(e["topics"] for e in events if e["event"] == "advertise"))
+    assert _arm_topics("hil/iiwa14") <= advertised
+    done = events[-1]
+    assert done["event"] == "done" and done["messages"] > 20 and done["decoded"] == done["messages"], done
+    assert done["first"]["name"] == [f"iiwa_joint_{i}" for i in range(1, 8)] and len(done["first"]["position"]) == 7
+    assert not [e for e in events if e["event"] == "error"], events
+
+    for offered in (["foxglove.websocket.v2"], None):  # neither name, or no subprotocol at all
+        with pytest.raises(InvalidStatus) as refused:
+            connect(url, subprotocols=[Subprotocol(p) for p in offered] if offered else None, open_timeout=scaled(10))
+        assert refused.value.response.status_code == 400
+        body = refused.value.response.body.decode()
+        assert SUBPROTOCOL in body and LEGACY in body, body
     assert processes.children["view"].poll() is None
 
 
@@ -309,7 +433,7 @@ def test_a_replay_is_served_live_and_ends_with_its_view(pinv_run: Path, router: 
         ),
     )  # fmt: skip
     wait_for_port(port, timeout_s=30)
-    client = Client(port)
+    client = Client(port, subprotocol=LEGACY)
     try:
         client.wait_for_topics({"/hil/iiwa14/state/joints"})
         sub = client.subscribe("/hil/iiwa14/state/joints")

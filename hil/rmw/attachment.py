@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Final
 
 import zenoh
 from zenoh.ext import Int64, z_deserialize, z_serialize
@@ -14,10 +15,22 @@ from hil.rmw.tokens import GID_SIZE
 __all__ = ["RmwAttachment", "SampleCheck"]
 
 
+SIZE: Final = 33
+"""rmw_zenoh 0.2.4 and later (Jazzy), 0.6.0 and later (Rolling, Kilted), 0.1.2 and later (Humble)."""
+NAMED: Final = ("sequence_number", "source_timestamp", "source_gid")
+"""The names before each field in the releases before those (0.2.0-0.2.3, 0.3.0-0.5.0, 0.1.0-0.1.1)."""
+NAMED_SIZE: Final = SIZE + sum(1 + len(name) for name in NAMED)
+LAYOUTS: Final = f"{SIZE} bytes (rmw_zenoh 0.2.4, 0.6.0 and later) or {NAMED_SIZE} with named fields (before)"
+
+
 @dataclass(frozen=True, slots=True)
 class RmwAttachment:
     """The attachment of every rmw_zenoh sample: (int64 sequence number, int64 source timestamp ns,
-    16-byte gid) in zenoh-ext's serialization, the gid as a sequence of 16 uint8 (33 bytes in all)."""
+    16-byte gid) in zenoh-ext's serialization, the gid as a sequence of 16 uint8 (33 bytes in all).
+
+    Releases before 0.2.4 (Jazzy) and 0.6.0 (Rolling) wrote each field after its name, a string in the
+    same serialization (`ze_serializer_serialize_str(serializer, "sequence_number")`, then the value:
+    77 bytes); rmw_zenoh PRs #605 and #601 dropped the names. Both are read; the current one is written."""
 
     sequence_number: int
     source_timestamp: int
@@ -30,11 +43,17 @@ class RmwAttachment:
 
     @classmethod
     def from_bytes(cls, data: bytes | None) -> RmwAttachment | None:
-        """The attachment in `data`; None if there is none or it is not of this layout."""
-        if data is None or len(data) != 33:
+        """The attachment in `data`, of either layout; None if there is none or it is of neither."""
+        if data is None or len(data) not in (SIZE, NAMED_SIZE):
             return None
         try:
-            seq, stamp, gid = z_deserialize(tuple[Int64, Int64, bytes], zenoh.ZBytes(data))
+            if len(data) == SIZE:
+                seq, stamp, gid = z_deserialize(tuple[Int64, Int64, bytes], zenoh.ZBytes(data))
+            else:
+                fields = z_deserialize(tuple[str, Int64, str, Int64, str, bytes], zenoh.ZBytes(data))
+                if fields[0::2] != NAMED:
+                    return None
+                seq, stamp, gid = fields[1::2]
         except (zenoh.ext.ZDeserializeError, ValueError, TypeError):
             return None
         if len(gid) != GID_SIZE:
@@ -64,7 +83,7 @@ class SampleCheck:
         att = RmwAttachment.from_bytes(attachment)
         if att is None:
             what = "none" if attachment is None else f"{len(attachment)} bytes"
-            return FaultCode.BAD_ATTACHMENT, f"{self.topic}: expected rmw_zenoh's 33-byte attachment, got {what}"
+            return FaultCode.BAD_ATTACHMENT, f"{self.topic}: expected rmw_zenoh's attachment of {LAYOUTS}, got {what}"
         last = self._last.get(att.source_gid)
         self._last[att.source_gid] = att.sequence_number if last is None else max(last, att.sequence_number)
         if last is not None and att.sequence_number <= last:

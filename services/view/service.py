@@ -1,5 +1,5 @@
 """The live view: a Foxglove WebSocket server (Foxglove's own SDK, foxglove-sdk) showing the bus while
-a run goes on.
+a run goes on, behind a front that takes clients of either name of the protocol (`services.view.front`).
 
 Every key of every arm the view sees on the bus is advertised with the topic name, schema name and
 ros2msg schema text the recorder writes (`hil.channels`), and sent as the raw CDR bytes from the bus.
@@ -17,6 +17,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
+from urllib.parse import quote
 
 import foxglove
 import numpy as np
@@ -32,6 +33,7 @@ from hil.messages import joint_positions, pose_layout, read_pose, stamp_ns
 from hil.rmw import EXTRA_TOPICS
 from hil.robot import ArmSpec, read_urdf
 from hil.runtime import declare_alive
+from services.view.front import Front
 from services.view.tracking import TRACKING_SCHEMA, Tracking
 
 __all__ = ["DEFAULT_RATES_HZ", "ViewConfig", "add_arguments", "config_from_args", "prepare"]
@@ -68,6 +70,8 @@ LIMITS_SCHEMA: Final = {
         },
     },
 }
+APP_URL: Final = "https://app.foxglove.dev?ds=foxglove-websocket&ds.url="
+"""The Foxglove app's link that opens a WebSocket connection, the server's URL quoted after it."""
 LOOK_S: Final = 0.05
 """How often the view looks for new arms and for channels a client has subscribed to or left."""
 PUMP_S: Final = 0.008
@@ -334,12 +338,17 @@ def prepare(config: ViewConfig, bus: BusConfig) -> Component:
     def run(session: zenoh.Session, stop: threading.Event) -> int:
         context = foxglove.Context()
         try:
+            front = Front(config.host, config.port)
+        except OSError as exc:
+            raise ConfigError("port", f"cannot listen on {config.host}:{config.port}: {exc.strerror}") from None
+        try:  # the SDK's server, on loopback behind the front (services.view.front)
             server = foxglove.start_server(
-                name="baornn-hil", host=config.host, port=config.port, context=context,
-                message_backlog_size=config.backlog,
-            )  # fmt: skip
+                name="baornn-hil", host="127.0.0.1", port=0, context=context, message_backlog_size=config.backlog
+            )
         except RuntimeError as exc:
-            raise ConfigError("port", f"cannot listen on {config.host}:{config.port}: {_reason(exc)}") from None
+            front.stop()
+            raise ConfigError("port", f"cannot start Foxglove's server: {exc}") from None
+        front.start(server.port)
         arms: dict[str, Arm] = {}
         seen: set[str] = set()  # the namespaces of the services on the bus
         lock = threading.Lock()
@@ -356,7 +365,8 @@ def prepare(config: ViewConfig, bus: BusConfig) -> Component:
         else:  # on ROS 2's wire, the arm of the names given
             seen.add(bus.ns)
         _alive = declare_alive(session, bus, NAME)
-        log.info("Foxglove: open a connection to ws://%s:%d (%s)", config.host, server.port, server.app_url())
+        url = f"ws://{config.host}:{front.port}"
+        log.info("Foxglove: open a connection to %s (%s%s)", url, APP_URL, quote(url, safe=""))
         next_look = 0
         pumping = False  # a client listens to something: take what is due every PUMP_S, else look less often
         try:
@@ -389,6 +399,7 @@ def prepare(config: ViewConfig, bus: BusConfig) -> Component:
                     feed.close()
             if watch is not None:
                 watch.undeclare()  # type: ignore[no-untyped-call]
+            front.stop()
             server.stop()
         return 0
 
@@ -418,8 +429,3 @@ def view_topic(keys: Keys, name: str) -> str:
     if keys.ros is not None:
         return keys.ros.resolve(f"view/{name}")
     return f"/{keys.ns}/view/{name}"
-
-
-def _reason(exc: Exception) -> str:
-    text = str(exc)
-    return text.split(": ", 1)[-1] if "Failed to bind" in text else text
