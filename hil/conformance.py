@@ -604,15 +604,20 @@ class _Checker:
             )
         if late := self.endpoint.late_commands:
             why.append(f"{late} command{'s' if late != 1 else ''} came past the arm's expiry (refused, sent again)")
+        at = ""  # the priority the endpoint says it runs at (hil.priority), where it says
+        if verdict is not None and verdict.priorities:
+            priority = max(verdict.priorities.values())
+            figures["realtime_priority"] = float(priority)
+            at = f"; at SCHED_FIFO priority {priority}" if priority else "; at normal priority"
         if why:
-            self.add("realtime", False, "did not keep real time: " + "; ".join(why), requirement, **figures)
+            self.add("realtime", False, "did not keep real time: " + "; ".join(why) + at, requirement, **figures)
         elif verdict is None:
             self.add("realtime", None, f"no timing reported on {self.keys.diagnostics}", requirement)
         else:
             rate = "" if verdict.sensor_rate_ratio is None else f"{verdict.sensor_rate_ratio:.1%} of its states"
             p99 = verdict.command_latency_p99_s
             ack = "" if p99 is None else f", commands acknowledged within {p99 * 1e3:.2f} ms (p99, motion aside)"
-            self.add("realtime", True, f"kept real time: {rate}{ack}", requirement, **figures)
+            self.add("realtime", True, f"kept real time: {rate}{ack}{at}", requirement, **figures)
 
 
 def run_checks(session: zenoh.Session, keys: Keys, options: ConformanceOptions) -> list[Check]:

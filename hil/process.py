@@ -10,6 +10,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Final
 
 import zenoh
@@ -34,7 +35,7 @@ in Zenoh; `hil up` sends it to a service that does not stop in time, before kill
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 """Ctrl-C, a stop request, and a closed terminal or dropped SSH session: each stops a process cleanly."""
-_on_signal: dict[int, threading.Event] = {}
+_on_signal: dict[int, threading.Event | Callable[[], None]] = {}
 
 
 def setup_logging(process: str, level: int = logging.INFO) -> logging.Logger:
@@ -51,8 +52,9 @@ def setup_logging(process: str, level: int = logging.INFO) -> logging.Logger:
     return logging.getLogger(process)
 
 
-def set_on_signal(signum: int, event: threading.Event) -> None:
-    """Have signal `signum` set `event`; from the main thread.
+def set_on_signal(signum: int, event: threading.Event | Callable[[], None]) -> None:
+    """Have signal `signum` set `event` (or call it, from the thread that watches for signals); from the
+    main thread.
 
     The event is set by a thread that the signal wakes through the wakeup fd, never by the handler: a
     Python handler runs on the main thread between two bytecodes, possibly inside `Event.wait` while it
@@ -76,8 +78,10 @@ def _watch_signals(read_fd: int) -> None:
     while True:
         for signum in os.read(read_fd, 64):
             event = _on_signal.get(signum)
-            if event is not None:
+            if isinstance(event, threading.Event):
                 event.set()
+            elif event is not None:
+                event()
 
 
 def stop_on_signals() -> threading.Event:

@@ -29,6 +29,7 @@ from typing import Any, Final
 __all__ = [
     "LATENCY_P99_SLACK_S",
     "LATENCY_SLACK_S",
+    "PRIORITY",
     "RATE_KEPT",
     "START",
     "Lateness",
@@ -50,6 +51,9 @@ system's (a free 2-core machine adds about 3 ms); tens of milliseconds is no lon
 RERUN_IN_VIRTUAL_TIME: Final = "rerun with --clock sim for results that do not depend on this machine"
 START: Final = "started_ns"
 """The value every report carries: when the service started, telling one life of it from the next."""
+PRIORITY: Final = "realtime_priority"
+"""The value every report carries: the SCHED_FIFO priority the service's threads run at (0: normal,
+`hil.priority`)."""
 
 _BIN_BASE: Final = 1e-6
 """Smallest lateness told apart, s; anything earlier falls in the first bin."""
@@ -155,6 +159,9 @@ class Realtime:
     trajectory_late_p99_s: float | None
     deadline_misses: int | None
     """Poses the controller waited for beyond its measurement timeout, and control periods it missed."""
+    priorities: dict[str, int] = field(default_factory=dict)
+    """The SCHED_FIFO priority each process ran at (0: normal), by service: from each service's last
+    report; `hil up` adds the processes it started that do not report (the router, the recorder)."""
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -258,4 +265,7 @@ def assess(reports: dict[str, list[dict[str, float]]]) -> Realtime | None:
         emulator_late_p99_s=_largest(emulator, "sensor_late_p99_s"),
         trajectory_late_p99_s=_largest(trajectory, "reference_late_p99_s"),
         deadline_misses=misses,
+        priorities={
+            name: round(priority) for name, rs in reports.items() if (priority := _last(rs, PRIORITY)) is not None
+        },
     )

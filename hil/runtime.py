@@ -20,8 +20,9 @@ from hil.codec import MsgType, codec
 from hil.injection import Deliverer, Injection
 from hil.keys import Keys
 from hil.messages import FaultCode, diagnostics, fault
+from hil.priority import granted_priority
 from hil.process import DUMP_SIGNAL, Alive, set_on_signal, setup_logging, stop_on_signals
-from hil.realtime import START, assess
+from hil.realtime import PRIORITY, START, assess
 from hil.simtime import PairClock, SimClock
 
 __all__ = [
@@ -251,7 +252,7 @@ class HealthReporter:
         if self._pub is None:
             return
         now = time.time_ns()
-        values = {START: float(self._started_ns), **self._values(now)}
+        values = {START: float(self._started_ns), PRIORITY: float(granted_priority()), **self._values(now)}
         verdict = assess({self.source: [values]})
         late = verdict is not None and not verdict.kept
         message = "; ".join(verdict.why) if verdict is not None and late else "keeping real time"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import time
@@ -29,6 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
 SECURE = yaml.safe_load((ROOT / "docker-compose.secure.yml").read_text())
 COMPOSED = yaml.safe_load((ROOT / "docker-compose.composed.yml").read_text())
+REALTIME = yaml.safe_load((ROOT / "docker-compose.realtime.yml").read_text())
 
 
 STARTED = {"condition": "service_healthy"}
@@ -82,6 +84,29 @@ def test_the_secure_override_runs_the_secure_plan_after_issuing_certificates() -
     assert "router" in services["certs"]["command"]  # the name the services dial the router by
 
 
+def test_the_realtime_override_gives_every_process_its_priority_and_what_it_needs() -> None:
+    """The priority by the environment (each process reads it at its entry point, `hil.priority`), with
+    the capabilities and limits a container needs for it; the commands stay docker-compose.yml's."""
+    services = REALTIME["services"]
+    assert list(services) == list(SERVICE_ORDER)
+    for name, service in services.items():
+        assert service["environment"] == {"HIL_REALTIME_PRIORITY": "${HIL_REALTIME_PRIORITY:-50}"}, name
+        assert set(service["cap_add"]) == {"SYS_NICE", "IPC_LOCK"}
+        assert service["ulimits"] == {"rtprio": 99, "memlock": -1}  # what a process not run as root needs
+        assert "command" not in service
+
+
+def test_the_priority_comes_from_the_environment_where_the_command_line_gives_none() -> None:
+    env = {**os.environ, "HIL_REALTIME_PRIORITY": "50"}
+    result = subprocess.run(
+        hil_command("emulator", "--clock", "sim"), capture_output=True, text=True, timeout=scaled(60), env=env
+    )
+    assert result.returncode == 2 and "realtime-priority: virtual time needs no priority" in result.stderr
+    env["HIL_REALTIME_PRIORITY"] = "high"
+    result = subprocess.run(hil_command("router"), capture_output=True, text=True, timeout=scaled(60), env=env)
+    assert result.returncode == 2 and "expected a priority from 1 to 99, got 'high'" in result.stderr
+
+
 def test_the_dockerfile_runs_hil_as_a_user_on_a_slim_base() -> None:
     text = (ROOT / "Dockerfile").read_text()
     assert 'ENTRYPOINT ["hil"]' in text and "ARG BASE=python:3.11-slim" in text and "FROM ${BASE}" in text
@@ -95,6 +120,8 @@ def test_compose_file_is_valid() -> None:
     files = ["-f", str(ROOT / "docker-compose.yml"), "-f", str(ROOT / "docker-compose.secure.yml")]
     subprocess.run(["docker-compose", *files, "config", "-q"], check=True)
     subprocess.run(["docker-compose", "-f", str(ROOT / "docker-compose.composed.yml"), "config", "-q"], check=True)
+    files = ["-f", str(ROOT / "docker-compose.yml"), "-f", str(ROOT / "docker-compose.realtime.yml")]
+    subprocess.run(["docker-compose", *files, "config", "-q"], check=True)
 
 
 def run_compose_commands(processes: Processes, tmp_path: Path, compose: dict[str, Any], scheme: str) -> None:

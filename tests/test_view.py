@@ -204,6 +204,7 @@ def test_the_live_view_serves_a_run_to_a_foxglove_client(tmp_path: Path) -> None
         legacy.wait_for_topics(_arm_topics("hil/iiwa14"))
         assert legacy.channels == client.channels
         legacy_joints = legacy.subscribe("/hil/iiwa14/state/joints")
+        legacy_tracking = legacy.subscribe("/hil/iiwa14/view/tracking")
         for t in TOPICS:  # every key with the recorder's schema
             c = client.channels["/hil/iiwa14/" + t.suffix]
             assert (c["schemaName"], c["schemaEncoding"], c["encoding"]) == (t.typename, "ros2msg", "cdr")
@@ -218,6 +219,12 @@ def test_the_live_view_serves_a_run_to_a_foxglove_client(tmp_path: Path) -> None
         legacy.read(0.5)
         assert len(legacy.messages[legacy_joints]) > 20
         assert all(len(decode(payload).position) == 7 for _, payload in legacy.messages[legacy_joints][:5])
+        assert json.loads(legacy.messages[legacy_tracking][-1][1])["count"] > 0
+        legacy.unsubscribe("/hil/iiwa14/state/joints")
+        legacy.read(1.0)  # what was on its way
+        legacy_stopped_at = len(legacy.messages[legacy_joints])
+        legacy.read(1.0)
+        assert len(legacy.messages[legacy_joints]) == legacy_stopped_at, "frames still came after unsubscribing"
         legacy.close()
         legacy = None
         client.unsubscribe(joints_topic)

@@ -15,7 +15,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any, Final, NoReturn
 
-from hil import __version__
+from hil import __version__, priority
 from hil.bus import add_bus_arguments, bus_config_from_args
 from hil.container import (
     COMPONENTS,
@@ -110,6 +110,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         if command is None or command == name:
             add_arguments(subparser)
             if name in COMPONENTS or name == "container":
+                priority.add_arguments(subparser, os.environ.get(priority.PRIORITY_ENV))
                 subparser.add_argument(
                     "--start-on-input",
                     action="store_true",
@@ -127,6 +128,7 @@ def run(args: argparse.Namespace, members_args: dict[str, argparse.Namespace] | 
         module: Any = importlib.import_module(f"hil.commands.{args.command}")
         return int(module.run(args))
     bus = bus_config_from_args(args)
+    priority.check_clock(args.realtime_priority, bus.clock)
     setup_logging(args.command)
     if args.command == "container":
         names = split_spec(args.components)
@@ -143,7 +145,10 @@ def run(args: argparse.Namespace, members_args: dict[str, argparse.Namespace] | 
         members = [alongside(members[0], Member("view", prepare_view(ViewConfig(port=args.view), bus)))]
     if args.start_on_input and not sys.stdin.readline():
         return 0  # the launcher ended, or stopped waiting for this process, before its turn
-    return run_container(members, bus, stop_on_signals())
+    stop = stop_on_signals()
+    if args.realtime_priority is not None:  # set up: now the process and the threads it starts from here on
+        priority.hold(args.realtime_priority, args.command, stop)
+    return run_container(members, bus, stop)
 
 
 def main(argv: Sequence[str] | None = None) -> NoReturn:

@@ -106,6 +106,8 @@ class Plan:
     """How the controller sends commands: JointState, or ros2_control's Float64MultiArray (`array`)."""
     view_port: int | None = None
     """With a port: the live view (`hil view`) runs beside the run, for Foxglove on ws://127.0.0.1:PORT."""
+    realtime_priority: int | None = None
+    """Every process under SCHED_FIFO at this priority (`hil.priority`); None for normal priority."""
 
 
 COMPOSE_PLAN: Final = Plan(
@@ -145,7 +147,12 @@ def _router_argv(plan: Plan) -> list[str]:
     keys = ["--keys", plan.key_map] if plan.key_map != "hil" else []
     health = ["--health-file", plan.health_file] if plan.health_file else []
     argv = ["router", "--listen", plan.router_listen, *(a for e in plan.router_connect for a in ("--connect", e))]
-    return argv + (["--tls", plan.tls, "--ns", plan.ns, *keys] if plan.tls else []) + health  # the keys it guards
+    argv += ["--tls", plan.tls, "--ns", plan.ns, *keys] if plan.tls else []  # the keys it guards
+    return argv + health + _priority(plan)
+
+
+def _priority(plan: Plan) -> list[str]:
+    return ["--realtime-priority", str(plan.realtime_priority)] if plan.realtime_priority is not None else []
 
 
 def service_parts(name: str, plan: Plan) -> tuple[str, list[str], list[str]]:
@@ -163,6 +170,7 @@ def service_parts(name: str, plan: Plan) -> tuple[str, list[str], list[str]]:
         bus += ["--ros-remap", plan.ros_remap] if plan.ros_remap else []
     if plan.clock != "real":
         bus += ["--clock", plan.clock, "--sim-delay", f"{plan.sim_delay_s:g}"]
+    bus += _priority(plan)
     if name == "clock":
         duration = ["--duration", f"{plan.duration_s:g}"] if plan.duration_s else []
         return "clock", bus, ["--participants", ",".join(SIM_PARTICIPANTS), "--observers", "recorder", *duration]

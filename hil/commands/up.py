@@ -46,6 +46,7 @@ from hil.errors import ConfigError, DecodeError, HilError
 from hil.keys import DEFAULT_NS, Keys
 from hil.messages import stamp_ns
 from hil.ports import listen_conflict
+from hil.priority import check_clock, observed_priority, parse_priority, refusal
 from hil.realtime import RERUN_IN_VIRTUAL_TIME
 from hil.recording import metadata
 from hil.runtime import stop_on_signals
@@ -160,6 +161,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         metavar="PORT",
         help="serve the run live to Foxglove on ws://127.0.0.1:PORT (`hil view`), from before it starts",
+    )
+    parser.add_argument(
+        "--realtime-priority",
+        type=parse_priority,
+        metavar="N",
+        help="run every process this starts (the router, the services, the recorder) under SCHED_FIFO at "
+        "priority N (1-99), memory locked (`hil SERVICE --realtime-priority`); not with --clock sim",
     )
     parser.add_argument(
         "--require-realtime",
@@ -307,9 +315,12 @@ def _run_real(
     keys: Keys,
     first_reference: FirstStamp,
     stop: threading.Event,
+    observed: dict[str, int],
 ) -> bool:
     """Start the arm's side, the controller and the trajectory in order, each once the one before is
-    up, and supervise them for the run's duration; whether the run was interrupted."""
+    up, and supervise them for the run's duration; whether the run was interrupted. With a real-time
+    priority, `observed` is given the priority each service's process runs at, read from the kernel a
+    second into the run."""
     if args.recorder_standby:
         processes.start_standby()
         wait_alive(session, keys, [STANDBY], processes, stop)
@@ -327,6 +338,10 @@ def _run_real(
         processes.plan = dataclasses.replace(processes.plan, path_start_ns=first_reference.stamp_ns)
     started = time.monotonic()
     while not stop.is_set() and (elapsed := time.monotonic() - started) < args.duration:
+        if plan.realtime_priority is not None and not observed and elapsed >= 1.0:
+            for unit, child in processes.children.items():
+                if (seen := observed_priority(child.process.pid)) is not None:
+                    observed.update(dict.fromkeys(processes.members(unit), seen))
         for event in processes.supervise():
             say(f"hil up: {event}")
         progress.show(elapsed, args.duration)
@@ -385,6 +400,7 @@ def run(args: argparse.Namespace) -> int:
 
         override(ControllerSettings(), read_settings(args.controller_config))  # and bad hyper-parameters
     inject_state, inject_commands = injection.from_args(args)  # and bad fault specifications
+    check_clock(args.realtime_priority, args.clock)
     if args.require_realtime and (inject_state.active or inject_commands.active):
         raise ConfigError("require-realtime", "bus faults injected on purpose make a run late: not with --inject-*")
     if args.replay_reference and not Path(args.replay_reference).is_file():
@@ -435,6 +451,7 @@ def run(args: argparse.Namespace) -> int:
         ros_remap=str(Path(args.ros_remap).resolve()) if args.ros_remap else None,
         command_as=args.command_as,
         view_port=args.view,
+        realtime_priority=args.realtime_priority,
     )
     if plan.view_port is not None and not args.recorder_standby and plan.tls is None:
         plan = dataclasses.replace(plan, compose=with_view(plan.compose))
@@ -480,7 +497,13 @@ def run(args: argparse.Namespace) -> int:
     keys = bus.keys()
     processes = Run(plan, log_dir, RestartPolicy() if virtual else SUPERVISED)  # no restarts in lockstep
     say(f"hil up: {args.scenario} for {args.duration:g} s, seed {args.seed}, logs in {log_dir}")
+    if plan.realtime_priority is not None and (why := refusal(plan.realtime_priority)) is not None:
+        say(
+            f"hil up: WARNING: real-time priority {plan.realtime_priority} refused: {why}; the run goes on at "
+            "normal priority"
+        )
     interrupted = False
+    observed: dict[str, int] = {}
     try:
         processes.start("router")
         # the rest load beside it, and each joins the bus at its turn below
@@ -505,7 +528,7 @@ def run(args: argparse.Namespace) -> int:
                 code = _run_virtual(processes, progress, args.duration, stop)
                 interrupted = stop.is_set() and code != 0
             else:
-                interrupted = _run_real(args, plan, processes, progress, session, keys, first_reference, stop)
+                interrupted = _run_real(args, plan, processes, progress, session, keys, first_reference, stop, observed)
     finally:
         codes = processes.stop()
     failed = {name: code for name, code in codes.items() if code not in (0, -signal.SIGINT)}
@@ -525,6 +548,8 @@ def run(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "restarts": processes.service_restarts(),
     }
+    if report["realtime"] is not None and observed:  # those that do not report it: the router, the recorder
+        report["realtime"]["priorities"] = {**observed, **report["realtime"]["priorities"]}
     summary_json.write_text(json.dumps(report, indent=2) + "\n")  # before anything is printed: see `say`
     if joined_line:
         say(joined_line)
