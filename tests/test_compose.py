@@ -86,13 +86,13 @@ def test_the_secure_override_runs_the_secure_plan_after_issuing_certificates() -
 
 def test_the_realtime_override_gives_every_process_its_priority_and_what_it_needs() -> None:
     """The priority by the environment (each process reads it at its entry point, `hil.priority`), with
-    the capabilities and limits a container needs for it; the commands stay docker-compose.yml's."""
+    the capabilities a container's process needs for it, which it holds as root; the commands stay
+    docker-compose.yml's."""
     services = REALTIME["services"]
     assert list(services) == list(SERVICE_ORDER)
     for name, service in services.items():
         assert service["environment"] == {"HIL_REALTIME_PRIORITY": "${HIL_REALTIME_PRIORITY:-50}"}, name
-        assert set(service["cap_add"]) == {"SYS_NICE", "IPC_LOCK"}
-        assert service["ulimits"] == {"rtprio": 99, "memlock": -1}  # what a process not run as root needs
+        assert set(service["cap_add"]) == {"SYS_NICE", "IPC_LOCK"} and service["user"] == "0:0"
         assert "command" not in service
 
 
