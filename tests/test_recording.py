@@ -13,14 +13,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.typesys import Stores, get_typestore
 
 from hil.recording import metadata
 from hil.robot import EE_FRAME
-from services.recorder.sink import RECORDED_METADATA, KeyStats
-from tests.conftest import Processes, free_port, hil_command, scaled, wait_for_port
+from services.recorder.sink import CHUNK_SIZE, RECORDED_METADATA, KeyStats
+from tests.conftest import Processes, free_port, hil_command, scaled, wait_alive, wait_for_port
 
 TOPIC = "/hil/iiwa14/"
 
@@ -87,16 +88,20 @@ def test_analyze_reproduces_the_summary_of_hil_up_from_the_recording_alone(pinv_
     assert (tmp_path / "analysis" / "run-timing.png").stat().st_size > 10_000
 
 
-def test_a_recorder_killed_mid_run_keeps_every_complete_chunk(processes: Processes, tmp_path: Path) -> None:
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    processes.start("router", hil_command("router", "--listen", endpoint))
-    wait_for_port(port)
+def test_a_recorder_killed_mid_run_keeps_every_complete_chunk(
+    router: str, session: zenoh.Session, processes: Processes, tmp_path: Path
+) -> None:
     killed, clean = tmp_path / "killed.mcap", tmp_path / "clean.mcap"
-    processes.start("clean", hil_command("recorder", "--connect", endpoint, "--out", str(clean)))
-    recorder = processes.start("killed", hil_command("recorder", "--connect", endpoint, "--out", str(killed)))
-    processes.start("emulator", hil_command("emulator", "--connect", endpoint))
-    time.sleep(6.0)
+    processes.start("clean", hil_command("recorder", "--connect", router, "--out", str(clean)))
+    recorder = processes.start("killed", hil_command("recorder", "--connect", router, "--out", str(killed)))
+    wait_alive(session, "hil/iiwa14/alive/recorder")
+    seen = [0]
+    _count = session.declare_subscriber(TOPIC.strip("/") + "/state/joints", lambda _: seen.__setitem__(0, seen[0] + 1))
+    processes.start("emulator", hil_command("emulator", "--connect", router))
+    deadline = time.monotonic() + scaled(60)
+    while seen[0] < 5000 and time.monotonic() < deadline:  # several chunks' worth, however fast it comes
+        time.sleep(0.05)
+    assert seen[0] >= 5000, seen[0]
     os.killpg(recorder.pid, signal.SIGKILL)
     killed_at = time.time_ns()
     recorder.wait()
@@ -119,9 +124,9 @@ def test_a_recorder_killed_mid_run_keeps_every_complete_chunk(processes: Process
         assert reader.get_summary() is not None  # indexed again
         recovered = [(c.topic, m.log_time, m.data) for _, c, m in reader.iter_messages(log_time_order=True)]
     with open(clean, "rb") as f:
-        reference = [(c.topic, m.data) for _, c, m in make_reader(f).iter_messages(log_time_order=True)]
+        reference = [(c.topic, m.log_time, m.data) for _, c, m in make_reader(f).iter_messages(log_time_order=True)]
     joints = [d for t, _, d in recovered if t == TOPIC + "state/joints"]
-    everything = [d for t, d in reference if t == TOPIC + "state/joints"]
+    everything = [d for t, _, d in reference if t == TOPIC + "state/joints"]
     position = {d: i for i, d in enumerate(everything)}
     # the two recorders start moments apart, and the emulator learns of each subscription on its own
     first = next(i for i, d in enumerate(joints) if d in position)
@@ -130,8 +135,10 @@ def test_a_recorder_killed_mid_run_keeps_every_complete_chunk(processes: Process
     start = position[joints[settled]]
     survived = joints[settled:]
     assert everything[start : start + len(survived)] == survived  # what survived is exactly what was recorded
-    lost_s = (killed_at - max(t for _, t, _ in recovered)) * 1e-9
-    assert len(joints) > 3000 and lost_s < 1.0  # at most the chunk in memory: 256 KiB, under a second here
+    # lost: at most the chunk in memory (256 KiB), what the clean recorder has after the last that survived
+    last = max(t for _, t, _ in recovered)
+    lost = sum(len(d) for _, t, d in reference if last < t <= killed_at)
+    assert len(joints) > 3000 and lost <= CHUNK_SIZE, (len(joints), lost)
 
 
 @pytest.mark.parametrize("content", [b"", b"not a recording at all\n", None])
