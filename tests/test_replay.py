@@ -138,6 +138,7 @@ def test_a_replay_in_virtual_time_keeps_every_log_time_to_the_nanosecond(
         assert [(t - SIM_EPOCH_NS, p) for t, p in after.get(key, [])] == [(t - first, p) for t, p in messages], key
 
 
+@pytest.mark.alone  # it measures the wall-clock timing of a replay too (a shared machine once stretched it by 0.4 s)
 def test_rate_2_takes_half_the_time_and_options_cut_filter_and_rename(
     pinv_run: Path, processes: Processes, tmp_path: Path
 ) -> None:
