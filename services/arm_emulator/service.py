@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 import json
 import logging
-import os
 import threading
 from collections import deque
 from collections.abc import Callable
@@ -16,26 +14,20 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pinocchio as pin
 import zenoh
 
 from hil import injection, rmw
-from hil.bus import Attachment, BusConfig
+from hil.bus import BusConfig
 from hil.clock import Clock, Loop, SharedClock
 from hil.codec import MsgType, codec
 from hil.container import Component, Guest, Hostable
-from hil.errors import ConfigError, DecodeError, MessageError
+from hil.errors import ConfigError, DecodeError
 from hil.injection import Deliverer, Injection
-from hil.kinematics import Kinematics
 from hil.messages import (
     FaultCode,
     joint_state_layout,
-    pose_layout,
-    read_joint_positions,
-    string,
     tf_message,
 )
-from hil.realtime import Lateness, Pacer, latency_p99_s
 from hil.robot import ArmSpec, read_urdf
 from hil.runtime import (
     FaultReporter,
@@ -48,13 +40,13 @@ from hil.runtime import (
     wait_for_listeners,
 )
 from hil.simtime import PairClock, Turn
-from services.arm_emulator.model import Motion, PoseSensor, Vector, limit_step, true_kinematics
+from services.arm_emulator.arm import Arm, ArmOutputs, arm_parts
+from services.arm_emulator.model import Vector
 from services.arm_emulator.profile import PROFILES, EmulatorProfile, load_profile
 
 __all__ = ["EmulatorConfig", "add_arguments", "config_from_args", "prepare"]
 
 NAME = "emulator"
-LIMIT_TOLERANCE_RAD = 1e-9
 
 
 @dataclass(frozen=True)
@@ -109,8 +101,6 @@ class _Arm:
 
 COMMANDS_HELD = 65_536
 """Commands a virtual-time channel holds until taken in: far more than a controller sends per turn."""
-STATE_PERIOD_NS = 20_000_000
-"""How often the state file is rewritten: what a restart can lose of the arm's last motion."""
 
 
 def read_held_position(path: Path, arm: ArmSpec, log: logging.Logger) -> Vector | None:
@@ -129,29 +119,15 @@ def read_held_position(path: Path, arm: ArmSpec, log: logging.Logger) -> Vector 
     return arm.saturate(q)
 
 
-def hold_position(path: Path, q: Vector) -> None:
-    """Write the positions atomically: a reader sees the old file or the new one, never half of one."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps({"position": [float(v) for v in q]}))
-    os.replace(tmp, path)
-
-
 def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
     log = logging.getLogger(NAME)
     profile = config.profile
-    urdf = read_urdf(config.urdf)
-    arm = ArmSpec.from_urdf(urdf)
-    nominal = Kinematics(urdf)
-    if nominal.dof != arm.dof:
-        raise ConfigError("urdf", f"{arm.dof} actuated joints but {nominal.dof} configuration variables")
-    profile.calibration.check_dof(arm.dof)
-    truth, joint_offsets = true_kinematics(urdf, profile.calibration)
-    rng = np.random.default_rng(profile.seed)
     state_file = Path(config.state_file) if config.state_file else None
-    held = read_held_position(state_file, arm, log) if state_file else None
+    held = read_held_position(state_file, ArmSpec.from_urdf(read_urdf(config.urdf)), log) if state_file else None
     if held is not None:
         log.info("holding the arm where it was: %s", np.array2string(held, precision=4))
-    motion = Motion(arm, np.zeros(arm.dof) if held is None else held, profile.actuation, rng)
+    parts = arm_parts(profile, config.urdf, held)
+    arm, nominal, motion = parts.arm, parts.nominal, parts.motion
     if bus.clock == "sim" and (config.inject_state.active or config.inject_commands.active):
         raise ConfigError("inject", "bus faults run on the wall clock: not with --clock sim")
     if bus.clock == "sim" and round(bus.sim_delay_s * 1e9) == 0 and motion.min_latency_ns() == 0:
@@ -159,19 +135,11 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
             "sim_delay", f"the {profile.name} profile has no actuation latency: with no bus delay either, "
             "a probe would take no virtual time (give --sim-delay above 0)"
         )  # fmt: skip
-    sensor = PoseSensor(profile.sensor, rng)
     keys = bus.keys()
     command_in = joint_state_layout(arm.joint_names, with_velocity=False)  # as controllers send them: read in place
     array_codec = codec(rmw.EXTRA_TOPICS[rmw.COMMAND_ARRAY][1])
-    description = codec(MsgType.STRING).encode(string(urdf))  # the nominal model: the true one stays here
-    pose_out = pose_layout()  # the state is encoded in place, the same bytes without per-sample objects
-    joints_out = joint_state_layout(arm.joint_names, with_velocity=True)
+    description = parts.description
     links = nominal.link_names
-    expiry_ns = round(profile.actuation.command_expiry_s * 1e9)
-    sensor_latency_ns = round(profile.sensor.latency_s * 1e9)
-    period = profile.sensor.period_ns
-    tf_period = round(1e9 / profile.publishing.tf_rate_hz) if profile.publishing.tf_rate_hz else 0
-    description_period = round(profile.publishing.description_period_s * 1e9)
 
     inbox: deque[tuple[int, bytes, bytes | None]] = deque()
 
@@ -364,164 +332,10 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
         started = clock.now_ns()
         if pub_tf_static is not None:  # the world -> base transform, latched
             pub_tf_static.put(tf_message(started, links[:1], nominal.link_poses(np.zeros(arm.dof))[:1]), -1, started)
-        t_tick = t_tf = t_description = t_state = started
-        pacer = Pacer(period, started)  # the sensor's schedule, kept or not
-        command_latency = Lateness()  # from a command's stamp to its first acknowledgement, motion aside
-        sent: dict[int, int] = {}  # stamps of the commands accepted and not yet acknowledged, by sequence
-        actuation_p99 = latency_p99_s(a.latency_s, a.latency_jitter_s, a.latency_distribution)
-
-        def health(now: int) -> dict[str, float]:
-            return {
-                **pacer.values(now, "sensor_"),
-                "actuation_latency_s": a.latency_s,
-                "actuation_latency_p99_s": actuation_p99,
-                **command_latency.values("command_latency"),
-                "commands": float(motion.applied),
-            }
-
-        reporter = HealthReporter(session, keys, NAME, clock, health)
-        oldest_allowed = started - round(a.start_guard_s * 1e9)
-        poses: deque[tuple[int, bytes, int]] = deque()  # (publish at, payload, reached command) of delayed samples
-
-        newest_stamp = [oldest_allowed]
-
-        def accept(t_arrival: int, payload: bytes, attachment: bytes | None) -> None:
-            att = Attachment.from_bytes(attachment)
-            seq = -1 if att is None else (att.command_seq if att.gid is None else att.seq)  # rmw_zenoh: its own
-            try:
-                stamp, q_cmd = read_joint_positions(payload, keys.command, command_in, arm.joint_names)
-            except DecodeError as exc:
-                faults.report(t_arrival, keys.command, FaultCode.UNDECODABLE, str(exc), seq)
-                return
-            except MessageError as exc:
-                faults.report(t_arrival, keys.command, exc.code, exc.reason, seq)
-                return
-            if stamp < oldest_allowed:
-                faults.report(
-                    t_arrival,
-                    keys.command,
-                    FaultCode.STALE_COMMAND,
-                    "stamped before the arm started: a stale controller",
-                    seq,
-                )
-                return
-            if expiry_ns and abs(t_arrival - stamp) > expiry_ns:
-                faults.report(
-                    t_arrival,
-                    keys.command,
-                    FaultCode.STALE_COMMAND,
-                    f"stamp is {(t_arrival - stamp) * 1e-6:.1f} ms off the arm's clock "
-                    f"(expiry {expiry_ns * 1e-6:.0f} ms)",
-                    seq,
-                )
-                return
-            if stamp <= newest_stamp[0]:  # a link that duplicates or reorders must not move the arm back
-                faults.report(
-                    t_arrival,
-                    keys.command,
-                    FaultCode.STALE_COMMAND,
-                    f"stamped {(newest_stamp[0] - stamp) * 1e-6:.3f} ms before the newest command: "
-                    + ("a duplicate" if stamp == newest_stamp[0] else "out of order"),
-                    seq,
-                )
-                return
-            newest_stamp[0] = stamp
-            outside = (q_cmd > arm.upper + LIMIT_TOLERANCE_RAD) | (q_cmd < arm.lower - LIMIT_TOLERANCE_RAD)
-            if outside.any():
-                joints = ", ".join(arm.joint_names[i] for i in np.flatnonzero(outside))
-                faults.report(
-                    t_arrival,
-                    keys.command,
-                    FaultCode.OUT_OF_LIMITS,
-                    f"saturated into the position limits: {joints}",
-                    seq,
-                )
-            previous, requested = motion.last_target, arm.saturate(q_cmd)
-            q_cmd, limited = limit_step(previous, requested, a.max_step_rad)
-            if limited:
-                largest = float(np.max(np.abs(requested - previous)))
-                faults.report(
-                    t_arrival,
-                    keys.command,
-                    FaultCode.STEP_LIMITED,
-                    f"a step of {largest:.3g} rad was cut to the {a.max_step_rad:g} rad limit",
-                    seq,
-                )
-            motion.submit(t_arrival, seq, q_cmd)
-            if seq >= 0:
-                sent[seq] = stamp
-
-        on_reach = profile.sensor.on_reach
-        last_sampled_seq = -1
-
-        def sample(now: int) -> None:
-            nonlocal last_sampled_seq
-            q = motion.position(now)
-            reached, motion_ns = motion.reached(now)
-            if reached != last_sampled_seq and reached in sent:  # its first acknowledgement
-                command_latency.add((now - sent[reached] - motion_ns) * 1e-9)
-                for seq in [s for s in sent if s <= reached]:
-                    del sent[seq]
-            last_sampled_seq = reached
-            oMee = truth.ee_pose(q + joint_offsets)
-            measured = sensor.measure(oMee)
-            if measured is not None:
-                poses.append((now + sensor_latency_ns, pose_out.encode(now, np.concatenate(measured)), reached))
-            publish_poses(now)
-            pub_joints.put_raw(joints_out.encode(now, np.concatenate((q, motion.velocity(now)))), reached, now)
-            state_times.append(now)
-            clock.soon(functools.partial(publish_truth, now, oMee, reached))  # no one in the loop reads the truth
-
-        def publish_truth(now: int, oMee: pin.SE3, reached: int) -> None:
-            pub_truth.put_raw(pose_out.encode(now, pin.SE3ToXYZQUAT(oMee)), reached, now)
-
-        acked = [-1, 0]  # the newest command a pose has acknowledged, and when that pose was published
-        state_times: deque[int] = deque(maxlen=1024)  # when the latest joint states were published
-
-        def publish_poses(now: int) -> None:
-            """The measured poses whose sensor latency has passed by `now`."""
-            while poses and poses[0][0] <= now:
-                due, payload, reached = poses.popleft()
-                pub_pose.put_raw(payload, reached, due)
-                if reached != acked[0]:
-                    acked[:] = [reached, due]
-
-        def publish_tf(now: int, q: Vector) -> None:
-            pub_tf.put(tf_message(now, links, nominal.link_poses(q)), -1, now)
-
-        previous_tick: list[Vector | None] = [None]  # the joint positions the last tick published
-
-        def run_due(now: int) -> int:
-            """Everything due at `now`; the next time something is."""
-            nonlocal t_tick, t_tf, t_description, t_state
-            motion.advance(now)
-            if now >= t_tick:
-                sample(now)
-                pacer.ran(t_tick, now)
-                q = motion.position(now)
-                if state_file is not None and now >= t_state and previous_tick[0] is not None:
-                    # where it was: the state of the tick before, whose sample has left; this tick's may
-                    # still be in Zenoh's queue when a kill -9 comes, and then no one ever received it
-                    hold_position(state_file, previous_tick[0])
-                    t_state = now + STATE_PERIOD_NS
-                previous_tick[0] = q
-                if tf_period and now >= t_tf:
-                    clock.soon(functools.partial(publish_tf, now, q))
-                    t_tf = max(t_tf + tf_period, now)
-                if now >= t_description:
-                    pub_description.put_raw(description, -1, now)
-                    t_description = now + description_period
-                t_tick += period
-                if t_tick < now:  # fell behind by more than a period: skip the missed samples
-                    t_tick = now + period
-            elif on_reach and motion.reached_seq(now) != last_sampled_seq:
-                sample(now)
-            publish_poses(now)
-            wake = min(t_tick, poses[0][0]) if poses else t_tick
-            if on_reach:
-                event = motion.next_event_ns(now)
-                wake = min(wake, event) if event is not None else wake
-            return wake
+        outputs = ArmOutputs(pub_joints, pub_pose, pub_truth, pub_tf, pub_description, faults, clock.soon)
+        model = Arm(parts, profile, outputs, keys.command, started, state_file)
+        reporter = HealthReporter(session, keys, NAME, clock, model.health)
+        run_due = model.run_due
 
         def poll(now: int) -> int:
             """The commands that came, then everything due at `now`; when something next is."""
@@ -529,7 +343,7 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
             report_refused(now)
             if inbox:
                 while inbox:
-                    accept(*inbox.popleft())
+                    model.accept(*inbox.popleft())
                 now = max(now, clock.now_ns())  # they arrived after `now` was read: it is when they act
             return run_due(now)
 
@@ -539,19 +353,6 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
         d = sim.delay_ns if sim is not None else 0
         min_latency = motion.min_latency_ns()
         at = [started, 0]  # where the arm has run to, and the commands it has accepted
-
-        def waited_for(turn: Turn, latest: int) -> int | None:
-            """When the first sample the controller waits for was published after what it has seen, if
-            one was: the pose acknowledging the latest command, or (not `turn.on_ack`) a joint state."""
-            seen = turn.t_ns - d
-            if turn.on_ack:
-                return acked[1] if latest >= 0 and acked[0] == latest and acked[1] > seen else None
-            unseen = None
-            for t in reversed(state_times):  # from the newest: only the few not seen yet are looked at
-                if t <= seen:
-                    break
-                unseen = t
-            return unseen
 
         def run_turn(sim: PairClock, turn: Turn) -> int:
             """The arm's part of the controller's turn; the time it runs to before handing back."""
@@ -563,13 +364,13 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
                     now = wake
             while accepted < sim.visible(keys.command):
                 _, payload, attachment = inbox.popleft()
-                accept(arrival, payload, attachment)
+                model.accept(arrival, payload, attachment)
                 accepted += 1
-            latest = motion.reached_at()[0]
+            latest = model.latest_command()
             until = turn.until_ns
             while True:  # what the controller can see when it wakes up: published `d` before
                 wake = run_due(now)
-                if (published := waited_for(turn, latest)) is not None:
+                if (published := model.waited_for(turn.t_ns - d, turn.on_ack, latest)) is not None:
                     until = min(until, published + d)
                 if wake > until - d:
                     break
