@@ -27,6 +27,10 @@ class Clock:
         """Wait for `event` at most `timeout_s` of this clock's time; whether it is set."""
         raise NotImplementedError
 
+    def wait_until(self, event: threading.Event, t_ns: int) -> bool:
+        """Wait for `event` until `t_ns` at most; whether it is set."""
+        raise NotImplementedError
+
     def idle(self, stop: threading.Event, poll_s: float) -> bool:
         """Let time pass while waiting for input (`poll_s` of it); True if stopped."""
         raise NotImplementedError
@@ -49,6 +53,9 @@ class RealClock(Clock):
 
     def wait_for(self, event: threading.Event, timeout_s: float) -> bool:
         return event.wait(timeout_s)
+
+    def wait_until(self, event: threading.Event, t_ns: int) -> bool:
+        return event.wait(max(0, t_ns - time.time_ns()) * 1e-9)
 
     def idle(self, stop: threading.Event, poll_s: float) -> bool:
         return stop.wait(poll_s)
@@ -116,6 +123,9 @@ class SharedClock(RealClock):
 
     def wait_for(self, event: threading.Event, timeout_s: float) -> bool:
         return self._wait(event, time.time_ns() + round(timeout_s * 1e9))
+
+    def wait_until(self, event: threading.Event, t_ns: int) -> bool:
+        return self._wait(event, t_ns)
 
     def idle(self, stop: threading.Event, poll_s: float) -> bool:
         return self._wait(stop, time.time_ns() + round(poll_s * 1e9))

@@ -11,6 +11,7 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+import pytest
 import zenoh
 
 from hil.keys import Keys
@@ -87,6 +88,7 @@ def test_the_loop_survives_the_emulators_fault_layer(tmp_path: Path) -> None:
     print(f"emulator fault layer on the poses: {injected}; recorded {delivered}, all it delivered")
 
 
+@pytest.mark.alone  # its tracking on the wall clock is this machine's: beside another test it missed 5 mm once
 def test_the_loop_survives_a_faulty_relay_between_arm_and_controller(
     router: str, session: zenoh.Session, processes: Processes, tmp_path: Path
 ) -> None:

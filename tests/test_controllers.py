@@ -17,9 +17,9 @@ from hil.robot import ArmSpec, read_urdf
 from hil.settings import override
 from services.arm_emulator.profile import PROFILES, EmulatorProfile
 from services.controller.interface import Measurement, Objective, joint_limit_pull
+from services.controller.loop import ReferenceVelocity
 from services.controller.registry import CONTROLLERS, MODEL_FREE, ControllerSettings, make_controller
 from services.controller.secant import BaornnSecant
-from services.controller.service import ReferenceVelocity
 from services.simulation import SimulationResult, simulate
 from services.trajectory.paths import circle, rectangle
 

@@ -223,7 +223,10 @@ class PairClock(SimClock):
         return self._run_until(t_ns, None) or stop.is_set()
 
     def wait_for(self, event: threading.Event, timeout_s: float) -> bool:
-        self._run_until(self.now_ns() + round(timeout_s * 1e9), event)
+        return self.wait_until(event, self.now_ns() + round(timeout_s * 1e9))
+
+    def wait_until(self, event: threading.Event, t_ns: int) -> bool:
+        self._run_until(t_ns, event)
         return event.is_set()
 
     def idle(self, stop: threading.Event, poll_s: float) -> bool:

@@ -222,7 +222,10 @@ class SimClock(Clock):
         return stop.is_set() or self.grant is None
 
     def wait_for(self, event: threading.Event, timeout_s: float) -> bool:
-        deadline = self.now_ns() + round(timeout_s * 1e9)
+        return self.wait_until(event, self.now_ns() + round(timeout_s * 1e9))
+
+    def wait_until(self, event: threading.Event, t_ns: int) -> bool:
+        deadline = t_ns
         while not event.is_set():
             if self.now_ns() >= deadline or self.step(deadline) is None:
                 return event.is_set()

@@ -36,6 +36,17 @@ class Matcher(Protocol):
 
     def on_joints(self, payload: bytes, attachment: bytes | None) -> None: ...
 
+    @property
+    def event(self) -> threading.Event:
+        """Set once the matching pose has come."""
+
+    @property
+    def payload(self) -> bytes | None:
+        """The matching pose, once it has come."""
+
+    def matched(self) -> bool:
+        """Whether the matching pose has come."""
+
     def wait(self, timeout_s: float, clock: Clock | None = None) -> bytes | None:
         """The matching pose payload, or None if it did not come within the timeout (of `clock`'s time,
         the wall clock's by default)."""
@@ -65,6 +76,13 @@ class AckMatcher:
 
     def wait(self, timeout_s: float, clock: Clock | None = None) -> bytes | None:
         return self.payload if (clock or WALL).wait_for(self._event, timeout_s) else None
+
+    @property
+    def event(self) -> threading.Event:
+        return self._event
+
+    def matched(self) -> bool:
+        return self._event.is_set()
 
 
 class SettleMatcher:
@@ -132,3 +150,10 @@ class SettleMatcher:
 
     def wait(self, timeout_s: float, clock: Clock | None = None) -> bytes | None:
         return self.payload if (clock or WALL).wait_for(self._event, timeout_s) else None
+
+    @property
+    def event(self) -> threading.Event:
+        return self._event
+
+    def matched(self) -> bool:
+        return self._event.is_set()

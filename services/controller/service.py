@@ -9,15 +9,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 import logging
 import math
 import threading
-import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Final, Protocol
+from typing import Final
 
 import numpy as np
 import numpy.typing as npt
@@ -28,16 +26,10 @@ from hil.bus import Attachment, BusConfig
 from hil.clock import NEVER_NS, Clock, SharedClock
 from hil.codec import MsgType, codec, header_stamp_ns, typestore
 from hil.container import Component
-from hil.errors import ConfigError, DecodeError, MessageError
+from hil.errors import ConfigError
 from hil.messages import (
-    FaultCode,
-    controller_status,
-    joint_positions,
     joint_state_layout,
-    pose_layout,
-    read_pose,
 )
-from hil.realtime import Lateness
 from hil.robot import ArmSpec, read_urdf
 from hil.runtime import (
     FaultReporter,
@@ -49,7 +41,7 @@ from hil.runtime import (
 )
 from hil.settings import override, read_settings
 from hil.simtime import PairClock, SimClock
-from services.controller.interface import Measurement, Vector
+from services.controller.loop import CommandEncoder, ControlLoop, LoopConfig
 from services.controller.matching import MATCHING, AckMatcher, Matcher, SettleMatcher
 from services.controller.registry import CONTROLLERS, DEFAULT_CONTROLLER, ControllerSettings, make_controller
 
@@ -188,18 +180,6 @@ class Newest:
     def forget(self) -> None:
         """Drop what is held, so that only what arrives from now on counts."""
         raise NotImplementedError
-
-    def wait(self, stop: threading.Event, poll_s: float = 0.005) -> bytes | None:
-        """The newest payload, waiting for the first one; None if stopped first."""
-        while (payload := self.poll()) is None:
-            if self._clock.idle(stop, poll_s):
-                return None
-        return payload
-
-    def wait_next(self, stop: threading.Event) -> bytes | None:
-        """The first payload to arrive from now on (what is held may come from a publisher that is gone)."""
-        self.forget()
-        return self.wait(stop)
 
 
 class RingNewest(Newest):
@@ -343,32 +323,10 @@ CHANNEL_CAPACITY = 65_536
 (a full channel would hold up the bus's receiving thread)."""
 
 
-class ReferenceVelocity:
-    """The reference's velocity over its last `window_s`, from the stamped samples the loop has seen."""
-
-    def __init__(self, window_s: float = 0.02) -> None:
-        self.window_ns = round(window_s * 1e9)
-        self.samples: list[tuple[int, Vector]] = []
-
-    def update(self, t_ns: int, x: Vector) -> Vector:
-        if self.samples and t_ns < self.samples[-1][0] - self.window_ns:
-            self.samples.clear()  # the stamps went back (a restarted or replayed source): start again
-        if not self.samples or t_ns > self.samples[-1][0]:
-            self.samples.append((t_ns, x))
-        while len(self.samples) > 2 and self.samples[0][0] < t_ns - self.window_ns:
-            self.samples.pop(0)
-        (t0, x0), (t1, x1) = self.samples[0], self.samples[-1]
-        return (x1 - x0) / ((t1 - t0) * 1e-9) if t1 > t0 else np.zeros(3)
-
-
 def make_matcher(config: ControllerConfig, arm: ArmSpec) -> Matcher:
     if config.match == "settle":
         return SettleMatcher(arm.joint_names, config.settle_tolerance_rad)
     return AckMatcher()
-
-
-class CommandEncoder(Protocol):
-    def encode(self, t_ns: int, values: npt.ArrayLike) -> bytes: ...
 
 
 class PositionArray:
@@ -381,6 +339,21 @@ class PositionArray:
 
     def encode(self, t_ns: int, values: npt.ArrayLike) -> bytes:
         return self._codec.encode(self._codec.cls(layout=self._layout, data=np.asarray(values, dtype=np.float64)))
+
+
+def drive(loop: ControlLoop, clock: Clock, matcher: Matcher, stop: threading.Event) -> None:
+    """Run `loop` on `clock` until it ends or `stop` is set: each of its waits a wait of the clock's, for
+    the matcher's pose on a wait for it."""
+    wait = loop.start()
+    while wait is not None and not stop.is_set():
+        if wait.on_match:
+            clock.wait_until(matcher.event, wait.until_ns)
+        elif clock.sleep_until(wait.until_ns, stop):
+            break
+        if stop.is_set():
+            break
+        wait = loop.resume()
+    loop.close()
 
 
 def prepare(config: ControllerConfig, bus: BusConfig) -> Component:
@@ -396,10 +369,7 @@ def prepare(config: ControllerConfig, bus: BusConfig) -> Component:
     virtual = bus.clock == "sim"
     controller = make_controller(config.controller, config.settings, arm, config.seed, urdf, virtual=virtual)
     matcher = make_matcher(config, arm)
-    velocity = ReferenceVelocity()
     keys = bus.keys()
-    pose_in = pose_layout()  # as the emulator and the trajectory send them: read in place
-    joints_codec = codec(MsgType.JOINT_STATE)
 
     def run(session: zenoh.Session, stop: threading.Event) -> int:
         clock = open_clock(bus, session, NAME, stop, peer="emulator")
@@ -433,139 +403,19 @@ def prepare(config: ControllerConfig, bus: BusConfig) -> Component:
         log.info(
             "%s on %s, matching poses by %s, lead %.1f ms", config.controller, bus.ns, config.match, config.lead_s * 1e3
         )
-
-        def decode_pose(payload: bytes, key: str) -> Measurement | None:
-            try:
-                _, position, orientation = read_pose(payload, key, pose_in)
-                return Measurement(position, orientation)
-            except DecodeError as exc:
-                faults.report(clock.now_ns(), key, FaultCode.UNDECODABLE, str(exc))
-            except MessageError as exc:
-                faults.report(clock.now_ns(), key, exc.code, exc.reason)
-            return None
-
-        commanded = np.zeros(arm.dof)
-        deadline_misses = 0  # poses not there within the measurement timeout, control periods missed
-        ack_wait = Lateness()  # from sending a command to having the pose that answers it
-        iteration = 0
-
-        def health(now: int) -> dict[str, float]:
-            values = {"steps": float(iteration), "deadline_misses": float(deadline_misses)}
-            return values | ack_wait.values("ack_wait")
-
-        reporter = HealthReporter(session, keys, NAME, clock, health)
-
-        def resync() -> bool:
-            """Take theta and x from the newest measurements; False if stopped first."""
-            nonlocal commanded
-            log.info("waiting for joint state on %s and pose on %s", keys.joints, keys.ee_pose)
-            while True:
-                raw_joints, raw_pose = joints.wait_next(stop), pose.wait_next(stop)  # from a live arm
-                if raw_joints is None or raw_pose is None:
-                    return False
-                try:
-                    theta = joint_positions(joints_codec.decode(raw_joints, keys.joints), arm.joint_names)
-                except DecodeError as exc:
-                    faults.report(clock.now_ns(), keys.joints, FaultCode.UNDECODABLE, str(exc))
-                except MessageError as exc:
-                    faults.report(clock.now_ns(), keys.joints, exc.code, exc.reason)
-                else:
-                    m = decode_pose(raw_pose, keys.ee_pose)
-                    if m is not None:
-                        controller.reset(theta, m)
-                        commanded = controller.theta.copy()
-                        return True
-                clock.idle(stop, 0.01)
-
-        def move_and_measure(theta: Vector) -> Measurement | None:
-            """Command theta and return the pose measured there; None after every retry timed out."""
-            nonlocal commanded, deadline_misses
-            motion_time = float(np.max(np.abs(theta - commanded) / arm.velocity))
-            timeout = config.measurement_timeout_s + motion_time
-            commanded = theta
-            for _ in range(config.retries + 1):
-                seq = pub_command.seq
-                now = clock.now_ns()
-                matcher.expect(seq, theta, now)
-                pub_command.put_raw(command_out.encode(now, theta), command_seq=seq)
-                payload = matcher.wait(timeout, clock)
-                if stop.is_set():
-                    return None
-                if payload is not None:
-                    ack_wait.add((clock.now_ns() - now) * 1e-9)
-                    return decode_pose(payload, keys.ee_pose)
-                deadline_misses += 1
-                faults.report(
-                    clock.now_ns(),
-                    keys.ee_pose,
-                    FaultCode.MEASUREMENT_TIMEOUT,
-                    f"no pose after command {seq} within {timeout:.3f} s",
-                    seq,
-                )
-            return None
-
-        if not resync():
-            reporter.close()
-            return 0
-        log.info("waiting for the reference on %s", keys.reference_pose)
-        last_reference: bytes | None = None
-        reference_pose: Measurement | None = None
-        period_ns = round(1e9 / config.max_rate_hz) if config.max_rate_hz else 0
-        next_step_ns = clock.now_ns()
-        while not stop.is_set():
-            while refused:  # from this thread, not Zenoh's
-                faults.report(clock.now_ns(), *refused.popleft())
-            if period_ns:
-                if clock.sleep_until(next_step_ns, stop):
-                    break
-                next_step_ns = max(next_step_ns + period_ns, clock.now_ns())  # the next step's slot
-            first = last_reference is None
-            raw_reference = reference.wait(stop)
-            if raw_reference is None:
-                break
-            if first:  # the periods start with the reference: the wait for it missed none
-                next_step_ns = clock.now_ns() + period_ns
-            if raw_reference is not last_reference:  # decoded (and a bad one reported) once per sample
-                last_reference, reference_pose = raw_reference, decode_pose(raw_reference, keys.reference_pose)
-            if reference_pose is None:
-                clock.idle(stop, 0.01)
-                continue
-            x_r = reference_pose.position
-            if config.lead_s:
-                stamp = header_stamp_ns(raw_reference) or clock.now_ns()
-                x_r = x_r + config.lead_s * velocity.update(stamp, x_r)
-            started, started_ns = time.perf_counter(), clock.now_ns()
-            compute = 0.0
-            step = controller.step(x_r)
-            try:
-                t = time.perf_counter()
-                theta = next(step)
-                compute += time.perf_counter() - t
-                while True:
-                    m = move_and_measure(theta)
-                    if m is None:
-                        step.close()
-                        break
-                    t = time.perf_counter()
-                    theta = step.send(m)
-                    compute += time.perf_counter() - t
-            except StopIteration as done:
-                compute += time.perf_counter() - t
-                iteration += 1
-                duration = time.perf_counter() - started
-                if clock.virtual:  # the step's time is virtual; its compute time has no place in a repeatable run
-                    duration, compute = (clock.now_ns() - started_ns) * 1e-9, 0.0
-                at = clock.now_ns()
-                status = controller_status(at, config.controller, iteration, done.value, duration, compute)
-                clock.soon(functools.partial(pub_status.put, status, -1, at))  # no one waits for it
-                if period_ns and at > next_step_ns:  # the step overran into the periods after its own
-                    deadline_misses += (at - next_step_ns) // period_ns + 1
-                continue
-            if not stop.is_set() and not resync():
-                break
-            next_step_ns = clock.now_ns()  # after a resynchronisation the periods start again
+        loop = ControlLoop(
+            LoopConfig(
+                name=config.controller, reference_key=keys.reference_pose, joints_key=keys.joints,
+                pose_key=keys.ee_pose, measurement_timeout_s=config.measurement_timeout_s, retries=config.retries,
+                lead_s=config.lead_s, max_rate_hz=config.max_rate_hz, virtual=clock.virtual,
+            ),
+            controller, arm, matcher, (reference, joints, pose), pub_command, command_out, pub_status, faults,
+            clock.now_ns, clock.soon, log, refused,
+        )  # fmt: skip
+        reporter = HealthReporter(session, keys, NAME, clock, loop.health)
+        drive(loop, clock, matcher, stop)
         reporter.close()
-        log.info("stopping after %d steps, %d commands, %d faults", iteration, pub_command.seq, faults.count)
+        log.info("stopping after %d steps, %d commands, %d faults", loop.iteration, pub_command.seq, faults.count)
         return 0
 
     return run
