@@ -30,7 +30,7 @@ import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from types import ModuleType
-from typing import Final, NoReturn, TypeVar
+from typing import TYPE_CHECKING, Final, NoReturn, TypeVar
 
 import zenoh
 
@@ -38,6 +38,9 @@ from hil.bus import BusConfig, open_session
 from hil.clock import NEVER_NS, Loop, SharedClock, on_this_thread
 from hil.errors import ConfigError, HilError
 from hil.simtime import HostedEnd, hosting
+
+if TYPE_CHECKING:
+    from hil.executor import Node
 
 __all__ = [
     "COMPONENTS",
@@ -47,6 +50,7 @@ __all__ = [
     "Guest",
     "Hostable",
     "Member",
+    "Simulable",
     "alongside",
     "members_of",
     "parse_members",
@@ -100,9 +104,60 @@ class Hostable:
     start: Callable[[zenoh.Session, threading.Event, SharedClock, Callable[[BaseException], None]], Guest]
     """Open it on the session, with the shared thread's clock: from then on its loop is shared. What it
     raises later off that thread (setting itself up) it hands to the last argument."""
+    node: Callable[[], Node] | None = None
+    """It as a node of the virtual-time executor, where it can be one (`Simulable`)."""
 
     def __call__(self, session: zenoh.Session, stop: threading.Event) -> int:
         return self.run(session, stop)
+
+
+@dataclass(frozen=True)
+class Simulable:
+    """A prepared component that can also run as a node of the virtual-time executor (`hil.executor`):
+    when every participant of a run in virtual time is in one container, the container runs them so."""
+
+    run: Component
+    node: Callable[[], Node] | None
+    """The node; None where this component's configuration needs the bus (the rmw_zenoh wire, say)."""
+
+    def __call__(self, session: zenoh.Session, stop: threading.Event) -> int:
+        return self.run(session, stop)
+
+
+EXECUTED: Final = frozenset({"clock", "trajectory", "emulator", "controller"})
+"""The components a container must hold, in virtual time, to run them on the executor: the clock and every
+participant of its rounds (the recorder may join them)."""
+
+
+def executor_nodes(members: Sequence[Member], bus: BusConfig) -> list[Node] | None:
+    """The members as nodes of the virtual-time executor, if this container holds a whole run in virtual
+    time and each of its members can be one; None otherwise (they run on threads, in the rounds)."""
+    names = {m.name for m in members}
+    if bus.clock != "sim" or not EXECUTED <= names:
+        return None
+    factories = [getattr(m.run, "node", None) for m in members]
+    if any(f is None for f in factories):
+        return None
+    return [f() for f in factories if f is not None]
+
+
+def run_executor(members: Sequence[Member], nodes: list[Node], bus: BusConfig, stop: threading.Event) -> int:
+    """The nodes of a whole run on the virtual-time executor, on this thread, with the bus at its edge: a
+    sample goes on Zenoh only while a subscriber outside this process wants its key."""
+    from hil.executor import NodeError, VirtualExecutor, ZenohEdge
+    from hil.runtime import declare_alive
+
+    clock = next(n for n in nodes if n.name == "clock")
+    span: tuple[int, int] = clock.span()  # type: ignore[attr-defined]
+    with open_session(bus) as session:
+        alive = [declare_alive(session, bus, m.name) for m in members if m.name != "clock"]
+        executor = VirtualExecutor(*span, ZenohEdge(session))
+        try:
+            codes = executor.run(nodes, stop)
+        except NodeError as exc:
+            raise ComponentError(exc.name, exc.cause) from None
+        del alive
+    return next((code for code in codes.values() if code), 0)
 
 
 class ComponentError(HilError):
@@ -266,6 +321,9 @@ def run_container(members: Sequence[Member], bus: BusConfig, stop: threading.Eve
     """Run `members` on one session until each has returned; the first non-zero code, or
     ComponentError naming the first component that raised (the others are stopped, and finish what
     they hold: a recorder finalises its recording)."""
+    nodes = executor_nodes(members, bus)
+    if nodes is not None:
+        return run_executor(members, nodes, bus, stop)
     with open_session(bus) as session:
         if len(members) == 1:  # a service alone: on the main thread, as it always ran
             return members[0].run(session, stop)

@@ -134,6 +134,12 @@ def publisher_matched(publisher: zenoh.Publisher) -> bool:
     return bool(getattr(status, "matching", status))
 
 
+class Publishing(Protocol):
+    """What a fault reporter publishes through: `SeqPublisher`, or a virtual-time executor's publisher."""
+
+    def put(self, msg: object, command_seq: int = -1, at_ns: int | None = None) -> None: ...
+
+
 class Matchable(Protocol):
     def matched(self) -> bool: ...
 
@@ -174,10 +180,20 @@ class FaultReporter:
     def __init__(
         self, session: zenoh.Session, keys: Keys, source: str, log: logging.Logger, clock: Clock | None = None
     ) -> None:
-        self.source = source
         if clock is None or not clock.virtual:  # the first fault may come mid-run, on the arm's thread
             codec(MsgType.FAULT).prepare()
-        self._pub = SeqPublisher(session, keys.faults, MsgType.FAULT, clock=clock, node=source)
+        self._start(SeqPublisher(session, keys.faults, MsgType.FAULT, clock=clock, node=source), source, log)
+
+    @classmethod
+    def over(cls, publisher: Publishing, source: str, log: logging.Logger) -> FaultReporter:
+        """One that publishes through `publisher` (a node's of the virtual-time executor, `hil.executor`)."""
+        reporter = cls.__new__(cls)
+        reporter._start(publisher, source, log)
+        return reporter
+
+    def _start(self, publisher: Publishing, source: str, log: logging.Logger) -> None:
+        self.source = source
+        self._pub = publisher
         self._log = log
         self._last_logged: dict[str, float] = {}
         self._suppressed: dict[str, int] = {}

@@ -1,37 +1,53 @@
-"""The emulator's own models run in one process, in virtual time, against a controller.
+"""A controller against the emulated arm and a reference path in one process, in virtual time, with no bus:
+the components a run is made of (`services.arm_emulator.arm.Arm`, `services.controller.loop.ControlLoop`,
+the trajectory's references) as nodes of the virtual-time executor (`hil.executor`), as `hil up --clock sim
+--compose all` runs them, without its recorder and its edge to Zenoh.
 
-No bus and no wall clock: each command arrives `bus_delay_s` after it is sent, acts after the
-profile's latency, moves at the velocity limits, and is measured at the first sensor tick at which
-the arm has reached it, exactly as `hil emulator` does. It makes controllers testable in milliseconds
-and is how their designs were explored; the figures the project reports come from real runs.
+It makes controllers testable in seconds, and is what a run's own models cost (`hil bench`). For the
+default bus delay and the same seed, its steps and errors are those of `hil up --clock sim` for the
+rectangle and the circle.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 import math
-import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
 
-from hil.robot import ArmSpec, read_urdf
-from services.arm_emulator.model import Motion, PoseSensor, true_kinematics
-from services.arm_emulator.profile import EmulatorProfile
-from services.controller.interface import Controller, Measurement
+from hil.bus import SIM_DELAY_S
+from hil.executor import Context, Delivery, Node, Publisher, VirtualExecutor
+from hil.keys import Keys
+from hil.messages import joint_state_layout, pose_layout
+from hil.runtime import FaultReporter
+from hil.simtime import SIM_EPOCH_NS
+from services.arm_emulator.arm import arm_parts
+from services.arm_emulator.node import ArmNode
+from services.arm_emulator.profile import EmulatorProfile, Publishing
+from services.controller.interface import Controller
+from services.controller.loop import ControlLoop, LoopConfig, Source
+from services.controller.matching import AckMatcher
+from services.controller.node import ControlNode
+from services.trajectory.node import TrajectoryNode
 from services.trajectory.paths import Path3
 
 __all__ = ["SimulationResult", "simulate"]
 
 Vector = npt.NDArray[np.float64]
+RATE_HZ = 1000.0
+"""The trajectory's rate, as `hil trajectory` publishes by default."""
 
 
 @dataclass(frozen=True)
 class SimulationResult:
     t: Vector
-    """Sensor tick times, s."""
+    """Sensor tick times, s from the start."""
     error: Vector
-    """True position error at each tick, m."""
+    """True position error at each tick, against the reference due then, m."""
     steps: int
     motions: int
     compute_s: Vector
@@ -42,73 +58,78 @@ class SimulationResult:
         return float(math.sqrt(np.mean(steady**2)))
 
 
+@dataclass
+class _Truth:
+    """The arm's true flange position at each tick, from the samples it publishes."""
+
+    name: str = "truth"
+    stamps: list[int] = field(default_factory=list)
+    positions: list[Vector] = field(default_factory=list)
+
+    def start(self, ctx: Context) -> None:
+        layout = pose_layout()
+
+        def take(sample: Delivery) -> None:
+            decoded = layout.decode(sample.payload)
+            assert decoded is not None
+            self.stamps.append(decoded[0])
+            self.positions.append(decoded[1][:3])
+
+        ctx.observe(Keys().truth_ee_pose, take)
+
+    def close(self) -> int:
+        return 0
+
+
 def simulate(
     controller: Controller,
     path: Path3,
     profile: EmulatorProfile,
     duration_s: float,
     *,
-    bus_delay_s: float = 0.45e-3,
-    think_s: float = 1e-4,
+    bus_delay_s: float = SIM_DELAY_S,
     urdf: str | None = None,
+    name: str = "controller",
 ) -> SimulationResult:
-    text = read_urdf(urdf)
-    arm = ArmSpec.from_urdf(text)
-    rng = np.random.default_rng(profile.seed)
-    motion = Motion(arm, np.zeros(arm.dof), profile.actuation, rng)
-    sensor = PoseSensor(profile.sensor, rng)
-    truth, offsets = true_kinematics(text, profile.calibration)
-    period = profile.sensor.period_ns
-    bus, think = round(bus_delay_s * 1e9), round(think_s * 1e9)
-    sensor_latency = round(profile.sensor.latency_s * 1e9)
-    end = round(duration_s * 1e9)
-    times: list[float] = []
-    errors: list[float] = []
-    tick = 0
+    """`controller` (called `name` in its statuses) tracking `path` on the arm of `profile` for
+    `duration_s` of virtual time, each sample taking `bus_delay_s` between the two."""
+    keys, delay = Keys(), round(bus_delay_s * 1e9)
+    # the arm's transforms and description are for viewers, and none looks here: the same motion and
+    # measurements without them
+    profile = dataclasses.replace(profile, publishing=Publishing(tf_rate_hz=0.0, description_period_s=3600.0))
+    parts = arm_parts(profile, urdf)
+    log = logging.getLogger("simulation")
+    loops: list[ControlLoop] = []
 
-    def visit(k: int) -> Measurement | None:
-        """Advance the arm to tick k, log its error, and return what the sensor measured there."""
-        t_k = k * period
-        motion.advance(t_k)
-        oMee = truth.ee_pose(motion.position(t_k) + offsets)
-        times.append(t_k * 1e-9)
-        errors.append(float(np.linalg.norm(oMee.translation - path.position(t_k * 1e-9))))
-        measured = sensor.measure(oMee)
-        return None if measured is None else Measurement(*measured)
+    def make_loop(
+        sources: tuple[Source, Source, Source],
+        command: Publisher,
+        status: Publisher,
+        faults: FaultReporter,
+        now: Callable[[], int],
+        soon: Callable[..., None],
+    ) -> ControlLoop:
+        config = LoopConfig(name, keys.reference_pose, keys.joints, keys.ee_pose, virtual=True)
+        loop = ControlLoop(
+            config, controller, parts.arm, matcher, sources, command, command_layout, status, faults, now, soon, log
+        )
+        loops.append(loop)
+        return loop
 
-    first = None
-    while first is None:
-        first = visit(tick)
-        tick += 1
-    controller.reset(np.zeros(arm.dof), first)
-    t = tick * period
-    steps = motions = seq = 0
-    compute: list[float] = []
-    while t < end:
-        step = controller.step(path.position(max(0, t - bus) * 1e-9))
-        spent = 0.0
-        try:
-            started = time.perf_counter()
-            theta = next(step)
-            spent += time.perf_counter() - started
-            while True:
-                t += think
-                arrival = t + bus
-                motion.submit(arrival, seq, theta)
-                while True:  # every tick until the one that measures the arm at its target
-                    m = visit(tick)
-                    t_k = tick * period
-                    tick += 1
-                    if t_k >= arrival and motion.reached_seq(t_k) == seq and m is not None:
-                        break
-                t = max(t, t_k + sensor_latency + bus)
-                seq += 1
-                motions += 1
-                started = time.perf_counter()
-                theta = step.send(m)
-                spent += time.perf_counter() - started
-        except StopIteration:
-            spent += time.perf_counter() - started
-            compute.append(spent)
-            steps += 1
-    return SimulationResult(np.array(times), np.array(errors), steps, motions, np.array(compute))
+    command_layout = joint_state_layout(parts.arm.joint_names, with_velocity=False)
+    matcher = AckMatcher()
+    arm = ArmNode(parts, profile, keys, delay)
+    truth = _Truth()
+    nodes: list[Node] = [
+        arm,
+        TrajectoryNode(path, keys, round(1e9 / RATE_HZ), None),
+        ControlNode(make_loop, matcher, keys, delay, settle=False),
+        truth,
+    ]
+    VirtualExecutor(SIM_EPOCH_NS, SIM_EPOCH_NS + round(duration_s * 1e9)).run(nodes)
+    (loop,) = loops
+    t_ns = np.array(truth.stamps, dtype=np.int64) - SIM_EPOCH_NS
+    reference = np.array([path.position(t * 1e-9) for t in t_ns])
+    error: Vector = np.linalg.norm(np.array(truth.positions) - reference, axis=1)
+    t_s: Vector = t_ns.astype(np.float64) * 1e-9
+    return SimulationResult(t_s, error, loop.iteration, loop.command.seq, np.array(loop.step_compute))

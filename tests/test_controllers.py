@@ -11,6 +11,7 @@ import pinocchio as pin
 import pytest
 
 import hil.kinematics
+from hil.bus import SIM_DELAY_S
 from hil.errors import ConfigError
 from hil.kinematics import Kinematics, quat_xyzw
 from hil.robot import ArmSpec, read_urdf
@@ -32,9 +33,10 @@ def run(
     seconds: float = 12.0,
     settings: ControllerSettings | None = None,
     path: object = None,
+    bus_delay_s: float = SIM_DELAY_S,
 ) -> SimulationResult:
     controller = make_controller(name, settings or ControllerSettings(), ARM, seed=1, virtual=True)
-    return simulate(controller, path or rectangle(), profile, seconds)  # type: ignore[arg-type]
+    return simulate(controller, path or rectangle(), profile, seconds, bus_delay_s=bus_delay_s)  # type: ignore[arg-type]
 
 
 def rms_after(result: SimulationResult, t_s: float) -> float:
@@ -54,7 +56,9 @@ def test_model_free_controllers_never_build_a_model(monkeypatch: pytest.MonkeyPa
 
 
 def test_the_faithful_algorithm_tracks_in_the_papers_conditions_and_not_under_speed_limits() -> None:
-    assert rms_after(run("baornn", PROFILES["ideal"]), 4.0) < 0.005
+    """The paper's conditions have no bus: here a delay of 0.45 ms each way (with the default 1 ms the dead
+    time of each probe costs it about 6 mm: docs/paper-reproduction.md)."""
+    assert rms_after(run("baornn", PROFILES["ideal"], bus_delay_s=0.45e-3), 4.0) < 0.005
     assert rms_after(run("baornn", PROFILES["default"], seconds=6.0), 3.0) > 0.1  # each probe costs real time
 
 

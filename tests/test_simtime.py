@@ -145,8 +145,8 @@ def test_the_bus_delay_separates_a_command_from_the_next_by_two_trips_and_the_la
     """A command reaches the arm `--sim-delay` after it is sent, moves it no sooner than the latency
     (default profile: 1 ms, jitter 0.2 ms) after that, and its pose takes the delay again to come back:
     no command follows another sooner than 2 d + 0.8 ms."""
-    fast, rec_fast = sim_run(tmp_path, "fast", 3, 3.0, "--sim-delay", "0")
-    slow, rec_slow = sim_run(tmp_path, "slow", 3, 3.0, "--sim-delay", "0.004")
+    fast, rec_fast = sim_run(tmp_path, "fast", 1, 3.0, "--sim-delay", "0")
+    slow, rec_slow = sim_run(tmp_path, "slow", 1, 3.0, "--sim-delay", "0.004")
     gaps_fast, gaps_slow = command_gaps_ms(rec_fast), command_gaps_ms(rec_slow)
     assert min(gaps_fast) >= 0.8 and min(gaps_slow) >= 8.8
     assert sorted(gaps_fast)[len(gaps_fast) // 2] < 8.8  # without the delay, probes come faster than that

@@ -42,6 +42,7 @@ __all__ = [
     "Publishing",
     "arm_parts",
     "hold_position",
+    "streams",
 ]
 
 LIMIT_TOLERANCE_RAD: Final = 1e-9
@@ -96,8 +97,10 @@ class ArmParts:
 
 def arm_parts(profile: EmulatorProfile, urdf: str | None = None, q0: Vector | None = None) -> ArmParts:
     """The models of the arm of nominal URDF `urdf` (a path; None: the project's iiwa 14) under `profile`,
-    holding `q0` (default: home) until its first command. One generator, seeded by the profile, draws
-    the latency jitter, then the sensor's noise and drops, in the order they happen."""
+    holding `q0` (default: home) until its first command. The latency jitter and the sensor's noise and
+    drops each draw from a generator of their own (`streams`): what the sensor measures at a tick does not
+    depend on how many commands came before it, so the same run comes out whichever order a runtime takes
+    a command and a tick of about the same time in."""
     text = read_urdf(urdf)
     arm = ArmSpec.from_urdf(text)
     nominal = Kinematics(text)
@@ -105,10 +108,16 @@ def arm_parts(profile: EmulatorProfile, urdf: str | None = None, q0: Vector | No
         raise ConfigError("urdf", f"{arm.dof} actuated joints but {nominal.dof} configuration variables")
     profile.calibration.check_dof(arm.dof)
     truth, joint_offsets = true_kinematics(text, profile.calibration)
-    rng = np.random.default_rng(profile.seed)
-    motion = Motion(arm, np.zeros(arm.dof) if q0 is None else q0, profile.actuation, rng)
+    jitter, noise = streams(profile.seed)
+    motion = Motion(arm, np.zeros(arm.dof) if q0 is None else q0, profile.actuation, jitter)
     description = codec(MsgType.STRING).encode(string(text))
-    return ArmParts(arm, nominal, truth, joint_offsets, motion, PoseSensor(profile.sensor, rng), description)
+    return ArmParts(arm, nominal, truth, joint_offsets, motion, PoseSensor(profile.sensor, noise), description)
+
+
+def streams(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
+    """The generators of the actuation's latency jitter and of the pose sensor, from one seed."""
+    jitter, noise = np.random.SeedSequence(seed).spawn(2)
+    return np.random.default_rng(jitter), np.random.default_rng(noise)
 
 
 def hold_position(path: Path, q: Vector) -> None:

@@ -42,6 +42,7 @@ from hil.runtime import (
 from hil.simtime import PairClock, Turn
 from services.arm_emulator.arm import Arm, ArmOutputs, arm_parts
 from services.arm_emulator.model import Vector
+from services.arm_emulator.node import ArmNode
 from services.arm_emulator.profile import PROFILES, EmulatorProfile, load_profile
 
 __all__ = ["EmulatorConfig", "add_arguments", "config_from_args", "prepare"]
@@ -422,4 +423,9 @@ def prepare(config: EmulatorConfig, bus: BusConfig) -> Component:
 
         return _Arm(poll, run_virtual, hosted_turn, close)
 
-    return Hostable(run, start)
+    on_executor = (
+        bus.clock == "sim" and bus.wire == "hil" and state_file is None
+        and not (config.inject_state.active or config.inject_commands.active)
+    )  # fmt: skip
+    delay_ns = round(bus.sim_delay_s * 1e9)
+    return Hostable(run, start, node=(lambda: ArmNode(parts, profile, keys, delay_ns)) if on_executor else None)

@@ -13,10 +13,11 @@ import zenoh
 
 from hil.bus import BusConfig
 from hil.codec import MsgType, codec
-from hil.container import Component
+from hil.container import Component, Simulable
 from hil.errors import ConfigError, HilError
 from hil.runtime import SeqPublisher
 from hil.simtime import SIM_EPOCH_NS, Grant, Ready, Schedule, grant_key, participant_key, ready_key
+from services.clock.node import ClockNode
 
 __all__ = ["ClockConfig", "add_arguments", "config_from_args", "prepare"]
 
@@ -160,7 +161,11 @@ def prepare(config: ClockConfig, bus: BusConfig) -> Component:
         _wait_for_everyone_to_leave(session, bus.ns, config, stop)  # the last grant reached them all
         return 0
 
-    return run
+    def node() -> ClockNode:
+        assert until is not None
+        return ClockNode(keys.clock, config.start_ns, until, lambda t: _clock_payload(*divmod(t, 1_000_000_000)))
+
+    return Simulable(run, node if until is not None and bus.wire == "hil" else None)
 
 
 def _wait_for_participants(session: zenoh.Session, ns: str, config: ClockConfig, stop: threading.Event) -> None:

@@ -148,6 +148,8 @@ class ControlLoop:
         self.ack_wait = Lateness()
         """From sending a command to having the pose that answers it."""
         self.iteration = 0
+        self.step_compute: list[float] = []
+        """Wall time each step spent computing, s, whatever the clock."""
         self._steps: Steps | None = None
 
     def health(self, now: int) -> dict[str, float]:
@@ -291,6 +293,7 @@ class ControlLoop:
         except StopIteration as done:
             compute += time.perf_counter() - t
             self.iteration += 1
+            self.step_compute.append(compute)
             duration = time.perf_counter() - started
             if self.config.virtual:  # the step's time is virtual; its compute time has no place in a repeatable run
                 duration, compute = (self.now() - started_ns) * 1e-9, 0.0

@@ -19,11 +19,12 @@ from typing import BinaryIO
 import zenoh
 
 from hil.bus import Attachment, BusConfig
-from hil.container import Component
+from hil.container import Component, Simulable
 from hil.errors import ConfigError
 from hil.keys import Keys
 from hil.runtime import declare_alive, open_clock, payload_of, set_on_signal
 from hil.simtime import SimClock
+from services.recorder.node import RecorderNode
 from services.recorder.sink import McapSink
 
 __all__ = ["RecorderConfig", "add_arguments", "config_from_args", "prepare", "resolve_output"]
@@ -193,6 +194,10 @@ def prepare(config: RecorderConfig, bus: BusConfig) -> Component:
             else:
                 sim.listen(subscriptions)
                 sink = record_virtual(config, path, bus, session, subscriptions, by_key, sim, stream, stop, log)
+        finish(sink)
+        return 0
+
+    def finish(sink: McapSink) -> None:
         total = sum(s.count for s in sink.stats.values())
         gaps = {k: s.gaps for k, s in sink.stats.items() if s.gaps}
         log.info(
@@ -205,9 +210,19 @@ def prepare(config: RecorderConfig, bus: BusConfig) -> Component:
         if config.summary:
             write_summary(path, keys, config.metadata)
             log.info("summary: %s", path.with_suffix(".json"))
-        return 0
 
-    return run
+    def node() -> RecorderNode:
+        subscriptions = list(config.filters) or keys.subscriptions
+        return RecorderNode(
+            path,
+            subscriptions,
+            open_sink=lambda stream: _sink(config, keys, subscriptions, stream),
+            create=lambda: _create(path, config.force),
+            sync=_sync,
+            finish=finish,
+        )
+
+    return Simulable(run, node if bus.clock == "sim" and bus.wire == "hil" else None)
 
 
 def write_summary(path: Path, keys: Keys, metadata: dict[str, str]) -> None:

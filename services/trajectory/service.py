@@ -13,12 +13,13 @@ import zenoh
 
 from hil.bus import BusConfig
 from hil.codec import MsgType
-from hil.container import Component
+from hil.container import Component, Simulable
 from hil.errors import ConfigError
 from hil.messages import pose_layout
 from hil.realtime import Pacer
 from hil.runtime import HealthReporter, SeqPublisher, declare_alive, open_clock, wait_for_listeners
 from hil.simtime import LOOKAHEAD_NS, SimClock
+from services.trajectory.node import TrajectoryNode
 from services.trajectory.paths import load_scenario
 
 __all__ = ["TrajectoryConfig", "add_arguments", "config_from_args", "prepare"]
@@ -133,4 +134,5 @@ def prepare(config: TrajectoryConfig, bus: BusConfig) -> Component:
         log.info("stopping after %d references", pub.seq)
         return 0
 
-    return run
+    start = config.path_start_ns
+    return Simulable(run, (lambda: TrajectoryNode(path, keys, period, start)) if bus.clock == "sim" else None)
