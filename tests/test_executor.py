@@ -111,7 +111,7 @@ def test_a_session_elsewhere_joining_mid_run_gets_every_sample_from_then_on_as_r
     port = free_port()
     router = f"tcp/127.0.0.1:{port}"
     record = tmp_path / "run.mcap"
-    up = _up_composed(tmp_path, record, router, "--duration", "20")
+    up = _up_composed(tmp_path, record, router, "--duration", "10")
     received: list[bytes] = []
     try:
         wait_for_port(port, timeout_s=60)
@@ -119,7 +119,7 @@ def test_a_session_elsewhere_joining_mid_run_gets_every_sample_from_then_on_as_r
             statuses: list[int] = []
             watch = session.declare_subscriber("hil/iiwa14/controller/status", lambda _: statuses.append(1))
             deadline = time.monotonic() + scaled(60)
-            while len(statuses) < 50 and up.poll() is None and time.monotonic() < deadline:
+            while len(statuses) < 20 and up.poll() is None and time.monotonic() < deadline:
                 time.sleep(0.01)  # well into the run
             assert statuses, "the run never stepped"
             joints = session.declare_subscriber(
@@ -134,7 +134,7 @@ def test_a_session_elsewhere_joining_mid_run_gets_every_sample_from_then_on_as_r
     assert up.returncode == 0, output
     with open(record, "rb") as f:
         recorded = [m.data for _, _, m in make_reader(f).iter_messages(topics=["/hil/iiwa14/state/joints"])]
-    assert len(received) > 1000, len(received)  # it came in mid-run and stayed to the end
+    assert len(received) > 500, len(received)  # it came in mid-run and stayed to the end
     first = recorded.index(received[0])
     assert first > 0  # it did join mid-run
     assert recorded[first : first + len(received)] == received  # every one from then on, byte for byte
@@ -155,7 +155,7 @@ def test_a_composed_component_that_fails_is_named_in_one_line(tmp_path: Path, pr
         "container",
         hil_command(
             "container", "clock+trajectory+emulator+controller+recorder", "--connect", endpoint, "--clock", "sim",
-            "--clock.duration", "20", "--recorder.out", str(full), "--recorder.force",
+            "--clock.duration", "10", "--recorder.out", str(full), "--recorder.force",
         ),
     )  # fmt: skip
     assert container.wait(scaled(120)) == 1, processes.log("container")

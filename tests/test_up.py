@@ -51,9 +51,9 @@ NO_VELOCITY_LIMITS = Path(__file__).parent / "data" / "no_velocity_limits.toml"
 
 def test_rectangle_is_tracked_under_10_mm_and_everything_is_recorded(tmp_path: Path) -> None:
     """The walking skeleton's acceptance run: faithful BAORNN on the paper's rectangle, 30 s, 1 ms latency,
-    0.1 mm noise, in virtual time (the same run on any machine, however busy), the controller and the arm
-    composed: the run `hil experiment` makes, the same to the byte as in separate processes
-    (`tests/test_container.py`).
+    0.1 mm noise, in virtual time (the same run on any machine, however busy), every service composed on
+    the virtual-time executor: the run `hil experiment` makes, the same to the byte as in separate
+    processes (`tests/test_container.py`).
 
     The faithful algorithm is run without joint velocity limits, the conditions it was specified for:
     under them each probe costs real motion time and it falls behind (see docs/guides/experiment.md).
@@ -79,7 +79,7 @@ def test_rectangle_is_tracked_under_10_mm_and_everything_is_recorded(tmp_path: P
             "--clock",
             "sim",
             "--compose",
-            "controller+emulator",
+            "all",
         ),
         capture_output=True,
         text=True,

@@ -97,9 +97,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--compose",
         metavar="GROUPS",
         help="containers for each run, as `hil up --compose` takes them, or `none`: a process per service "
-        "(default in virtual time, where a composed run is the same run to the byte: `controller+emulator`, the "
-        "trajectory and the recorder in processes of their own, on the other CPU; with --jobs above 1, `all`, "
-        "the fewest processes; none on the wall clock)",
+        "(default in virtual time, where a composed run is the same run to the byte: `all`, the whole run on "
+        "one thread of one process (docs/concepts/executor.md); none on the wall clock)",
     )
     parser.add_argument(
         "--summary-only",
@@ -261,7 +260,7 @@ def run(args: argparse.Namespace) -> int:
     from services.controller.names import CONTROLLERS
     from services.trajectory.paths import load_scenario
 
-    compose = args.compose or (("all" if args.jobs > 1 else "controller+emulator") if args.clock == "sim" else "none")
+    compose = args.compose or ("all" if args.clock == "sim" else "none")
     if compose != "none":
         compose_groups([compose], args.clock == "sim", "emulator")  # a bad one is refused before any run
 

@@ -28,6 +28,7 @@ from hil.commands.bench.loop import (
     composed_round_trip,
     compute_per_step,
     hil_round_trip,
+    models_run,
     sim_run,
 )
 from hil.commands.bench.recording import raw_writer_rate, recorder_at, replay_rate, sustained
@@ -173,15 +174,18 @@ def measure(options: BenchOptions, work: Path, stop: threading.Event, say: Calla
     stage("(8) virtual time: the rectangle, separate and composed")
     separate, composed_run = sim_run(work, options, None, stop), sim_run(work, options, "all", stop)
     pair = sim_run(work, options, PAIR, stop)
+    models = models_run(options)
     results["sim_rectangle_s"] = {
         "virtual": options.sim_s,
         "up": separate["up_s"],
         "clock": separate["clock_s"],
         "composed_up": composed_run["up_s"],
+        "models": models,
         "composed_clock": composed_run["clock_s"],
         "composed_pair_up": pair["up_s"],
         "composed_pair_clock": pair["clock_s"],
     }
+    results["composed_up_to_models"] = composed_run["up_s"] / models
     stage("(9) the live view: steps/s with a Foxglove client on every channel, and without a view")
     results["view"] = view_cost(work, options, stop)
     results["view_ratio"] = results["view"]["ratio"]
@@ -210,8 +214,10 @@ ROWS: Final = (
     ("composed_max_arms", "(7) composed: arms at 1 kHz, zero loss, p99 < 2 ms"),
     (
         "sim_rectangle_s",
-        "(8) virtual time (s): rectangle; hil up / clock separate, composed all, composed controller+emulator",
+        "(8) virtual time (s): rectangle; hil up / clock separate; composed all: hil up, its models alone, its "
+        "clock; composed controller+emulator",
     ),
+    ("composed_up_to_models", "(8) composed all, the whole hil up over its models alone (target <= 2)"),
     ("view_ratio", "(9) live view: steps/s with a Foxglove client on every channel over without (target >= 0.95)"),
 )
 

@@ -46,6 +46,7 @@ __all__ = [
     "composed_round_trip",
     "compute_per_step",
     "hil_round_trip",
+    "models_run",
     "relay_cost",
     "round_trips",
     "sim_run",
@@ -238,6 +239,25 @@ def compute_per_step(options: BenchOptions) -> dict[str, float]:
 
     times = compute_times_us(list(CONTROLLERS), options.compute_s)
     return {name: float(np.median(us)) for name, us in times.items()}
+
+
+def models_run(options: BenchOptions) -> float:
+    """(8) The same run's own components in this process (`services.simulation`: the arm, the control loop
+    and the trajectory on the virtual-time executor, no bus, no recorder): its wall time, s. The default
+    controller, profile and seed, as `hil up --clock sim` runs them."""
+    from hil.robot import ArmSpec, read_urdf
+    from services.arm_emulator.profile import PROFILES
+    from services.controller.names import DEFAULT_CONTROLLER
+    from services.controller.registry import ControllerSettings, make_controller
+    from services.simulation import simulate
+    from services.trajectory.paths import rectangle
+
+    controller = make_controller(
+        DEFAULT_CONTROLLER, ControllerSettings(), ArmSpec.from_urdf(read_urdf()), 0, virtual=True
+    )
+    started = time.perf_counter()
+    simulate(controller, rectangle(), PROFILES["default"], options.sim_s, name=DEFAULT_CONTROLLER)
+    return time.perf_counter() - started
 
 
 def sim_run(work: Path, options: BenchOptions, compose: str | None, stop: threading.Event) -> dict[str, float]:
