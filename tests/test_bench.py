@@ -16,7 +16,11 @@ from tests.conftest import Processes, hil_command, scaled
 
 def test_the_quick_bench_measures_every_figure(processes: Processes, tmp_path: Path) -> None:
     out = tmp_path / "bench.json"
-    bench = processes.start("bench", hil_command("bench", "--quick", "--json", str(out), "--work-dir", str(tmp_path)))
+    figures = tmp_path / "figures"
+    bench = processes.start(
+        "bench",
+        hil_command("bench", "--quick", "--json", str(out), "--work-dir", str(tmp_path), "--figures", str(figures)),
+    )
     assert bench.wait(scaled(180)) == 0, processes.log("bench")
     r = json.loads(out.read_text())
     for key in ("bus_rtt_us", "hil_rtt_us"):
@@ -53,6 +57,9 @@ def test_the_quick_bench_measures_every_figure(processes: Processes, tmp_path: P
     assert sim["virtual"] == BenchOptions.quick().sim_s and all(
         0 < sim[f"{k}clock"] < sim[f"{k}up"] for k in ("", "composed_", "composed_pair_")
     )
+    assert 0 < sim["models"] and r["composed_up_to_models"] == sim["composed_up"] / sim["models"]
+    for name in ("bench-arms.png", "bench-virtual-time.png"):  # drawn from the same figures
+        assert (figures / name).stat().st_size > 10_000, name
     view = r["view"]  # a client on every channel of the live view got messages, and the run went on
     assert len(view["steps_per_s_with_client"]) == len(view["steps_per_s_without_view"]) == 1
     assert view["ratio"] > 0 and view["client_messages_per_s"][0] > 10

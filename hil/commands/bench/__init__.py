@@ -51,6 +51,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true", help="a short run that proves every measurement works")
     parser.add_argument("--json", metavar="FILE", help="write the figures to FILE")
     parser.add_argument(
+        "--figures", metavar="DIR", help="draw the arms' latency and the virtual-time runs as PNG files in DIR"
+    )
+    parser.add_argument(
         "--scale-controller",
         choices=CONTROLLERS,
         default=DEFAULT_CONTROLLER,
@@ -260,4 +263,9 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
         print(f"figures: {args.json}")
+    if args.figures:
+        from hil.commands.bench.figures import draw
+
+        for path in draw(results, Path(args.figures)):
+            print(f"figure: {path}")
     return 130 if stop.is_set() else 0
