@@ -46,8 +46,9 @@ __all__ = [
 ]
 
 NEVER_NS: Final = 2**63 - 1
-STOP_EVERY: Final = 4096
-"""Events between two looks at the stop request."""
+STOP_EVERY: Final = 64
+"""Events between two looks at the stop request: a controller's step can take a millisecond of a slow
+machine, and a stop is to be seen within a fraction of a second."""
 
 
 class NodeError(Exception):

@@ -28,7 +28,7 @@ import time
 from collections.abc import Mapping, Sequence
 from typing import IO, Any, Final
 
-__all__ = ["EXIT_GRACE_S", "PARENT_ENV", "follow_parent", "spawn"]
+__all__ = ["EXIT_GRACE_S", "PARENT_ENV", "follow_parent", "launcher_ended", "spawn"]
 
 PARENT_ENV: Final = "HIL_PARENT_PID"
 """Environment variable naming the launcher a child must not outlive."""
@@ -37,6 +37,8 @@ EXIT_GRACE_S: Final = 10.0
 stop takes well under a second here, a recorder finalising a long file on a busy machine longer."""
 WATCH_PERIOD_S: Final = 0.2
 _PR_SET_PDEATHSIG: Final = 1
+_followed: list[int] = []
+"""The launcher this process follows, once `follow_parent` has been given one."""
 
 
 def spawn(
@@ -75,11 +77,18 @@ def follow_parent(parent: str | None) -> None:
     except ValueError:
         print(f"ERROR: {PARENT_ENV} must be a process id, got {parent!r}", file=sys.stderr)
         raise SystemExit(2) from None
+    _followed[:] = [pid]
     _ask_kernel_for_sigterm()
     if os.getppid() != pid:  # gone before the request was made: nothing would signal this process
         print(f"hil: the process that started this one (pid {pid}) has ended; not starting", file=sys.stderr)
         raise SystemExit(1)
     threading.Thread(target=_watch, args=(pid,), name="parent-watch", daemon=True).start()
+
+
+def launcher_ended() -> bool:
+    """Whether the launcher this process follows has ended (False for one started by hand): what it
+    would still report has no one to read it."""
+    return bool(_followed) and os.getppid() != _followed[0]
 
 
 def _ask_kernel_for_sigterm() -> None:

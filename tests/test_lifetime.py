@@ -147,6 +147,9 @@ def test_a_killed_experiment_leaves_no_run_behind(tmp_path: Path) -> None:
         os.kill(matrix.pid, signal.SIGKILL)
         took = gone_within(mark, GONE_WITHIN_S)  # its runs' routers included
         print(f"SIGKILL of the matrix: every run's processes gone in {took:.2f} s")
+        # an interrupted run's summary would make a resumed matrix take the cell for a finished one
+        assert not list(out.glob("runs/*.json")), "an interrupted run left a summary behind"
+        assert len(list(out.glob("runs/*.mcap"))) == 2, "an interrupted run's recording was not kept"
     finally:
         if matrix.poll() is None:
             os.killpg(matrix.pid, signal.SIGKILL)

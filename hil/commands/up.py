@@ -44,6 +44,7 @@ from hil.commands.supervisor import (
 )
 from hil.errors import ConfigError, DecodeError, HilError
 from hil.keys import DEFAULT_NS, Keys
+from hil.lifetime import launcher_ended
 from hil.messages import stamp_ns
 from hil.ports import listen_conflict
 from hil.priority import check_clock, observed_priority, parse_priority, refusal
@@ -534,6 +535,9 @@ def run(args: argparse.Namespace) -> int:
     failed = {name: code for name, code in codes.items() if code not in (0, -signal.SIGINT)}
     if failed and not interrupted:
         raise HilError(f"processes did not stop cleanly: {failed} (logs in {log_dir})")
+    if interrupted and launcher_ended():  # its summary would pass for a finished run's, and no one reads it
+        say(f"hil up: the process that started this run has ended; {record} kept, not summarised")
+        return 130
     joined_line = ""
     if len(processes.segments) > 1:
         parts = [record.rename(record.with_name(f"{record.stem}.0{record.suffix}")), *processes.segments[1:]]
