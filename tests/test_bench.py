@@ -53,6 +53,8 @@ def test_the_quick_bench_measures_every_figure(processes: Processes, tmp_path: P
     assert all(v > 0 for v in r["composed_baornn_steps_per_s"].values()) and r["composed_all_baornn_steps_per_s"] > 0
     (scale,) = r["composed_scale_runs"]
     assert scale["lost"] == 0 and scale["failed"] == {} and r["composed_max_arms"] in (0, 1)
+    assert r["composed_cpu_per_arm"] == scale["cpu_percent"]["arm0"] > 0
+    assert r["models_arm"]["cpu_percent"] > 0 and r["models_arm"]["commands_per_s"] > 0
     sim = r["sim_rectangle_s"]
     assert sim["virtual"] == BenchOptions.quick().sim_s and all(
         0 < sim[f"{k}clock"] < sim[f"{k}up"] for k in ("", "composed_", "composed_pair_")

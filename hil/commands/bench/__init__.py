@@ -28,6 +28,7 @@ from hil.commands.bench.loop import (
     composed_round_trip,
     compute_per_step,
     hil_round_trip,
+    models_arm_share,
     models_run,
     sim_run,
 )
@@ -174,6 +175,9 @@ def measure(options: BenchOptions, work: Path, stop: threading.Event, say: Calla
         results[f"{prefix}max_arms"] = carries.index(False) if False in carries else len(carries)
         lossless = [running(r) for r in scale]
         results[f"{prefix}max_arms_lossless"] = lossless.index(False) if False in lossless else len(lossless)
+    results["composed_cpu_per_arm"] = results["composed_scale_runs"][0]["cpu_percent"].get("arm0")
+    stage("(7) one arm's components alone, with no bus")
+    results["models_arm"] = models_arm_share(options)
     stage("(8) virtual time: the rectangle, separate and composed")
     separate, composed_run = sim_run(work, options, None, stop), sim_run(work, options, "all", stop)
     pair = sim_run(work, options, PAIR, stop)
@@ -215,6 +219,8 @@ ROWS: Final = (
     ("composed_baornn_to_separate", "(3) composed over separate, ideal (target >= 4)"),
     ("composed_command_latency_us", "(3) composed: command to acknowledgement in that run, ideal / default (us)"),
     ("composed_max_arms", "(7) composed: arms at 1 kHz, zero loss, p99 < 2 ms"),
+    ("composed_cpu_per_arm", "(7) composed: one arm's container, % of a core (target <= 25)"),
+    ("models_arm", "(7) the same arm's components with no bus: % of a core, commands/s"),
     (
         "sim_rectangle_s",
         "(8) virtual time (s): rectangle; hil up / clock separate; composed all: hil up, its models alone, its "

@@ -278,3 +278,23 @@ def sim_run(work: Path, options: BenchOptions, compose: str | None, stop: thread
         raise HilError(f"hil up --clock sim failed with code {code} (log: {log_path})")
     granted = re.search(r"granted [0-9.]+ s of virtual time in ([0-9.]+) s", log_path.read_text())
     return {"up_s": wall_s, "clock_s": float(granted.group(1)) if granted else float("nan")}
+
+
+def models_arm_share(options: BenchOptions) -> dict[str, float]:
+    """(7) What one arm of the scale runs costs with no bus: its emulator (`ideal`), controller and trajectory
+    (circle) in this process on the virtual-time executor for `scale_s` of virtual time; the CPU they take
+    per second of the arm's time, in % of a core (the floor of `composed_cpu_per_arm`), and the commands
+    a second the controller sent."""
+    from hil.robot import ArmSpec, read_urdf
+    from services.arm_emulator.profile import PROFILES
+    from services.controller.registry import ControllerSettings, make_controller
+    from services.simulation import simulate
+    from services.trajectory.paths import circle
+
+    controller = make_controller(
+        options.scale_controller, ControllerSettings(), ArmSpec.from_urdf(read_urdf()), 0, virtual=True
+    )
+    started = time.process_time()
+    result = simulate(controller, circle(), PROFILES["ideal"], options.scale_s, name=options.scale_controller)
+    cpu_s = time.process_time() - started
+    return {"cpu_percent": 100.0 * cpu_s / options.scale_s, "commands_per_s": result.motions / options.scale_s}
