@@ -59,7 +59,10 @@ def test_the_quick_bench_measures_every_figure(processes: Processes, tmp_path: P
     assert sim["virtual"] == BenchOptions.quick().sim_s and all(
         0 < sim[f"{k}clock"] < sim[f"{k}up"] for k in ("", "composed_", "composed_pair_")
     )
-    assert 0 < sim["models"] and r["composed_up_to_models"] == sim["composed_up"] / sim["models"]
+    (pair,) = sim["composed_pairs"]  # the composed run and its models alone, one pair in a quick run
+    assert 0 < sim["models"] == pair["models_s"] and sim["composed_up"] == pair["up_s"]
+    assert r["composed_up_to_models"] == pair["up_s"] / pair["models_s"]
+    assert r["composed_clock_to_models"] == pair["clock_s"] / pair["models_s"] < r["composed_up_to_models"]
     for name in ("bench-arms.png", "bench-virtual-time.png"):  # drawn from the same figures
         assert (figures / name).stat().st_size > 10_000, name
     view = r["view"]  # a client on every channel of the live view got messages, and the run went on

@@ -20,6 +20,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Final
 
+import numpy as np
+
 from hil.bus import open_session
 from hil.commands.bench.cluster import BenchInterruptedError, BenchOptions, cluster, stats
 from hil.commands.bench.loop import (
@@ -179,20 +181,24 @@ def measure(options: BenchOptions, work: Path, stop: threading.Event, say: Calla
     stage("(7) one arm's components alone, with no bus")
     results["models_arm"] = models_arm_share(options)
     stage("(8) virtual time: the rectangle, separate and composed")
-    separate, composed_run = sim_run(work, options, None, stop), sim_run(work, options, "all", stop)
-    pair = sim_run(work, options, PAIR, stop)
-    models = models_run(options)
+    separate, pair = sim_run(work, options, None, stop), sim_run(work, options, PAIR, stop)
+    pairs = []  # the composed run beside its models alone, in turn: the ratio is taken within each pair
+    for _ in range(options.sim_pairs):
+        composed_run = sim_run(work, options, "all", stop)
+        pairs.append({**composed_run, "models_s": models_run(options)})
     results["sim_rectangle_s"] = {
         "virtual": options.sim_s,
         "up": separate["up_s"],
         "clock": separate["clock_s"],
-        "composed_up": composed_run["up_s"],
-        "models": models,
-        "composed_clock": composed_run["clock_s"],
+        "composed_up": float(np.median([p["up_s"] for p in pairs])),
+        "models": float(np.median([p["models_s"] for p in pairs])),
+        "composed_clock": float(np.median([p["clock_s"] for p in pairs])),
         "composed_pair_up": pair["up_s"],
         "composed_pair_clock": pair["clock_s"],
+        "composed_pairs": pairs,
     }
-    results["composed_up_to_models"] = composed_run["up_s"] / models
+    results["composed_up_to_models"] = float(np.median([p["up_s"] / p["models_s"] for p in pairs]))
+    results["composed_clock_to_models"] = float(np.median([p["clock_s"] / p["models_s"] for p in pairs]))
     stage("(9) the live view: steps/s with a Foxglove client on every channel, and without a view")
     results["view"] = view_cost(work, options, stop)
     results["view_ratio"] = results["view"]["ratio"]
@@ -226,7 +232,11 @@ ROWS: Final = (
         "(8) virtual time (s): rectangle; hil up / clock separate; composed all: hil up, its models alone, its "
         "clock; composed controller+emulator",
     ),
-    ("composed_up_to_models", "(8) composed all, the whole hil up over its models alone (target <= 2)"),
+    (
+        "composed_up_to_models",
+        "(8) composed all: the whole hil up over its models alone, pairs' median (target <= 2)",
+    ),
+    ("composed_clock_to_models", "(8) composed all: the clock's time over the models alone, pairs' median"),
     ("view_ratio", "(9) live view: steps/s with a Foxglove client on every channel over without (target >= 0.95)"),
 )
 

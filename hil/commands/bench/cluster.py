@@ -84,6 +84,9 @@ class BenchOptions:
     scale_controller: str = DEFAULT_CONTROLLER
     sim_s: float = 30.0
     """Virtual seconds of the rectangle in the virtual-time runs."""
+    sim_pairs: int = 3
+    """The composed run and its models alone, one after the other, this many times: the machine's speed
+    drifts by tens of percent from one minute to the next, and the ratio is taken pair by pair."""
     view_pairs: int = 6
     """Runs with the live view and a client, and without, each: single wall-clock runs differ by 10%
     here, so a 5% cost needs several pairs."""
@@ -102,6 +105,7 @@ class BenchOptions:
             scale_s=1.0,
             relay_s=0.5,
             sim_s=1.0,
+            sim_pairs=1,
             view_pairs=1,
             view_run_s=1.5,
         )
