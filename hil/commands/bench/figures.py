@@ -39,17 +39,19 @@ def draw(results: dict[str, Any], out: Path) -> list[Path]:
     sim = results.get("sim_rectangle_s", {})
     bars = [
         ("models alone", sim.get("models")),
-        ("composed: clock", sim.get("composed_clock")),
-        ("composed: hil up", sim.get("composed_up")),
+        ("all composed: clock", sim.get("composed_clock")),
+        ("all composed: hil up", sim.get("composed_up")),
+        ("controller+emulator: clock", sim.get("composed_pair_clock")),
+        ("controller+emulator: hil up", sim.get("composed_pair_up")),
         ("separate: clock", sim.get("clock")),
         ("separate: hil up", sim.get("up")),
     ]
     bars = [(name, value) for name, value in bars if value is not None]
-    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
     ax.barh([name for name, _ in bars], [value for _, value in bars], color="tab:blue")
     if sim.get("virtual"):
         ax.axvline(sim["virtual"], color="grey", linestyle="--", linewidth=1, label="the run's virtual time")
-        ax.legend()
+        ax.legend(loc="lower right", framealpha=0.95)
     ax.set_xlabel("wall time (s)")
     ax.set_title(f"The rectangle, {sim.get('virtual', 0):g} s of virtual time")
     fig.tight_layout()
