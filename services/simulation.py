@@ -13,23 +13,21 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
 
 from hil.bus import SIM_DELAY_S
-from hil.executor import Context, Delivery, Node, Publisher, VirtualExecutor
+from hil.executor import Context, Delivery, Node, VirtualExecutor
 from hil.keys import Keys
-from hil.messages import joint_state_layout, pose_layout
-from hil.runtime import FaultReporter
+from hil.messages import pose_layout
 from hil.simtime import SIM_EPOCH_NS
 from services.arm_emulator.arm import arm_parts
 from services.arm_emulator.node import ArmNode
 from services.arm_emulator.profile import EmulatorProfile, Publishing
 from services.controller.interface import Controller
-from services.controller.loop import ControlLoop, LoopConfig, Source
+from services.controller.loop import LoopConfig
 from services.controller.matching import AckMatcher
 from services.controller.node import ControlNode
 from services.trajectory.node import TrajectoryNode
@@ -98,38 +96,23 @@ def simulate(
     # measurements without them
     profile = dataclasses.replace(profile, publishing=Publishing(tf_rate_hz=0.0, description_period_s=3600.0))
     parts = arm_parts(profile, urdf)
-    log = logging.getLogger("simulation")
-    loops: list[ControlLoop] = []
-
-    def make_loop(
-        sources: tuple[Source, Source, Source],
-        command: Publisher,
-        status: Publisher,
-        faults: FaultReporter,
-        now: Callable[[], int],
-        soon: Callable[..., None],
-    ) -> ControlLoop:
-        config = LoopConfig(name, keys.reference_pose, keys.joints, keys.ee_pose, virtual=True)
-        loop = ControlLoop(
-            config, controller, parts.arm, matcher, sources, command, command_layout, status, faults, now, soon, log
-        )
-        loops.append(loop)
-        return loop
-
-    command_layout = joint_state_layout(parts.arm.joint_names, with_velocity=False)
-    matcher = AckMatcher()
+    control = ControlNode(
+        LoopConfig(name, keys.reference_pose, keys.joints, keys.ee_pose, virtual=True),
+        controller, parts.arm, AckMatcher(), keys, delay, settle=False, log=logging.getLogger("simulation"),
+    )  # fmt: skip
     arm = ArmNode(parts, profile, keys, delay)
     truth = _Truth()
     nodes: list[Node] = [
         arm,
         TrajectoryNode(path, keys, round(1e9 / RATE_HZ), None),
-        ControlNode(make_loop, matcher, keys, delay, settle=False),
+        control,
         truth,
     ]
     VirtualExecutor(SIM_EPOCH_NS, SIM_EPOCH_NS + round(duration_s * 1e9)).run(nodes)
-    (loop,) = loops
+    loop = control.loop
+    assert loop is not None
     t_ns = np.array(truth.stamps, dtype=np.int64) - SIM_EPOCH_NS
     reference = np.array([path.position(t * 1e-9) for t in t_ns])
     error: Vector = np.linalg.norm(np.array(truth.positions) - reference, axis=1)
     t_s: Vector = t_ns.astype(np.float64) * 1e-9
-    return SimulationResult(t_s, error, loop.iteration, loop.command.seq, np.array(loop.step_compute))
+    return SimulationResult(t_s, error, loop.iteration, control.command.seq, np.array(loop.step_compute))

@@ -5,23 +5,20 @@ to it, as the rounds of `hil.simtime` hand them."""
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
 
 from hil.codec import MsgType
-from hil.executor import Context, Delivery, Publisher, Rank
+from hil.executor import Context, Delivery, Rank
 from hil.keys import Keys
+from hil.messages import joint_state_layout
+from hil.robot import ArmSpec
 from hil.runtime import FaultReporter
-from services.controller.loop import ControlLoop, Source, Wait
+from services.controller.interface import Controller
+from services.controller.loop import ControlLoop, LoopConfig, Source, Wait
 from services.controller.matching import Matcher
 
-__all__ = ["ControlNode", "Held", "MakeLoop"]
+__all__ = ["ControlNode", "Held"]
 
 NAME = "controller"
-MakeLoop = Callable[
-    [tuple[Source, Source, Source], Publisher, Publisher, FaultReporter, Callable[[], int], Callable[..., None]],
-    ControlLoop,
-]
-"""The loop, given its sources, its command and status publishers, its faults, the time and `soon`."""
 
 
 class Held:
@@ -41,11 +38,25 @@ class Held:
 
 
 class ControlNode:
+    """`controller` on `arm` in a control loop of `config` (`config.virtual`), its poses matched to its
+    commands by `matcher`; each sample due `delay_ns` after it was published."""
+
     name = NAME
 
-    def __init__(self, make_loop: MakeLoop, matcher: Matcher, keys: Keys, delay_ns: int, settle: bool) -> None:
-        self.make_loop, self.matcher, self.keys, self.delay_ns, self.settle = make_loop, matcher, keys, delay_ns, settle
-        self.log = logging.getLogger(NAME)
+    def __init__(
+        self,
+        config: LoopConfig,
+        controller: Controller,
+        arm: ArmSpec,
+        matcher: Matcher,
+        keys: Keys,
+        delay_ns: int,
+        settle: bool,
+        log: logging.Logger | None = None,
+    ) -> None:
+        self.config, self.controller, self.arm = config, controller, arm
+        self.matcher, self.keys, self.delay_ns, self.settle = matcher, keys, delay_ns, settle
+        self.log = log or logging.getLogger(NAME)
         self.loop: ControlLoop | None = None
         self.faults: FaultReporter | None = None
         self._ctx: Context | None = None
@@ -69,7 +80,11 @@ class ControlNode:
         pose = Held()
         ctx.subscribe(k.ee_pose, lambda s: self._pose(pose, s), self.delay_ns, Rank.SEEN)
         status = ctx.publisher(k.status, MsgType.CONTROLLER_STATUS)
-        self.loop = self.make_loop((reference, joints, pose), self.command, status, self.faults, ctx.now_ns, ctx.soon)
+        command_out = joint_state_layout(self.arm.joint_names, with_velocity=False)
+        self.loop = ControlLoop(
+            self.config, self.controller, self.arm, self.matcher, (reference, joints, pose), self.command,
+            command_out, status, self.faults, ctx.now_ns, ctx.soon, self.log,
+        )  # fmt: skip
         ctx.at(ctx.now_ns(), self._begin, Rank.WAKE)
 
     def _joints(self, held: Held, sample: Delivery) -> None:

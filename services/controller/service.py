@@ -27,7 +27,6 @@ from hil.clock import NEVER_NS, Clock, SharedClock
 from hil.codec import MsgType, codec, header_stamp_ns, typestore
 from hil.container import Component, Simulable
 from hil.errors import ConfigError
-from hil.executor import Publisher
 from hil.messages import (
     joint_state_layout,
 )
@@ -42,7 +41,7 @@ from hil.runtime import (
 )
 from hil.settings import override, read_settings
 from hil.simtime import PairClock, SimClock
-from services.controller.loop import CommandEncoder, ControlLoop, LoopConfig, Source
+from services.controller.loop import CommandEncoder, ControlLoop, LoopConfig
 from services.controller.matching import MATCHING, AckMatcher, Matcher, SettleMatcher
 from services.controller.node import ControlNode
 from services.controller.registry import CONTROLLERS, DEFAULT_CONTROLLER, ControllerSettings, make_controller
@@ -427,28 +426,17 @@ def prepare(config: ControllerConfig, bus: BusConfig) -> Component:
         log.info("stopping after %d steps, %d commands, %d faults", loop.iteration, pub_command.seq, faults.count)
         return 0
 
-    def make_loop(
-        sources: tuple[Source, Source, Source],
-        command: Publisher,
-        status: Publisher,
-        faults: FaultReporter,
-        now: Callable[[], int],
-        soon: Callable[..., None],
-    ) -> ControlLoop:
-        """The loop as a node of the virtual-time executor runs it."""
-        loop_config = LoopConfig(
-            name=config.controller, reference_key=keys.reference_pose, joints_key=keys.joints,
-            pose_key=keys.ee_pose, measurement_timeout_s=config.measurement_timeout_s, retries=config.retries,
-            lead_s=config.lead_s, max_rate_hz=config.max_rate_hz, virtual=True,
-        )  # fmt: skip
-        command_out = joint_state_layout(arm.joint_names, with_velocity=False)
-        return ControlLoop(
-            loop_config, controller, arm, matcher, sources, command, command_out, status, faults, now, soon, log
-        )
-
     on_executor = bus.wire == "hil" and config.command_as == "joint_state"
     delay_ns = round(bus.sim_delay_s * 1e9)
     settle = config.match == "settle"
-    return Simulable(
-        run, (lambda: ControlNode(make_loop, matcher, keys, delay_ns, settle)) if virtual and on_executor else None
-    )
+    loop_config = LoopConfig(
+        name=config.controller, reference_key=keys.reference_pose, joints_key=keys.joints, pose_key=keys.ee_pose,
+        measurement_timeout_s=config.measurement_timeout_s, retries=config.retries, lead_s=config.lead_s,
+        max_rate_hz=config.max_rate_hz, virtual=True,
+    )  # fmt: skip
+
+    def node() -> ControlNode:
+        """The loop as a node of the virtual-time executor runs it."""
+        return ControlNode(loop_config, controller, arm, matcher, keys, delay_ns, settle, log)
+
+    return Simulable(run, node if virtual and on_executor else None)
