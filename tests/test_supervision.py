@@ -121,9 +121,10 @@ def test_services_killed_mid_run_are_restarted_and_the_run_goes_on(
 ) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     record, summary_path = tmp_path / "run.mcap", tmp_path / "run.json"
-    # the kills 2 s apart from the first step on, and 8 s of the run after the last: a restart, from kill
-    # to tracking again, takes about 2 s on this machine
-    duration_s = 8 + 2 * len(victims)
+    # the kills 2 s apart from the first step on, and 14 s of the run after the last: a restart, from kill
+    # to tracking again, took about 2 s on a quick machine and up to 7 s on a machine three times slower,
+    # where the first step also comes later
+    duration_s = 14 + 2 * len(victims)
     argv = ["up", "--profile", "ideal", "--scenario", "circle", "--duration", str(duration_s)]
     argv += ["--recorder-standby"] if standby else []
     argv += [a for v in victims if "+" in v for a in ("--compose", v)]  # a container, killed as one
