@@ -74,11 +74,13 @@ SEPARATOR: Final = "+"
 T = TypeVar("T")
 Component = Callable[[zenoh.Session, threading.Event], int]
 """A prepared component: run it on an open session until it ends or the event is set; its exit code."""
-HOSTED_BY: Final = {"emulator": "controller"}
+HOSTED_BY: Final = {"emulator": "controller", "trajectory": "controller"}
 """A component that runs on another's thread when one container holds both. On the wall clock the arm's
 loop runs whenever the controller waits (`hil.clock.SharedClock`), so a command and the pose that
-answers it cross no thread; in virtual time the controller hands the arm its turn by a call
-(`hil.simtime.hosting`), not over the bus to another thread."""
+answers it cross no thread, and so does the trajectory's (its references then take no interpreter lock
+from the loop, 1000 times a second); in virtual time the controller hands the arm its turn by a call
+(`hil.simtime.hosting`), not over the bus to another thread. A component hosts only where it can be a
+guest (`Hostable`): the trajectory, on the wall clock."""
 SWITCH_INTERVAL_S: Final = 0.0002
 """The interpreter's thread switch interval in a container of several: its components share one
 interpreter lock, and at Python's default (5 ms) a component that computes would hold a 1 kHz loop up

@@ -10,9 +10,10 @@ from pathlib import Path
 
 import pytest
 
+from hil.bus import BusConfig
 from hil.commands.cli import build_parser
 from hil.commands.launch import Plan, service_parts
-from hil.container import parse_members, prefixed
+from hil.container import hosts, members_of, parse_members, prefixed
 from hil.recording import message_counts
 from tests.conftest import Processes, assert_no_process_left, free_port, hil_command, scaled, wait_for_port
 from tests.test_simtime import messages
@@ -95,7 +96,22 @@ def test_a_bad_composition_is_one_error_line_and_starts_nothing(tmp_path: Path, 
     assert_no_process_left(str(port))
 
 
-@pytest.mark.parametrize("spec", ["emulator+recorder", "controller+emulator+recorder"])
+def test_on_the_wall_clock_the_arm_and_the_trajectory_run_on_the_controllers_thread() -> None:
+    """`HOSTED_BY`: the arm's loop and the trajectory's are guests of the controller's thread on the wall
+    clock (no interpreter lock handed between threads per reference); in virtual time the arm alone is,
+    and the trajectory takes its rounds on its own thread."""
+    names = ("trajectory", "emulator", "controller")
+    _, parsed = parse_members(names, [])
+    guests = {}
+    for clock in ("real", "sim"):
+        members = members_of(names, parsed, BusConfig(clock=clock))
+        guests[clock] = {host: [g.name for g in those] for host, those in hosts(members).items()}
+    assert guests == {"real": {"controller": ["trajectory", "emulator"]}, "sim": {"controller": ["emulator"]}}
+
+
+@pytest.mark.parametrize(
+    "spec", ["emulator+recorder", "controller+emulator+recorder", "trajectory+controller+emulator+recorder"]
+)
 def test_a_component_that_fails_stops_its_container_named_and_the_recorder_finalises(
     tmp_path: Path, processes: Processes, spec: str
 ) -> None:

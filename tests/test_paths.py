@@ -1,4 +1,5 @@
-"""The reference paths against eqs. 20-21 and the project's reading of them."""
+"""The reference paths against eqs. 20-21 and the project's reading of them, and their publication on the
+wall clock."""
 
 from __future__ import annotations
 
@@ -7,10 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hil.clock import NEVER_NS
 from hil.errors import ConfigError
 from services.trajectory.paths import RECTANGLE_CORNERS, Polyline, circle, load_scenario, rectangle
+from services.trajectory.service import References, TrajectoryConfig
 
 A, B, C, D = RECTANGLE_CORNERS
+MS = 1_000_000
 
 
 def test_rectangle_passes_its_corners_at_constant_speed() -> None:
@@ -82,3 +86,34 @@ def test_a_bad_waypoint_file_is_refused_with_its_line(tmp_path: Path, text: str,
 def test_an_unknown_scenario_is_refused() -> None:
     with pytest.raises(ConfigError, match="scenario"):
         load_scenario("triangle")
+
+
+def polled(config: TrajectoryConfig, start_ns: int, times_ns: list[int]) -> tuple[References, list[tuple[int, int]]]:
+    """The references of `config`, one a millisecond from `start_ns`, polled at `times_ns`: (stamp, path
+    start) of each one published; asserts each poll names the next time one is due."""
+    out: list[tuple[int, int]] = []
+    references = References(lambda t, t0: out.append((t, t0)), config, MS, start_ns)
+    for now in times_ns:
+        wake = references.poll(now)
+        assert wake == NEVER_NS or wake > now
+    return references, out
+
+
+def test_the_wall_clock_references_come_one_a_period_and_skip_what_was_missed() -> None:
+    """As the trajectory's loop publishes them on a thread it shares (`References.poll`): the first at
+    once, each next a period later, none before it is due, and after a stall of more than a period the
+    ones missed are skipped, not published in a burst."""
+    references, sent = polled(TrajectoryConfig(), 0, [0, MS // 2, MS, 2 * MS, 7 * MS + 10, 7 * MS + 20, 8 * MS + 10])
+    assert sent == [(0, 0), (MS, 0), (2 * MS, 0), (7 * MS + 10, 0), (8 * MS + 10, 0)]
+    assert references.pacer.done == 5 and references.pacer.due(8 * MS + 10) == 9
+
+
+def test_the_wall_clock_references_start_on_the_given_path_start_and_end_after_the_duration() -> None:
+    """A restarted trajectory resumes where the path is (`path_start_ns`), and one with a duration stops
+    once it is over: its loop says NEVER_NS, and polled again publishes nothing more."""
+    late = TrajectoryConfig(path_start_ns=5 * MS, duration_s=0.0035)
+    _, sent = polled(late, 9 * MS, [9 * MS + k * MS for k in range(6)])
+    assert sent == [(9 * MS, 5 * MS)]  # one, on the path's clock: its 3.5 ms had ended by then
+    references, sent = polled(TrajectoryConfig(duration_s=0.0025), 0, [k * MS for k in range(6)])
+    assert [t for t, _ in sent] == [0, MS, 2 * MS]
+    assert references.poll(9 * MS) == NEVER_NS
