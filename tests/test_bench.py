@@ -9,11 +9,14 @@ import signal
 import time
 from pathlib import Path
 
+import pytest
+
 from hil.commands.bench.cluster import BenchOptions
 from services.controller.registry import CONTROLLERS
 from tests.conftest import Processes, hil_command, scaled
 
 
+@pytest.mark.alone  # its wall-clock runs are short: beside a test of two busy processes, one made no step in 3 s
 def test_the_quick_bench_measures_every_figure(processes: Processes, tmp_path: Path) -> None:
     out = tmp_path / "bench.json"
     figures = tmp_path / "figures"
