@@ -7,12 +7,17 @@ import functools
 import gc
 import logging
 import os
+import struct
 from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
+from mcap.records import Chunk
+from mcap.stream_reader import get_chunk_data_stream
 from mcap.summary import Summary
 
 from hil.codec import FixedLayout, MsgType, codec
@@ -124,33 +129,25 @@ def read_by_key(path: str | Path, keys: Iterable[str], progress: bool = False) -
         with open(path, "rb") as f, _no_cycle_collection():
             size = os.fstat(f.fileno()).st_size
             bar = ProgressBar(f"reading {Path(path).name}", size, progress)
-            reader = make_reader(f)
-            for n, (schema, channel, message) in enumerate(
-                reader.iter_messages(topics=[_topic(k) for k in wanted], log_time_order=False)
-            ):
+            for n, (schema, topic, log_time, publish_time, data) in enumerate(_file_order(f, wanted)):
                 if schema is None:
                     continue
-                key, data = channel.topic[1:], message.data
+                key = topic[1:]
                 layout = layouts.get(key)
                 if layout is not None and layout.matches(data):  # decoded if and when it is asked for
-                    recorded = RecordedMessage(
-                        key, message.log_time, message.publish_time, data=data, layout=layout, typename=schema.name
-                    )
+                    recorded = RecordedMessage(key, log_time, publish_time, data=data, layout=layout, typename=schema)
                     by_key[key].append(recorded)
                 else:
                     try:
-                        msg = codec(schema.name).decode(data, key)
+                        msg = codec(schema).decode(data, key)
                     except DecodeError:
                         skipped[key] = skipped.get(key, 0) + 1
                     else:
                         if key not in layouts:  # the first of its key: its shape, if fixed, is the layout
-                            layout = layouts[key] = _usual_layout(schema.name, msg, data)
+                            layout = layouts[key] = _usual_layout(schema, msg, data)
                         else:
                             layout = None
-                        recorded = RecordedMessage(
-                            key, message.log_time, message.publish_time, msg, data=data, layout=layout
-                        )
-                        by_key[key].append(recorded)
+                        by_key[key].append(RecordedMessage(key, log_time, publish_time, msg, data=data, layout=layout))
                 if n % PROGRESS_EVERY == 0:
                     bar.show(f.tell(), f"{f.tell() / 2**20:.0f}/{size / 2**20:.0f} MiB")
             bar.show(size, f"{size / 2**20:.0f} MiB", final=True)
@@ -158,6 +155,53 @@ def read_by_key(path: str | Path, keys: Iterable[str], progress: bool = False) -
         raise RecordingError(f"cannot read {path}: {exc}") from None
     _warn_skipped(path, skipped)
     return by_key
+
+
+_Read = tuple[str | None, str, int, int, bytes]
+"""A message as `_file_order` reads it: its schema's name (None without one), topic, log and publish times
+and payload."""
+_MESSAGE_HEAD = struct.Struct("<HIQQ")
+"""A Message record's fields before its payload: channel id, sequence, log time, publish time."""
+_RECORD_HEAD = struct.Struct("<BQ")
+"""Every record's opcode and length."""
+
+
+def _file_order(f: BinaryIO, keys: list[str]) -> Iterator[_Read]:
+    """The messages on `keys`, in file order. A finished recording's chunks are found from its summary and
+    their records walked in place, the messages of other keys skipped by their channel id alone: the
+    mcap reader builds every record of a chunk as an object, and that was most of a summary's time. A
+    file without chunk indexes is read by the mcap reader."""
+    topics = {_topic(k) for k in keys}
+    reader = make_reader(f)
+    summary = reader.get_summary()
+    if summary is None or not summary.chunk_indexes:
+        f.seek(0)
+        for schema, channel, message in reader.iter_messages(topics=list(topics), log_time_order=False):
+            yield (schema.name if schema else None, channel.topic, message.log_time, message.publish_time, message.data)
+        return
+    wanted = {
+        cid: (summary.schemas[c.schema_id].name if c.schema_id else None, c.topic)
+        for cid, c in summary.channels.items()
+        if c.topic in topics
+    }
+    message_head, record_head, opcode = _MESSAGE_HEAD, _RECORD_HEAD, Opcode.MESSAGE
+    for index in sorted(summary.chunk_indexes, key=lambda i: i.chunk_start_offset):
+        offsets = index.message_index_offsets
+        if offsets and not wanted.keys() & offsets.keys():
+            continue  # none of its messages is on a key asked for (as the mcap reader, without indexes: read)
+        f.seek(index.chunk_start_offset + record_head.size)
+        chunk = Chunk.read(ReadDataStream(f))
+        stream, size = get_chunk_data_stream(chunk)
+        records = stream.read(size)
+        at = 0
+        while at < size:
+            op, length = record_head.unpack_from(records, at)
+            at += record_head.size
+            if op == opcode:
+                cid, _, log_time, publish_time = message_head.unpack_from(records, at)
+                if (read := wanted.get(cid)) is not None:
+                    yield (*read, log_time, publish_time, records[at + message_head.size : at + length])
+            at += length
 
 
 @contextlib.contextmanager

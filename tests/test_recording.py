@@ -15,10 +15,11 @@ import numpy as np
 import pytest
 import zenoh
 from mcap.reader import make_reader
+from mcap.writer import Writer
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.typesys import Stores, get_typestore
 
-from hil.recording import metadata
+from hil.recording import metadata, read_by_key
 from hil.robot import EE_FRAME
 from services.recorder.sink import CHUNK_SIZE, RECORDED_METADATA, KeyStats
 from tests.conftest import Processes, free_port, hil_command, scaled, wait_alive, wait_for_port
@@ -50,6 +51,33 @@ def test_every_message_decodes_with_two_independent_readers(pinv_run: Path) -> N
         statistics = reader.get_summary().statistics  # type: ignore[union-attr]
     assert sum(counts.values()) == statistics.message_count
     assert all(counts.get(TOPIC + k) for k in ("reference/pose", "state/joints", "state/ee_pose", "diagnostics"))
+
+
+def test_messages_read_by_key_are_those_the_mcap_reader_gives_chunked_or_not(pinv_run: Path, tmp_path: Path) -> None:
+    """`read_by_key` walks a finished recording's chunks itself (`hil.recording._file_order`): every message
+    on the keys asked, in file order, with its times and bytes, is the one mcap's own reader gives; and so
+    for the same messages written with no chunks, which it leaves to that reader."""
+    keys = ["hil/iiwa14/reference/pose", "hil/iiwa14/controller/status", "hil/iiwa14/robot_description"]
+    unchunked = tmp_path / "unchunked.mcap"
+    expected: dict[str, list[tuple[int, int, bytes]]] = {k: [] for k in keys}
+    with open(pinv_run, "rb") as f, open(unchunked, "wb") as out:
+        writer = Writer(out, use_chunking=False)
+        writer.start()
+        ids: dict[int, int] = {}
+        for schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            if channel.id not in ids:
+                assert schema is not None
+                schema_id = writer.register_schema(schema.name, schema.encoding, schema.data)
+                ids[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, schema_id)
+            writer.add_message(ids[channel.id], message.log_time, message.data, message.publish_time)
+            if channel.topic[1:] in expected:
+                expected[channel.topic[1:]].append((message.log_time, message.publish_time, message.data))
+        writer.finish()  # type: ignore[no-untyped-call]
+    assert all(expected.values())
+    for path in (pinv_run, unchunked):
+        read = read_by_key(path, keys)
+        assert {k: [(m.log_time_ns, m.publish_time_ns, m.data) for m in v] for k, v in read.items()} == expected
+        assert read["hil/iiwa14/controller/status"][0].msg.motions >= 1  # decoded as its type
 
 
 def test_the_recorded_transforms_give_back_the_flange_pose(pinv_run: Path) -> None:
