@@ -19,7 +19,7 @@ from hil.recording import Recorded, read_by_key
 from hil.robot import ArmSpec, read_urdf
 from hil.summary import STEADY_STATE_FROM, joint_samples, tracked_path
 
-__all__ = ["error_figure", "error_series", "paper_figure"]
+__all__ = ["HOLDS_M", "error_figure", "error_series", "heat_map", "paper_figure"]
 
 Vector = npt.NDArray[np.float64]
 
@@ -113,3 +113,41 @@ def error_figure(series: Sequence[tuple[str, tuple[Vector, Vector] | None]], out
 
 def _recorded(source: Path | Recorded, keys: list[str]) -> Recorded:
     return source if isinstance(source, dict) else read_by_key(source, keys)
+
+
+HOLDS_M = 2e-3
+"""The error a heat map marks with its contour: where a controller holds."""
+
+
+def heat_map(
+    rms_m: npt.NDArray[np.float64],
+    x: tuple[str, Sequence[float], float],
+    y: tuple[str, Sequence[float], float],
+    out: Path,
+    title: str,
+) -> None:
+    """`rms_m[i, j]`, the steady-state RMS error at the i-th value of `x` and the j-th of `y`, as a heat map
+    (logarithmic colours, each cell written in mm; NaN where no run finished) with the `HOLDS_M` contour.
+    `x` and `y` are (label, values, scale of the tick labels)."""
+    from matplotlib.colors import LogNorm
+
+    (x_label, x_values, x_scale), (y_label, y_values, y_scale) = x, y
+    mm = np.asarray(rms_m, dtype=np.float64).T * 1e3  # rows: y
+    finite = mm[np.isfinite(mm) & (mm > 0)]
+    fig, ax = plt.subplots(figsize=(6.4, 5.0))
+    norm = LogNorm(vmin=float(finite.min()), vmax=float(finite.max())) if finite.size else None
+    image = ax.imshow(np.ma.masked_invalid(mm), origin="lower", cmap="viridis_r", norm=norm, aspect="auto")
+    fig.colorbar(image, ax=ax, label="steady-state RMS error (mm)")
+    for (j, i), value in np.ndenumerate(mm):
+        text = "-" if not np.isfinite(value) else f"{value:.3g}"
+        ax.text(i, j, text, ha="center", va="center", fontsize=8, color="white" if value > HOLDS_M * 1e3 else "black")
+    if finite.size and finite.min() < HOLDS_M * 1e3 < finite.max():
+        ax.contour(np.ma.masked_invalid(mm), levels=[HOLDS_M * 1e3], colors="red", linewidths=2)
+    ax.plot([], [], color="red", lw=2, label=f"{HOLDS_M * 1e3:g} mm")
+    ax.set_xticks(range(len(x_values)), [f"{v * x_scale:g}" for v in x_values])
+    ax.set_yticks(range(len(y_values)), [f"{v * y_scale:g}" for v in y_values])
+    ax.set(xlabel=x_label, ylabel=y_label, title=title)
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=90)
+    plt.close(fig)

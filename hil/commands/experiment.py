@@ -3,13 +3,15 @@ with its own router and processes over Zenoh, summarised into a CSV, a markdown 
 
 A cell whose summary already exists in the output folder is not run again, so an interrupted matrix
 resumes where it stopped. In virtual time, `--jobs N` runs N cells at a time: each gives the same
-result however busy the CPUs are.
+result however busy the CPUs are. With `--sweep FILE` the profiles are the points of a grid over two
+settings of one profile (`hil.sweep`), drawn as a heat map per controller.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import itertools
 import json
 import math
 import signal
@@ -30,6 +32,7 @@ from hil.errors import ConfigError, HilError
 from hil.keys import Keys
 from hil.lifetime import spawn
 from hil.summary import summarize
+from hil.sweep import Axis, Point, Sweep, load_sweep
 
 __all__ = ["METRICS", "Cell", "add_arguments", "run"]
 
@@ -61,10 +64,18 @@ class Cell:
     scenario: str
     profile: str
     seed: int
+    point: Point | None = None
+    """In a sweep (`--sweep`): the point of its grid, the profile's settings there."""
 
     @property
     def stem(self) -> str:
-        return f"{self.controller}-{Path(self.scenario).stem}-{self.profile}-s{self.seed}"
+        at = f"-{self.point.tag}" if self.point is not None else ""
+        return f"{self.controller}-{Path(self.scenario).stem}-{self.profile}{at}-s{self.seed}"
+
+    @property
+    def label(self) -> str:
+        """The profile as the tables name it: the point of a sweep's grid, or the profile."""
+        return self.point.label if self.point is not None else self.profile
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -73,7 +84,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated (default: all)")
     parser.add_argument("--scenarios", default="rectangle,circle", help="comma-separated rectangle, circle, FILE.csv")
-    parser.add_argument("--profiles", default=",".join(PROFILES), help="comma-separated (default: all)")
+    parser.add_argument("--profiles", help=f"comma-separated (default: all, {','.join(PROFILES)})")
+    parser.add_argument(
+        "--sweep",
+        metavar="FILE",
+        help="instead of --profiles: a profile over a grid of two of its settings (TOML or YAML, see "
+        "hil.sweep), drawn as a heat map per controller and scenario",
+    )
     parser.add_argument("--seeds", type=int, default=3, help="seeds per cell (default %(default)s)")
     parser.add_argument(
         "--first-seed", type=int, default=0, help="the seeds are K..K+N-1, to share a matrix out (default 0)"
@@ -195,6 +212,7 @@ def _run_cell(
         clock,
         *(["--sim-delay", f"{sim_delay_s:g}"] if clock == "sim" else []),
         *(["--compose", compose] if compose != "none" else []),
+        *(["--config", str(runs.parent / "sweep" / f"{cell.point.tag}.yaml")] if cell.point is not None else []),
     ]
     for _attempt in range(2):  # a run that fails is tried once more, on another port, then reported
         if children.interrupted:
@@ -241,7 +259,14 @@ def _cell_text(values: list[float | None], scale: float, digits: int = 3) -> str
 def run(args: argparse.Namespace) -> int:
     controllers = [c for c in args.controllers.split(",") if c]
     scenarios = [s for s in args.scenarios.split(",") if s]
-    profiles = [p for p in args.profiles.split(",") if p]
+    sweep = None
+    if args.sweep is not None:
+        if args.profiles is not None:
+            raise ConfigError("profiles", "a sweep names its own profile: give --sweep or --profiles, not both")
+        sweep = load_sweep(args.sweep)
+    from services.arm_emulator.profile import PROFILES, load_profile
+
+    profiles = [sweep.profile] if sweep else [p for p in (args.profiles or ",".join(PROFILES)).split(",") if p]
     if args.seeds < 1:
         raise ConfigError("seeds", f"must be at least 1, got {args.seeds}")
     if args.first_seed < 0:
@@ -256,7 +281,6 @@ def run(args: argparse.Namespace) -> int:
             "slow the others' loops and change their results"
         )  # fmt: skip
     from hil.commands.launch import compose_groups
-    from services.arm_emulator.profile import load_profile
     from services.controller.names import CONTROLLERS
     from services.trajectory.paths import load_scenario
 
@@ -274,10 +298,14 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     runs = out / "runs"
     runs.mkdir(parents=True, exist_ok=True)
+    points: list[Point | None] = list(sweep.points()) if sweep else [None]
+    if sweep is not None:
+        write_points(sweep, out / "sweep")
     cells = [
-        Cell(c, s, p, seed)
+        Cell(c, s, p, seed, point)
         for s in scenarios
         for p in profiles
+        for point in points
         for c in controllers
         for seed in range(args.first_seed, args.first_seed + args.seeds)
     ]
@@ -301,11 +329,13 @@ def run(args: argparse.Namespace) -> int:
         if isinstance(summary, HilError):
             failures.append(str(summary))
             continue
+        at = zip(sweep.axes, cell.point.values, strict=True) if sweep and cell.point else ()
         rows.append(
             {
                 "controller": cell.controller,
                 "scenario": cell.scenario,
-                "profile": cell.profile,
+                "profile": cell.label,
+                **{axis.setting: value for axis, value in at},
                 "seed": cell.seed,
                 **{m: summary.get(m) for m, _, _ in METRICS},
             }
@@ -316,8 +346,11 @@ def run(args: argparse.Namespace) -> int:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    write_tables(rows, out, controllers, scenarios, profiles)
-    if not args.summary_only:
+    labels = [p.label for p in points if p is not None] if sweep else profiles
+    write_tables(rows, out, controllers, scenarios, labels)
+    if sweep is not None:
+        write_heat_maps(rows, sweep, out, controllers, scenarios)
+    elif not args.summary_only:
         write_figures(rows, out, runs, controllers, scenarios, profiles, args.first_seed)
         with open(out / "results.md", "a") as f:
             f.write("\n" + "\n".join(compute_table(controllers)) + "\n")
@@ -462,3 +495,50 @@ def write_figures(
                     out / f"error-{name}-{profile}.png",
                     f"{name}, {profile} profile, seed {seed}",
                 )
+
+
+def write_points(sweep: Sweep, folder: Path) -> None:
+    """Each point's settings as a profile file `hil up --config` takes: FOLDER/TAG.yaml."""
+    import yaml
+
+    folder.mkdir(parents=True, exist_ok=True)
+    for point in sweep.points():
+        (folder / f"{point.tag}.yaml").write_text(yaml.safe_dump(point.settings, sort_keys=True))
+
+
+_UNITS: Final = {"_s": ("ms", 1e3), "_m": ("mm", 1e3), "_deg": ("deg", 1.0), "_hz": ("Hz", 1.0)}
+"""How an axis's setting is shown, by the unit its name ends in."""
+
+
+def _axis_ticks(axis: Axis) -> tuple[str, list[float], float]:
+    words = axis.setting.replace(".", " ").replace("_", " ")
+    for suffix, (unit, scale) in _UNITS.items():
+        if axis.setting.endswith(suffix):
+            return f"{words.rpartition(' ')[0]} ({unit})", list(axis.values), scale
+    return words, list(axis.values), 1.0
+
+
+def write_heat_maps(
+    rows: list[dict[str, Any]], sweep: Sweep, out: Path, controllers: list[str], scenarios: list[str]
+) -> None:
+    """heat-SCENARIO-CONTROLLER.png: the mean steady-state RMS error over the seeds at each point of the
+    sweep's grid, with the contour where it is 2 mm."""
+    from hil.figures import heat_map
+
+    first, second = sweep.axes
+    for scenario in scenarios:
+        for controller in controllers:
+            grid = np.full((len(first.values), len(second.values)), np.nan)
+            for (i, a), (j, b) in itertools.product(enumerate(first.values), enumerate(second.values)):
+                values = [
+                    r["rms_error_m"]
+                    for r in rows
+                    if (r["controller"], r["scenario"], r[first.setting], r[second.setting])
+                    == (controller, scenario, a, b)
+                ]
+                grid[i, j] = _stats(values)[0]
+            name = Path(scenario).stem
+            heat_map(
+                grid, _axis_ticks(first), _axis_ticks(second), out / f"heat-{name}-{controller}.png",
+                f"{controller} on the {name}: the {sweep.profile} profile, the rest of it kept",
+            )  # fmt: skip
