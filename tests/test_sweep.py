@@ -1,4 +1,4 @@
-"""Sweeps (`hil.sweep`, `hil experiment --sweep`): a profile over a grid of two of its settings, its file
+"""Sweeps (`hil.commands.sweep`, `hil experiment --sweep`): a profile over a grid of two of its settings, its file
 checked before any run, and its heat maps."""
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from hil.commands.experiment import write_heat_maps
+from hil.commands.sweep import load_sweep
 from hil.errors import ConfigError
 from hil.settings import override
-from hil.sweep import load_sweep
 from services.arm_emulator.profile import load_profile
 from tests.conftest import hil_command, scaled
 

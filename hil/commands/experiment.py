@@ -4,7 +4,7 @@ with its own router and processes over Zenoh, summarised into a CSV, a markdown 
 A cell whose summary already exists in the output folder is not run again, so an interrupted matrix
 resumes where it stopped. In virtual time, `--jobs N` runs N cells at a time: each gives the same
 result however busy the CPUs are. With `--sweep FILE` the profiles are the points of a grid over two
-settings of one profile (`hil.sweep`), drawn as a heat map per controller.
+settings of one profile (`hil.commands.sweep`), drawn as a heat map per controller.
 """
 
 from __future__ import annotations
@@ -28,11 +28,11 @@ import numpy as np
 import numpy.typing as npt
 
 from hil.bus import SIM_DELAY_S, BusConfig, sim_delay_from_args
+from hil.commands.sweep import Axis, Point, Sweep, load_sweep
 from hil.errors import ConfigError, HilError
 from hil.keys import Keys
 from hil.lifetime import spawn
 from hil.summary import summarize
-from hil.sweep import Axis, Point, Sweep, load_sweep
 
 __all__ = ["METRICS", "Cell", "add_arguments", "run"]
 
@@ -89,7 +89,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--sweep",
         metavar="FILE",
         help="instead of --profiles: a profile over a grid of two of its settings (TOML or YAML, see "
-        "hil.sweep), drawn as a heat map per controller and scenario",
+        "hil.commands.sweep), drawn as a heat map per controller and scenario",
     )
     parser.add_argument("--seeds", type=int, default=3, help="seeds per cell (default %(default)s)")
     parser.add_argument(
