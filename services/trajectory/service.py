@@ -153,8 +153,7 @@ def prepare(config: TrajectoryConfig, bus: BusConfig) -> Component:
             if stop.is_set():
                 return NEVER_NS
             if references.pacer.done == 0 and not pub.matched() and time.monotonic() < listening:
-                references.pacer.start_ns = references.t_next = now + LISTENING_POLL_NS  # as wait_for_listeners
-                return references.t_next
+                return references.start_at(now + LISTENING_POLL_NS)  # as wait_for_listeners
             return references.poll(now)
 
         def close() -> int:
@@ -182,6 +181,7 @@ class References:
         self._duration_ns = round(config.duration_s * 1e9)
         self.pacer = Pacer(period, now)
         self.t_next = now
+        """When the next reference is due."""
         self.start: int | None = config.path_start_ns
         """The path's t = 0: the first sample's stamp, where `hil up` resumes a restarted trajectory from
         (its --path-start), however long after `t_next` it is published."""
@@ -189,6 +189,11 @@ class References:
 
     def values(self, now: int) -> dict[str, float]:
         return self.pacer.values(now, "reference_")
+
+    def start_at(self, t_ns: int) -> int:
+        """Before the first reference: publish it no earlier than `t_ns` (its schedule starts then)."""
+        self.pacer.start_ns = self.t_next = t_ns
+        return t_ns
 
     def poll(self, now: int) -> int:
         if self._t_end is not None and self.t_next > self._t_end:
