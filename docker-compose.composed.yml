@@ -36,7 +36,7 @@ services:
     volumes: ["${HIL_RUNS:-./runs}:/data"]
     command: ["recorder", "--ns", "hil/iiwa14", "--connect", "tcp/router:7447", "--health-file", "/tmp/hil-health",
               "--listen", "tcp/0.0.0.0:0", "--out", "/data/hil-{time}.mcap", "--summary",
-              "--meta", "controller=baornn-secant", "--meta", "profile=default", "--meta", "scenario=rectangle",
+              "--meta", "controller=baornn-kalman", "--meta", "profile=default", "--meta", "scenario=rectangle",
               "--meta", "seed=0"]
 
   arm:
@@ -45,7 +45,7 @@ services:
     command: ["container", "emulator+controller", "--ns", "hil/iiwa14", "--connect", "tcp/router:7447",
               "--health-file", "/tmp/hil-health", "--listen", "tcp/0.0.0.0:0",
               "--emulator.profile", "default", "--emulator.seed", "0",
-              "--controller.controller", "baornn-secant", "--controller.seed", "0"]
+              "--controller.controller", "baornn-kalman", "--controller.seed", "0"]
 
   trajectory:
     <<: *hil

@@ -34,7 +34,7 @@ services:
     volumes: ["certs:/certs:ro"]
     command: ["recorder", "--ns", "hil/iiwa14", "--connect", "tls/router:7447", "--health-file", "/tmp/hil-health",
               "--mode", "client", "--tls", "/certs", "--out", "/data/hil-{time}.mcap", "--summary",
-              "--meta", "controller=baornn-secant", "--meta", "profile=default", "--meta", "scenario=rectangle",
+              "--meta", "controller=baornn-kalman", "--meta", "profile=default", "--meta", "scenario=rectangle",
               "--meta", "seed=0"]
 
   emulator:
@@ -47,7 +47,7 @@ services:
     depends_on: {certs: {condition: service_completed_successfully}, router: *started, emulator: *started}
     volumes: ["certs:/certs:ro"]
     command: ["controller", "--ns", "hil/iiwa14", "--connect", "tls/router:7447", "--health-file", "/tmp/hil-health",
-              "--mode", "client", "--tls", "/certs", "--controller", "baornn-secant", "--seed", "0"]
+              "--mode", "client", "--tls", "/certs", "--controller", "baornn-kalman", "--seed", "0"]
 
   trajectory:
     depends_on:

@@ -38,7 +38,7 @@ services:
     volumes: ["${HIL_RUNS:-./runs}:/data"]
     command: ["recorder", "--ns", "hil/iiwa14", "--connect", "tcp/router:7447", "--health-file", "/tmp/hil-health",
               "--listen", "tcp/0.0.0.0:0", "--out", "/data/hil-{time}.mcap", "--summary",
-              "--meta", "controller=baornn-secant", "--meta", "profile=default", "--meta", "scenario=rectangle",
+              "--meta", "controller=baornn-kalman", "--meta", "profile=default", "--meta", "scenario=rectangle",
               "--meta", "seed=0"]
 
   emulator:
@@ -51,7 +51,7 @@ services:
     <<: *hil
     depends_on: {router: *started, emulator: *started}
     command: ["controller", "--ns", "hil/iiwa14", "--connect", "tcp/router:7447", "--health-file", "/tmp/hil-health",
-              "--listen", "tcp/0.0.0.0:0", "--controller", "baornn-secant", "--seed", "0"]
+              "--listen", "tcp/0.0.0.0:0", "--controller", "baornn-kalman", "--seed", "0"]
 
   trajectory:
     <<: *hil

@@ -4,6 +4,7 @@ the options that go beyond the paper. The figures the project reports come from 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
@@ -18,11 +19,12 @@ from hil.robot import ArmSpec, read_urdf
 from hil.settings import override
 from services.arm_emulator.profile import PROFILES, EmulatorProfile
 from services.controller.interface import Measurement, Objective, joint_limit_pull
+from services.controller.kalman import BaornnKalman
 from services.controller.loop import ReferenceVelocity
 from services.controller.registry import CONTROLLERS, MODEL_FREE, ControllerSettings, make_controller
 from services.controller.secant import BaornnSecant
 from services.simulation import SimulationResult, simulate
-from services.trajectory.paths import circle, rectangle
+from services.trajectory.paths import circle, load_scenario, rectangle
 
 ARM = ArmSpec.from_urdf(read_urdf())
 
@@ -67,6 +69,8 @@ def test_the_faithful_algorithm_tracks_in_the_papers_conditions_and_not_under_sp
     [
         ("baornn-secant", "default", 0.005),
         ("baornn-secant", "harsh", 0.015),
+        ("baornn-kalman", "default", 0.001),
+        ("baornn-kalman", "harsh", 0.003),
         ("baornn-twin", "default", 0.001),
         ("baornn-twin", "harsh", 0.003),
         ("pinv", "default", 0.001),
@@ -85,17 +89,58 @@ def test_the_secant_variant_wastes_little_motion() -> None:
 
 
 def test_the_secant_variants_noise_estimate_is_the_median_of_its_latest_residuals() -> None:
-    """It keeps its residuals sorted as they come (`_noise` per step, no sort): the same as np.median of
-    the latest 200, to the bit, duplicates and all."""
+    """It keeps its residuals sorted as they come (its estimate per step, no sort): the same as np.median
+    of the latest 200, to the bit, duplicates and all."""
     secant = make_controller("baornn-secant", ControllerSettings(), ARM, 0)
     assert isinstance(secant, BaornnSecant)
-    latest = list(secant.residuals)
+    latest = list(secant.noise.residuals)
     rng = np.random.default_rng(1)
     for i in range(600):
         residual = 2e-7 if i % 7 == 0 else float(rng.random() * 1e-6)
-        secant._add_residual(residual)
+        secant.noise.add(residual)
         latest = [*latest, residual][-200:]
         assert secant._noise() == math.sqrt(float(np.median(latest)) / 0.455), i
+
+
+@functools.cache
+def harsh(name: str, scenario: str, **kalman: float) -> float:
+    """RMS error after 6 s of 12 s of `name` on the harsh profile, seed 1 (`kalman`: its settings)."""
+    settings = override(ControllerSettings(), {"kalman": kalman}) if kalman else None
+    return rms_after(run(name, PROFILES["harsh"], settings=settings, path=load_scenario(scenario)), 6.0)
+
+
+@pytest.mark.parametrize("scenario", ["rectangle", "circle"])
+def test_the_kalman_variant_holds_2_mm_in_harsh_and_beats_the_models(scenario: str) -> None:
+    """The harsh profile's 1 mm noise and 5 ms latency, with no model: under 2 mm, and below pinv and dls,
+    which have the nominal model (and its millimetres of calibration error) but chase each noisy sample."""
+    kalman = harsh("baornn-kalman", scenario)
+    assert kalman < 0.002
+    assert kalman < harsh("pinv", scenario) and kalman < harsh("dls", scenario)
+    assert kalman < 0.5 * harsh("baornn-secant", scenario)
+
+
+def test_the_kalman_variants_filter_and_lead_are_what_hold_it() -> None:
+    """Each alone taken away, the error grows: steps from the raw measurement chase the noise, and steps
+    that aim at the last reference lag it by the latency."""
+    kept = harsh("baornn-kalman", "circle")
+    assert harsh("baornn-kalman", "circle", filtered=False) > 1.3 * kept
+    assert harsh("baornn-kalman", "circle", lead_motions=0.0) > 1.3 * kept
+
+
+def test_the_kalman_variant_spends_almost_no_motion_on_antennae() -> None:
+    """Its Jacobian is learnt from its steps: once it tracks, it sends an antenna out only where the
+    Jacobian has grown uncertain: in fewer than one step in ten, and a few in a hundred once it tracks."""
+    controller = make_controller("baornn-kalman", ControllerSettings(), ARM, seed=1, virtual=True)
+    assert isinstance(controller, BaornnKalman)
+    result = simulate(controller, circle(), PROFILES["harsh"], 12.0)
+    assert result.motions / result.steps < 1.1  # the approach from the home pose included
+    assert rms_after(result, 6.0) < 0.002
+
+
+@pytest.mark.parametrize("profile", ["ideal", "default"])
+def test_the_kalman_variant_is_no_worse_than_the_secant_one_where_the_arm_is_easy(profile: str) -> None:
+    errors = {name: rms_after(run(name, PROFILES[profile]), 6.0) for name in ("baornn-kalman", "baornn-secant")}
+    assert errors["baornn-kalman"] <= errors["baornn-secant"]
 
 
 def test_the_twin_corrects_its_calibration_bias() -> None:
@@ -148,10 +193,13 @@ def test_reference_velocity_is_estimated_from_stamped_samples() -> None:
 
 
 def test_every_controller_is_registered_and_settings_name_their_fields() -> None:
-    assert set(CONTROLLERS) >= {"baornn", "baornn-secant", "baornn-twin", "pinv", "dls", "broyden"}
+    assert set(CONTROLLERS) >= {"baornn", "baornn-secant", "baornn-kalman", "baornn-twin", "pinv", "dls", "broyden"}
     with pytest.raises(ConfigError) as info:
         override(ControllerSettings(), {"secant": {"memmory": 3}})
     assert info.value.field == "secant.memmory"
+    with pytest.raises(ConfigError) as info:
+        override(ControllerSettings(), {"kalman": {"uncertain": 0.0}})
+    assert info.value.field == "kalman.uncertain"
     with pytest.raises(ConfigError) as info:
         override(ControllerSettings(), {"twin": {"iterations": 0}})
     assert info.value.field == "twin.iterations"

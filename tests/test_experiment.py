@@ -19,7 +19,7 @@ from tests.test_simtime import payloads
 def test_a_one_cell_experiment_runs_the_default_controller_within_its_target(tmp_path: Path) -> None:
     out = tmp_path / "matrix"
     one_cell = hil_command(
-        "experiment", "--controllers", "baornn-secant", "--scenarios", "rectangle", "--profiles", "default",
+        "experiment", "--controllers", "baornn-kalman", "--scenarios", "rectangle", "--profiles", "default",
         "--seeds", "1", "--first-seed", "1", "--duration", "30", "--out", str(out),  # the paper's 30 s
         "--clock", "sim",  # in virtual time: faster, and the same run every time
     )  # fmt: skip
@@ -32,14 +32,15 @@ def test_a_one_cell_experiment_runs_the_default_controller_within_its_target(tmp
     )
     assert result.returncode == 0, result.stdout + result.stderr
     rows = list(csv.DictReader(open(out / "runs.csv")))
-    assert len(rows) == 1 and rows[0]["controller"] == "baornn-secant"
+    assert len(rows) == 1 and rows[0]["controller"] == "baornn-kalman"
     assert float(rows[0]["rms_error_m"]) < 0.005  # the variant's target in the default profile
     assert float(rows[0]["max_joint_speed_ratio"]) <= 1.05
     table = (out / "results.md").read_text()
-    assert "| default | baornn-secant |" in table and "Compute time per step" in table
+    assert "| default | baornn-kalman |" in table and "Compute time per step" in table
+    assert "composed as `--compose all`, in virtual time" in table
     assert (out / "rms-rectangle.png").stat().st_size > 10_000
     assert (out / "error-rectangle-default.png").stat().st_size > 10_000
-    recording = out / "runs" / "baornn-secant-rectangle-default-s1.mcap"
+    recording = out / "runs" / "baornn-kalman-rectangle-default-s1.mcap"
     paper_figure(recording, Keys(), tmp_path / "fig.png", "rectangle")
     assert (tmp_path / "fig.png").stat().st_size > 50_000
     # a second call finds the cell's summary and does not run it again

@@ -347,7 +347,7 @@ def run(args: argparse.Namespace) -> int:
         writer.writeheader()
         writer.writerows(rows)
     labels = [p.label for p in points if p is not None] if sweep else profiles
-    write_tables(rows, out, controllers, scenarios, labels)
+    write_tables(rows, out, controllers, scenarios, labels, runs_as(args.clock, compose))
     if sweep is not None:
         write_heat_maps(rows, sweep, out, controllers, scenarios)
     elif not args.summary_only:
@@ -361,16 +361,25 @@ def run(args: argparse.Namespace) -> int:
     return 1 if failures else 0
 
 
+def runs_as(clock: str, compose: str) -> str:
+    """How each run was made, as results.md says it."""
+    where = "each service a process of its own" if compose == "none" else f"composed as `--compose {compose}`"
+    when = "in virtual time" if clock == "sim" else "on the wall clock"
+    return f"a whole `hil up`, {where}, {when}"
+
+
 def write_tables(
-    rows: list[dict[str, Any]], out: Path, controllers: list[str], scenarios: list[str], profiles: list[str]
+    rows: list[dict[str, Any]],
+    out: Path,
+    controllers: list[str],
+    scenarios: list[str],
+    profiles: list[str],
+    how: str = runs_as("real", "none"),
 ) -> None:
-    """summary.csv (mean, std, max per cell and metric) and results.md (one table per scenario)."""
+    """summary.csv (mean, std, max per cell and metric) and results.md (one table per scenario); `how`
+    says how each run was made."""
     summary_rows = []
-    lines = [
-        f"Mean +- standard deviation over {len({r['seed'] for r in rows})} seed(s); each run a real "
-        "multi-process `hil up` over Zenoh.",
-        "",
-    ]
+    lines = [f"Mean +- standard deviation over {len({r['seed'] for r in rows})} seed(s); each run {how}.", ""]
     for scenario in scenarios:
         lines += [
             f"## {scenario}",

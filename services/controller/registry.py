@@ -13,6 +13,7 @@ from hil.robot import ArmSpec, read_urdf
 from services.controller.baornn import Baornn, BaornnParams
 from services.controller.interface import Controller
 from services.controller.jacobian import Broyden, BroydenParams, ResolvedRate, ResolvedRateParams
+from services.controller.kalman import BaornnKalman, KalmanParams
 from services.controller.names import CONTROLLERS, DEFAULT_CONTROLLER, MODEL_FREE
 from services.controller.secant import BaornnSecant, SecantParams
 from services.controller.twin import BaornnTwin, TwinParams
@@ -26,6 +27,7 @@ class ControllerSettings:
 
     baornn: BaornnParams = field(default_factory=BaornnParams)
     secant: SecantParams = field(default_factory=SecantParams)
+    kalman: KalmanParams = field(default_factory=KalmanParams)
     twin: TwinParams = field(default_factory=TwinParams)
     pinv: ResolvedRateParams = field(default_factory=ResolvedRateParams)
     dls: ResolvedRateParams = field(default_factory=lambda: ResolvedRateParams(damping_m=0.05))
@@ -42,6 +44,8 @@ def make_controller(
         return Baornn(arm, settings.baornn, rng)
     if name == "baornn-secant":
         return BaornnSecant(arm, settings.secant, rng)
+    if name == "baornn-kalman":
+        return BaornnKalman(arm, settings.kalman, rng)
     if name == "broyden":
         return Broyden(arm, settings.broyden)
     model = Kinematics(urdf if urdf is not None else read_urdf())

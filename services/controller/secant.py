@@ -39,7 +39,7 @@ from services.controller.interface import (
     trust_region,
 )
 
-__all__ = ["BaornnSecant", "SecantParams"]
+__all__ = ["BaornnSecant", "NoiseEstimate", "SecantParams", "held_least_squares"]
 
 _CHI2_MEDIAN = 0.455  # median of a chi-squared variable with one degree of freedom
 _TYPICAL_SENSITIVITY = 0.5  # m/rad: flange displacement per radian along a random direction, before any is measured
@@ -88,6 +88,55 @@ class SecantParams:
         check_range("stop_rad", self.stop_rad, 0.0, 0.5, "rad")
 
 
+class NoiseEstimate:
+    """Sensor noise per axis, from the prediction residuals of tiny steps: the median of the latest
+    `_RESIDUALS_HELD`, kept sorted as they come (no sort per step), starting from a prior."""
+
+    def __init__(self, prior_m: float) -> None:
+        self.residuals = deque([prior_m**2 * _CHI2_MEDIAN] * 20)
+        """Squared prediction residuals per axis, oldest first."""
+        self._sorted = sorted(self.residuals)
+
+    def add(self, residual: float) -> None:
+        self.residuals.append(residual)
+        bisect.insort(self._sorted, residual)
+        if len(self.residuals) > _RESIDUALS_HELD:
+            del self._sorted[bisect.bisect_left(self._sorted, self.residuals.popleft())]
+
+    def add_miss(self, miss: Vector) -> None:
+        """A tiny step's prediction residual between two measurements: two samples, three axes."""
+        self.add(float(miss[:3] @ miss[:3]) / 6.0)
+
+    @property
+    def std(self) -> float:
+        """m."""
+        s, n = self._sorted, len(self._sorted)
+        median = s[n // 2] if n % 2 else (s[n // 2 - 1] + s[n // 2]) / 2  # as np.median gives it
+        return math.sqrt(median / _CHI2_MEDIAN)
+
+
+def held_least_squares(
+    arm: ArmSpec, B: npt.NDArray[np.float64], D: npt.NDArray[np.float64], r: Vector, theta: Vector, ridge: float,
+    stop_rad: float,
+) -> Vector:  # fmt: skip
+    """dtheta = B c with c the ridge least squares of D c = r; joints that would leave the range (less
+    `stop_rad`) are held at its edge by heavily weighted rows, so the other joints make up for them."""
+    low, high = arm.lower + stop_rad, arm.upper - stop_rad
+    A = D.T @ D + ridge * np.eye(D.shape[1])
+    rhs = D.T @ r
+    held = np.zeros(arm.dof, dtype=bool)
+    dtheta = B @ np.linalg.solve(A, rhs)
+    for _ in range(3):
+        out = ((theta + dtheta > high) | (theta + dtheta < low)) & ~held
+        if not out.any():
+            break
+        held |= out
+        edge = np.clip(theta + dtheta, low, high) - theta
+        rows = B[held]
+        dtheta = B @ np.linalg.solve(A + _HOLD**2 * rows.T @ rows, rhs + _HOLD**2 * rows.T @ edge[held])
+    return np.asarray(dtheta, dtype=np.float64)
+
+
 class BaornnSecant:
     name = "baornn-secant"
 
@@ -108,9 +157,7 @@ class BaornnSecant:
         self.directions: list[Vector] = []
         self.images: list[Vector] = []
         self.probe_next = True
-        self.residuals = deque([p.noise_prior_m**2 * _CHI2_MEDIAN] * 20)
-        """Squared prediction residuals of the latest tiny steps, oldest first."""
-        self._sorted = sorted(self.residuals)  # the same, in order: the median without a sort per step
+        self.noise = NoiseEstimate(p.noise_prior_m)
         self.antenna = p.min_antenna_rad
 
     def _remember(self, direction: Vector, image: Vector) -> None:
@@ -135,16 +182,7 @@ class BaornnSecant:
         return float(np.clip(p.snr * noise / max(sensitivity, 1e-3), p.min_antenna_rad, p.max_antenna_rad))
 
     def _noise(self) -> float:
-        """Sensor noise per axis estimated from the residuals of tiny steps, m."""
-        s, n = self._sorted, len(self._sorted)
-        median = s[n // 2] if n % 2 else (s[n // 2 - 1] + s[n // 2]) / 2  # as np.median gives it
-        return math.sqrt(median / _CHI2_MEDIAN)
-
-    def _add_residual(self, residual: float) -> None:
-        self.residuals.append(residual)
-        bisect.insort(self._sorted, residual)
-        if len(self.residuals) > _RESIDUALS_HELD:
-            del self._sorted[bisect.bisect_left(self._sorted, self.residuals.popleft())]
+        return self.noise.std
 
     def _new_direction(self) -> Vector:
         b = self.rng.standard_normal(self.arm.dof)
@@ -154,23 +192,8 @@ class BaornnSecant:
         return b / np.linalg.norm(b)
 
     def _solve(self, B: npt.NDArray[np.float64], D: npt.NDArray[np.float64], r: Vector, theta: Vector) -> Vector:
-        """dtheta = B c with c the ridge least squares of D c = r; joints that would leave the range (less
-        `stop_rad`) are held at its edge by heavily weighted rows, so the other joints make up for them."""
-        p, arm = self.params, self.arm
-        low, high = arm.lower + p.stop_rad, arm.upper - p.stop_rad
-        A = D.T @ D + (p.ridge + p.objective.velocity_weight) * np.eye(D.shape[1])
-        rhs = D.T @ r
-        held = np.zeros(arm.dof, dtype=bool)
-        dtheta = B @ np.linalg.solve(A, rhs)
-        for _ in range(3):
-            out = ((theta + dtheta > high) | (theta + dtheta < low)) & ~held
-            if not out.any():
-                break
-            held |= out
-            edge = np.clip(theta + dtheta, low, high) - theta
-            rows = B[held]
-            dtheta = B @ np.linalg.solve(A + _HOLD**2 * rows.T @ rows, rhs + _HOLD**2 * rows.T @ edge[held])
-        return dtheta
+        p = self.params
+        return held_least_squares(self.arm, B, D, r, theta, p.ridge + p.objective.velocity_weight, p.stop_rad)
 
     def step(self, x_r: Vector) -> StepGenerator:
         p, P, arm = self.params, self.arm.saturate, self.arm
@@ -203,7 +226,7 @@ class BaornnSecant:
         predicted = D @ np.linalg.lstsq(B, moved, rcond=None)[0] if length > 0 else np.zeros_like(r)
         miss = actual - predicted
         if 0 < length < p.tiny_step_rad:  # the residual is mostly noise: two samples, three axes
-            self._add_residual(float(miss[:3] @ miss[:3]) / 6.0)
+            self.noise.add_miss(miss)
         # probe again when the step went elsewhere than predicted by more than noise explains
         missed_by = float(np.linalg.norm(miss))
         self.probe_next = (
