@@ -75,7 +75,7 @@ class BusConfig:
     identity: str = ""
     """With `tls`: the certificate presented, whose Common Name the router's access control knows."""
     clock: str = "real"
-    """`real` (the wall clock) or `sim` (virtual time granted by `hil clock`, see `hil.simtime`)."""
+    """`real` (the wall clock) or `sim` (virtual time owned by `hil clock`, see `hil.lockstep`)."""
     sim_delay_s: float = SIM_DELAY_S
     """With the `sim` clock: the virtual time a sample takes from one end of the control loop to the
     other (controller to arm, arm to controller), s. The wall clock has the real one."""

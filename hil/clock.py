@@ -1,152 +1,120 @@
-"""Time for the services: stamps in nanoseconds since the Unix epoch, as ROS 2 headers carry them."""
+"""The executor's clocks (`hil.executor.Clock`): the wall clock, and virtual time in one process. Virtual
+time across processes is `hil.lockstep`'s. Times are nanoseconds since the Unix epoch, as ROS 2 headers
+carry them.
+
+`WallClock` is what a real arm and a sensor bridge run on: a timer is due at an absolute CLOCK_MONOTONIC
+deadline (the epoch's time of day taken once, at the clock's start, so that a change of the system time
+moves no deadline and no stamp goes back), and the executor sleeps until the earliest one or until a
+sample from the bus wakes it, as a real-time loop sleeps to its next period. `VirtualClock` is a
+discrete-event simulation: time jumps to the earliest event, and the whole run is in the process.
+"""
 
 from __future__ import annotations
 
-import contextlib
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Final
 
-__all__ = ["Clock", "Loop", "RealClock", "SharedClock", "on_this_thread", "wall_clock"]
+from hil.executor import NEVER_NS, STOP_EVERY
+
+if TYPE_CHECKING:
+    from hil.executor import Executor
+
+__all__ = ["LONGEST_SLEEP_S", "OBSERVED_S", "SIM_EPOCH_NS", "VirtualClock", "WallClock"]
+
+SIM_EPOCH_NS: Final = 1_000_000_000 * 1_000_000_000
+"""Virtual time's start, ns since the epoch (2001-09-09): the same in every run, far from zero."""
+LONGEST_SLEEP_S: Final = 0.5
+"""Longest the wall clock sleeps between two looks, with nothing due: a stop wakes it sooner."""
+OBSERVED_S: Final = 0.005
+"""On the wall clock, how often samples for the observers (a recorder) are taken in and settled, when
+nothing else wakes the executor: they do not wake it one by one, and what a kill -9 loses is what it
+holds."""
 
 
-class Clock:
-    """Interface of a clock; `RealClock` is the wall clock, `hil.simtime.SimClock` virtual time."""
+class WallClock:
+    """The wall clock: events at their CLOCK_MONOTONIC deadlines, samples from the bus as they come."""
 
     virtual = False
-    """Time is granted, not measured: durations are virtual and compute time is not reported."""
+    arrivals = "handed"
 
-    def now_ns(self) -> int:
-        raise NotImplementedError
+    def __init__(self, until_ns: int = NEVER_NS) -> None:
+        self._offset = time.time_ns() - time.monotonic_ns()
+        self.until_ns = until_ns
 
-    def sleep_until(self, t_ns: int, stop: threading.Event) -> bool:
-        """Sleep until `t_ns` or until `stop` is set; True if stopped."""
-        raise NotImplementedError
+    @property
+    def start_ns(self) -> int:
+        return self.now_ns(0)
 
-    def wait_for(self, event: threading.Event, timeout_s: float) -> bool:
-        """Wait for `event` at most `timeout_s` of this clock's time; whether it is set."""
-        raise NotImplementedError
+    def now_ns(self, instant_ns: int = 0) -> int:
+        return time.monotonic_ns() + self._offset
 
-    def wait_until(self, event: threading.Event, t_ns: int) -> bool:
-        """Wait for `event` until `t_ns` at most; whether it is set."""
-        raise NotImplementedError
+    def open(self, stop: threading.Event) -> bool:
+        return True
 
-    def idle(self, stop: threading.Event, poll_s: float) -> bool:
-        """Let time pass while waiting for input (`poll_s` of it); True if stopped."""
-        raise NotImplementedError
+    def begin(self, executor: Executor) -> int:
+        return self.now_ns()
 
-    def soon(self, publish: Callable[[], None]) -> None:
-        """Run `publish`, which no one in the control loop waits for, once it holds no one up: at once
-        here; in lockstep, once the turn is handed to the other end (`hil.simtime.PairClock`)."""
-        publish()
+    def settled(self, instant_ns: int) -> int:
+        return instant_ns
 
-
-class RealClock(Clock):
-    def now_ns(self) -> int:
-        return time.time_ns()
-
-    def sleep_until(self, t_ns: int, stop: threading.Event) -> bool:
-        delay = (t_ns - time.time_ns()) * 1e-9
-        if delay > 0:
-            return stop.wait(delay)
-        return stop.is_set()
-
-    def wait_for(self, event: threading.Event, timeout_s: float) -> bool:
-        return event.wait(timeout_s)
-
-    def wait_until(self, event: threading.Event, t_ns: int) -> bool:
-        return event.wait(max(0, t_ns - time.time_ns()) * 1e-9)
-
-    def idle(self, stop: threading.Event, poll_s: float) -> bool:
-        return stop.wait(poll_s)
-
-
-Loop = Callable[[int], int]
-"""A component's loop as a shared thread runs it: do what is due at `now_ns`; when something next is."""
-
-
-class SharedClock(RealClock):
-    """The wall clock of components that share one thread, as nodes share a ROS 2 executor's thread.
-
-    One of them runs the thread (the controller, in a container that holds the arm too); the others
-    lend it their loops (`share`), and whenever it waits on this clock, for a duration or for an event,
-    their loops run. A command then reaches the arm, and its pose the controller, with no thread
-    hand-off: a put reaches the session's own channel subscribers before it returns.
-    """
-
-    def __init__(self) -> None:
-        self._loops: tuple[Loop, ...] = ()
-        self._soon: list[Callable[[], None]] = []
-
-    def soon(self, publish: Callable[[], None]) -> None:
-        """Held until the thread next waits with nothing to do: the pose that answers a command is not
-        held up by the samples no one in the loop reads."""
-        self._soon.append(publish)
-
-    def _publish_soon(self) -> None:
-        while self._soon:
-            held, self._soon = self._soon, []
-            for publish in held:
-                publish()
-
-    def share(self, loop: Loop) -> None:
-        """Run `loop` whenever the thread waits, after the loops shared before it."""
-        self._loops += (loop,)
-
-    def unshare(self, loop: Loop) -> None:
-        self._loops = tuple(f for f in self._loops if f is not loop)
-
-    def run_loops(self) -> int:
-        """Run every loop once; the earliest time one of them is next due."""
-        now = time.time_ns()
-        wake = NEVER_NS
-        for loop in self._loops:
-            wake = min(wake, loop(now))
-        return wake
-
-    def _wait(self, event: threading.Event, deadline_ns: int) -> bool:
-        self._publish_soon()  # what the last wait's loops held: the thread has done its work since
+    def next_instant(self, executor: Executor, due_ns: int, stop: threading.Event) -> int | None:
+        wake = executor.wake
+        longest = OBSERVED_S if executor.observes() else LONGEST_SLEEP_S
         while True:
-            wake = self.run_loops()
-            if event.is_set():
-                return True
-            self._publish_soon()
-            now = time.time_ns()
-            if now >= deadline_ns:
-                return False
-            delay = min(wake, deadline_ns) - now
-            if delay > 0 and event.wait(delay * 1e-9):
-                return True
+            taken = executor.take_in()
+            if stop.is_set():
+                return None
+            now = self.now_ns()
+            if taken:
+                executor.settle(now)
+            due = executor.next_due()
+            if due <= now:
+                return now
+            executor.idle = True  # from here on a sample that comes wakes the thread
+            if not executor.holds_input():
+                wake.wait(min((due - now) * 1e-9, longest))
+            wake.clear()
+            executor.idle = False
 
-    def sleep_until(self, t_ns: int, stop: threading.Event) -> bool:
-        return self._wait(stop, t_ns)
+    def stopwatch(self) -> Callable[[], float] | None:
+        return time.perf_counter
 
-    def wait_for(self, event: threading.Event, timeout_s: float) -> bool:
-        return self._wait(event, time.time_ns() + round(timeout_s * 1e9))
-
-    def wait_until(self, event: threading.Event, t_ns: int) -> bool:
-        return self._wait(event, t_ns)
-
-    def idle(self, stop: threading.Event, poll_s: float) -> bool:
-        return self._wait(stop, time.time_ns() + round(poll_s * 1e9))
+    def end(self, executor: Executor) -> None:
+        pass
 
 
-NEVER_NS = 2**63 - 1
-_this_thread = threading.local()
+class VirtualClock:
+    """Virtual time in one process, from `start_ns` to `until_ns`: time jumps to the earliest event."""
 
+    virtual = True
+    arrivals = "none"
 
-def wall_clock() -> RealClock:
-    """The wall clock of the calling thread: the shared one a container runs it on, or a clock of its own."""
-    clock = getattr(_this_thread, "clock", None)
-    return clock if clock is not None else RealClock()
+    def __init__(self, start_ns: int = SIM_EPOCH_NS, until_ns: int = NEVER_NS) -> None:
+        self.start_ns, self.until_ns = start_ns, until_ns
+        self._looks = 0
 
+    def now_ns(self, instant_ns: int) -> int:
+        return instant_ns
 
-@contextlib.contextmanager
-def on_this_thread(clock: SharedClock) -> Iterator[SharedClock]:
-    """Make `clock` the wall clock of what runs on the calling thread until the block ends."""
-    previous = getattr(_this_thread, "clock", None)
-    _this_thread.clock = clock
-    try:
-        yield clock
-    finally:
-        _this_thread.clock = previous
+    def open(self, stop: threading.Event) -> bool:
+        return True
+
+    def begin(self, executor: Executor) -> int:
+        return self.start_ns
+
+    def settled(self, instant_ns: int) -> int:
+        return instant_ns
+
+    def next_instant(self, executor: Executor, due_ns: int, stop: threading.Event) -> int | None:
+        self._looks += 1
+        if due_ns == NEVER_NS or (self._looks % STOP_EVERY == 0 and stop.is_set()):
+            return None
+        return due_ns
+
+    def stopwatch(self) -> Callable[[], float] | None:
+        return None
+
+    def end(self, executor: Executor) -> None:
+        pass

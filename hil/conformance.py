@@ -23,13 +23,14 @@ import zenoh
 
 from hil.bus import Attachment
 from hil.codec import MsgType, codec, header_stamp_ns
+from hil.edge import SeqPublisher
 from hil.errors import ConfigError, DecodeError, HilError, MessageError
 from hil.keys import Keys
 from hil.kinematics import Kinematics
 from hil.messages import FaultCode, diagnostic_values, joint_positions, joint_state, pose_position
 from hil.realtime import RATE_KEPT, START, assess
 from hil.robot import ArmSpec
-from hil.runtime import HEALTH_PERIOD_S, SeqPublisher
+from hil.runtime import HEALTH_PERIOD_NS
 
 __all__ = ["RULES", "Check", "ConformanceOptions", "format_table", "run_checks"]
 
@@ -308,7 +309,7 @@ class _Checker:
         schedule the window opens as a report comes, so that its next report after the window gives the
         arm's own account of the window (rule realtime)."""
         asked = time.time_ns()
-        deadline = time.monotonic() + 1.5 * HEALTH_PERIOD_S
+        deadline = time.monotonic() + 1.5e-9 * HEALTH_PERIOD_NS
         while time.monotonic() < deadline and not self._arm_reports(asked):
             time.sleep(0.01)
         self.t0 = time.time_ns()
@@ -586,7 +587,7 @@ class _Checker:
         figures above are not its. A command refused as stale and sent again is this machine's, or the
         bus's, lateness too."""
         ended = time.time_ns()
-        deadline = time.monotonic() + 2.5 * HEALTH_PERIOD_S
+        deadline = time.monotonic() + 2.5e-9 * HEALTH_PERIOD_NS
         while time.monotonic() < deadline and not self.diagnostics.since(ended):
             time.sleep(0.05)
         reports: dict[str, list[dict[str, float]]] = {}

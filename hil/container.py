@@ -2,21 +2,16 @@
 container holds nodes.
 
 A component is a service module with `add_arguments(parser)`, `config_from_args(args)` and
-`prepare(config, bus) -> Component`: preparing checks the config and loads what the component needs
-(a bad one is refused before any session is open), and gives the component's `run(session, stop)`,
-which is handed the open session and the stop event, opens its own side of the clock on that session,
-and opens no session itself. `hil SERVICE` runs a
-container of one; `hil container A+B+...` runs several on one session, each component with the flags it
-takes alone, prefixed with its name (`--emulator.profile ideal`, `--replay.recording FILE` for a
-positional argument); the bus flags are the container's, shared by all. The key expressions and the
-bytes on the wire do not change: Zenoh delivers a put to the subscribers of its own session and to
-every remote one alike.
-
-Each component runs on a thread of its own, except the emulator beside the controller (`HOSTED_BY`):
-it runs on the controller's thread, so that the control loop crosses no thread per probe. On the wall
-clock its loop runs whenever the controller waits (`hil.clock.SharedClock`); in virtual time the
-controller hands it the turn by a call (`hil.simtime.hosting`). Either way it publishes every sample as
-it does alone.
+`prepare(config, bus) -> list[Node]`: preparing checks the config and loads what the component needs (a
+bad one is refused before any session is open), and gives its nodes (`hil.executor.Node`), which hold no
+thread, no session and no clock. `hil SERVICE` runs a container of one; `hil container A+B+...` runs
+several, each component with the flags it takes alone, prefixed with its name (`--emulator.profile
+ideal`, `--replay.recording FILE` for a positional argument); the bus flags are the container's, shared
+by all. Either way, one executor (`hil.executor.Executor`) runs every node of the process on one thread,
+on the clock the bus flags name (`run_container`): the wall clock; virtual time in the process, when it
+holds every service of the run; or virtual time with the other processes (`hil.lockstep`). The key
+expressions and the bytes on the wire do not change: a sample reaches the nodes of the process by a call,
+and every subscriber elsewhere by Zenoh.
 """
 
 from __future__ import annotations
@@ -24,34 +19,28 @@ from __future__ import annotations
 import argparse
 import functools
 import importlib
-import logging
 import sys
 import threading
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from types import ModuleType
-from typing import TYPE_CHECKING, Final, NoReturn, TypeVar
+from typing import Final, NoReturn, Protocol, runtime_checkable
 
 import zenoh
 
 from hil.bus import BusConfig, open_session
-from hil.clock import NEVER_NS, Loop, SharedClock, on_this_thread
+from hil.clock import VirtualClock, WallClock
+from hil.edge import ZenohEdge
 from hil.errors import ConfigError, HilError
-from hil.simtime import HostedEnd, hosting
-
-if TYPE_CHECKING:
-    from hil.executor import Node
+from hil.executor import Clock, Executor, Node, NodeError
+from hil.lockstep import Coordinator, LockstepClock
+from hil.runtime import Alive, HealthNode, Healthy, declare_alive
 
 __all__ = [
     "COMPONENTS",
-    "HOSTED_BY",
-    "Component",
     "ComponentError",
-    "Guest",
-    "Hostable",
     "Member",
-    "Simulable",
-    "alongside",
+    "TimeOwner",
     "members_of",
     "parse_members",
     "prefixed",
@@ -71,94 +60,71 @@ COMPONENTS: Final = {
 }
 """Each component's name (its `hil` subcommand) and module."""
 SEPARATOR: Final = "+"
-T = TypeVar("T")
-Component = Callable[[zenoh.Session, threading.Event], int]
-"""A prepared component: run it on an open session until it ends or the event is set; its exit code."""
-HOSTED_BY: Final = {"emulator": "controller", "trajectory": "controller"}
-"""A component that runs on another's thread when one container holds both. On the wall clock the arm's
-loop runs whenever the controller waits (`hil.clock.SharedClock`), so a command and the pose that
-answers it cross no thread, and so does the trajectory's (its references then take no interpreter lock
-from the loop, 1000 times a second); in virtual time the controller hands the arm its turn by a call
-(`hil.simtime.hosting`), not over the bus to another thread. A component hosts only where it can be a
-guest (`Hostable`): the trajectory, on the wall clock."""
 SWITCH_INTERVAL_S: Final = 0.0002
-"""The interpreter's thread switch interval in a container of several: its components share one
-interpreter lock, and at Python's default (5 ms) a component that computes would hold a 1 kHz loop up
-for five of its periods."""
+"""The interpreter's thread switch interval on the wall clock: Zenoh's threads hand samples over in
+Python, and at Python's default (5 ms) a node that computes would hold a sample of a 1 kHz loop up for
+five of its periods."""
 
 
-@dataclass(frozen=True)
-class Guest:
-    """A component started on another's thread: what ends it, and its loop, which that thread runs (on
-    the wall clock), or its end of the control loop, which that thread's pair clock calls (in virtual
-    time)."""
+@runtime_checkable
+class TimeOwner(Protocol):
+    """What the node of `hil clock` says of virtual time (`services.clock`): its span, and the services
+    that must join before it starts."""
 
-    close: Callable[[], int]
-    poll: Loop | None = None
-    virtual: HostedEnd | None = None
-
-
-@dataclass(frozen=True)
-class Hostable:
-    """A prepared component that can also run as a guest on another component's thread (`HOSTED_BY`)."""
-
-    run: Component
-    start: Callable[[zenoh.Session, threading.Event, SharedClock, Callable[[BaseException], None]], Guest]
-    """Open it on the session, with the shared thread's clock: from then on its loop is shared. What it
-    raises later off that thread (setting itself up) it hands to the last argument."""
-    node: Callable[[], Node] | None = None
-    """It as a node of the virtual-time executor, where it can be one (`Simulable`)."""
-
-    def __call__(self, session: zenoh.Session, stop: threading.Event) -> int:
-        return self.run(session, stop)
+    start_ns: int
+    until_ns: int
+    services: tuple[str, ...]
 
 
-@dataclass(frozen=True)
-class Simulable:
-    """A prepared component that can also run as a node of the virtual-time executor (`hil.executor`):
-    when every participant of a run in virtual time is in one container, the container runs them so."""
-
-    run: Component
-    node: Callable[[], Node] | None
-    """The node; None where this component's configuration needs the bus (the rmw_zenoh wire, say)."""
-
-    def __call__(self, session: zenoh.Session, stop: threading.Event) -> int:
-        return self.run(session, stop)
-
-
-EXECUTED: Final = frozenset({"clock", "trajectory", "emulator", "controller"})
-"""The components a container must hold, in virtual time, to run them on the executor: the clock and every
-participant of its rounds (the recorder may join them)."""
+def choose_clock(members: Sequence[Member], bus: BusConfig, session: zenoh.Session) -> Clock:
+    """The clock of a process holding `members`: the wall clock; virtual time in this process when it
+    holds the owner of time and every service it waits for; else virtual time with the other processes."""
+    if bus.clock != "sim":
+        return WallClock()
+    owners = [n for m in members for n in m.nodes if isinstance(n, TimeOwner)]
+    held = {m.service for m in members}
+    owner = owners[0] if owners else None
+    if owner is not None and set(owner.services) <= held:
+        return VirtualClock(owner.start_ns, owner.until_ns)
+    coordinator = Coordinator(owner.services, owner.start_ns, owner.until_ns) if owner is not None else None
+    label = SEPARATOR.join(m.name for m in members)
+    return LockstepClock(session, bus.ns, label, held, round(bus.sim_delay_s * 1e9), coordinator)
 
 
-def executor_nodes(members: Sequence[Member], bus: BusConfig) -> list[Node] | None:
-    """The members as nodes of the virtual-time executor, if this container holds a whole run in virtual
-    time and each of its members can be one; None otherwise (they run on threads, in the rounds)."""
-    names = {m.name for m in members}
-    if bus.clock != "sim" or not EXECUTED <= names:
-        return None
-    factories = [getattr(m.run, "node", None) for m in members]
-    if any(f is None for f in factories):
-        return None
-    return [f() for f in factories if f is not None]
-
-
-def run_executor(members: Sequence[Member], nodes: list[Node], bus: BusConfig, stop: threading.Event) -> int:
-    """The nodes of a whole run on the virtual-time executor, on this thread, with the bus at its edge: a
-    sample goes on Zenoh only while a subscriber outside this process wants its key."""
-    from hil.executor import NodeError, VirtualExecutor, ZenohEdge
-    from hil.runtime import declare_alive
-
-    clock = next(n for n in nodes if n.name == "clock")
-    span: tuple[int, int] = clock.span()  # type: ignore[attr-defined]
+def run_container(members: Sequence[Member], bus: BusConfig, stop: threading.Event) -> int:
+    """Run the nodes of `members` on one executor, on one session, until time ends, they have all
+    finished, or `stop` is set; the first non-zero code, or ComponentError naming the component whose
+    node raised (the others are closed all the same, and finish what they hold: a recorder finalises its
+    recording)."""
+    owner = {n.name: m.name for m in members for n in m.nodes}
     with open_session(bus) as session:
-        alive = [declare_alive(session, bus, m.name) for m in members if m.name != "clock"]
-        executor = VirtualExecutor(*span, ZenohEdge(session))
+        clock = choose_clock(members, bus, session)
+        edge = ZenohEdge(session, gated=isinstance(clock, VirtualClock), virtual=clock.virtual)
+        nodes: list[Node] = [n for m in members for n in m.nodes]
+        if not clock.virtual:
+            sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
+            healthy = [HealthNode(n, bus.keys()) for n in nodes if isinstance(n, Healthy)]
+            owner.update({h.name: owner[h.of.name] for h in healthy})
+            nodes += healthy
+        alive: dict[str, Alive] = {}
+
+        def declare() -> None:  # once their subscriptions are declared: `hil up` then starts the next one
+            alive.update({m.name: declare_alive(session, bus, m.service) for m in members})
+
+        def known_as(node: str, service: str) -> None:
+            member = owner[node]
+            alive.pop(member, None)
+            alive[member] = declare_alive(session, bus, service)
+
+        executor = Executor(clock, edge)
+        executor.on_known_as = known_as
         try:
-            codes = executor.run(nodes, stop)
+            codes = executor.run(nodes, stop, started=declare)
         except NodeError as exc:
-            raise ComponentError(exc.name, exc.cause) from None
-        del alive
+            if len(members) == 1 and isinstance(exc.cause, HilError):  # a service alone says it as it is
+                raise exc.cause from None
+            raise ComponentError(owner.get(exc.name, exc.name), exc.cause) from None
+        alive.clear()  # the tokens last until the nodes have closed
     return next((code for code in codes.values() if code), 0)
 
 
@@ -267,10 +233,16 @@ def _is_number(token: str) -> bool:
 
 @dataclass(frozen=True)
 class Member:
-    """One component of a container, configured."""
+    """One component of a container, configured: its nodes, and the service it runs as (a replay standing
+    in for the trajectory is the trajectory to the others)."""
 
     name: str
-    run: Component
+    nodes: list[Node] = field(default_factory=list)
+    service: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.service:
+            object.__setattr__(self, "service", self.name)
 
 
 def members_of(names: Sequence[str], args: dict[str, argparse.Namespace], bus: BusConfig) -> list[Member]:
@@ -279,154 +251,11 @@ def members_of(names: Sequence[str], args: dict[str, argparse.Namespace], bus: B
     for name in names:
         module = module_of(name)
         try:
-            members.append(Member(name, module.prepare(module.config_from_args(args[name]), bus)))
+            nodes = module.prepare(module.config_from_args(args[name]), bus)
         except HilError as exc:
             if len(names) == 1:
                 raise
             raise ComponentError(name, exc) from None
+        service = getattr(nodes[0], "service", name) if nodes else name
+        members.append(Member(name, list(nodes), service))
     return members
-
-
-def alongside(main: Member, side: Member) -> Member:
-    """`main`, with `side` on a thread of its own for as long as `main` runs (a replay and its live view):
-    the two end together, and a failure of either ends both, naming the component."""
-
-    def run(session: zenoh.Session, stop: threading.Event) -> int:
-        side_stop = threading.Event()
-        failed: list[BaseException] = []
-
-        def run_side() -> None:
-            try:
-                side.run(session, side_stop)
-            except BaseException as exc:  # ends the main one too, and is raised once it has
-                failed.append(exc)
-                stop.set()
-
-        thread = threading.Thread(target=run_side, name=side.name, daemon=True)
-        thread.start()
-        try:
-            code = main.run(session, stop)
-        except HilError as exc:
-            raise ComponentError(main.name, exc) from None
-        finally:
-            side_stop.set()
-            thread.join(timeout=5.0)
-        if failed:
-            cause = failed[0]
-            raise ComponentError(side.name, cause if isinstance(cause, HilError) else HilError(repr(cause)))
-        return code
-
-    return Member(main.name, run)
-
-
-def run_container(members: Sequence[Member], bus: BusConfig, stop: threading.Event) -> int:
-    """Run `members` on one session until each has returned; the first non-zero code, or
-    ComponentError naming the first component that raised (the others are stopped, and finish what
-    they hold: a recorder finalises its recording)."""
-    nodes = executor_nodes(members, bus)
-    if nodes is not None:
-        return run_executor(members, nodes, bus, stop)
-    with open_session(bus) as session:
-        if len(members) == 1:  # a service alone: on the main thread, as it always ran
-            return members[0].run(session, stop)
-        sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
-        failures: list[tuple[str, BaseException]] = []
-        codes: dict[str, int] = {}
-
-        # each its own stop event, as a process of its own has: a component may end itself (its side of
-        # virtual time does, at the end of time) while the others still finish their work
-        stops = {m.name: threading.Event() for m in members}
-
-        def pass_stop_on() -> None:
-            stop.wait()
-            for own in stops.values():
-                own.set()
-
-        threading.Thread(target=pass_stop_on, name="container-stop", daemon=True).start()
-
-        def failed(name: str, exc: BaseException) -> None:  # whatever it is, it stops the container, named
-            if not isinstance(exc, HilError):
-                logging.getLogger(name).exception("failed")
-            failures.append((name, exc))
-            stop.set()
-
-        def guarded(name: str, clock: SharedClock, loop: Loop) -> Loop:
-            def poll(now: int) -> int:
-                if stops[name].is_set():
-                    return NEVER_NS
-                try:
-                    return loop(now)
-                except BaseException as exc:
-                    clock.unshare(poll)
-                    failed(name, exc)
-                    return NEVER_NS
-
-            return poll
-
-        def named(name: str, end: HostedEnd) -> HostedEnd:
-            """What a guest raises on its host's thread, raised as its own."""
-
-            def guard(call: Callable[[], T]) -> T:
-                try:
-                    return call()
-                except BaseException as exc:
-                    raise ComponentError(name, exc) from exc
-
-            return HostedEnd(
-                lambda t: guard(lambda: end.turn(t)),
-                lambda: guard(end.end_round),
-                lambda: guard(end.next_round),
-            )
-
-        def run(member: Member, guests: Sequence[Member]) -> None:
-            started: list[tuple[str, Guest]] = []
-            clock = SharedClock()
-            ends: dict[str, HostedEnd] = {}
-            try:
-                for guest in guests:
-                    assert isinstance(guest.run, Hostable)
-                    opened = guest.run.start(session, stops[guest.name], clock, functools.partial(failed, guest.name))
-                    started.append((guest.name, opened))
-                    if opened.poll is not None:
-                        clock.share(guarded(guest.name, clock, opened.poll))
-                    if opened.virtual is not None:
-                        ends[guest.name] = named(guest.name, opened.virtual)
-                with on_this_thread(clock), hosting(ends):
-                    codes[member.name] = member.run(session, stops[member.name])
-                    for name, _ in started:  # the host has ended: its guests run on until they are stopped
-                        clock.sleep_until(NEVER_NS, stops[name])
-            except ComponentError as exc:  # a guest's, raised in its turn
-                failed(exc.name, exc.cause)
-            except BaseException as exc:
-                failed(guests[len(started)].name if len(started) < len(guests) else member.name, exc)
-            for name, opened in started:
-                try:
-                    codes[name] = opened.close()
-                except BaseException as exc:
-                    failed(name, exc)
-
-        hosted = hosts(members)
-        threads = [
-            threading.Thread(target=run, args=(m, hosted.get(m.name, [])), name=m.name, daemon=True)
-            for m in members
-            if not any(m in guests for guests in hosted.values())
-        ]
-        for thread in threads:
-            thread.start()
-        for thread in threads:
-            thread.join()
-        if failures:
-            name, exc = failures[0]
-            raise ComponentError(name, exc)
-        return next((code for code in (codes.get(m.name, 0) for m in members) if code), 0)
-
-
-def hosts(members: Sequence[Member]) -> dict[str, list[Member]]:
-    """The guests each component's thread runs (`HOSTED_BY`), by host name."""
-    names = {m.name for m in members}
-    hosted: dict[str, list[Member]] = {}
-    for member in members:
-        host = HOSTED_BY.get(member.name)
-        if host in names and isinstance(member.run, Hostable):
-            hosted.setdefault(host, []).append(member)
-    return hosted

@@ -1,7 +1,7 @@
 """Bus faults on purpose: samples dropped, duplicated, reordered, delayed, and lost in bursts.
 
 `Injector` is the pure model (a seeded random stream in, a schedule out), so what it does to a stream
-is tested without Zenoh; `Deliverer` puts its schedule on the bus from a thread of its own. The
+is tested without Zenoh; `Deliverer` hands its schedule on at its times, by the executor's timers. The
 emulator applies one to the state it publishes and one to the commands it receives, the relay one to
 each direction it forwards, as `tc netem` would on a real link.
 """
@@ -11,17 +11,19 @@ from __future__ import annotations
 import argparse
 import heapq
 import math
-import threading
-import time
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, fields
-from typing import Generic, TypeVar
+from typing import TYPE_CHECKING, Generic, TypeVar
 
 import numpy as np
 
 from hil.errors import ConfigError
 
-__all__ = ["Deliverer", "Injection", "InjectionStats", "Injector", "add_arguments", "from_args"]
+if TYPE_CHECKING:
+    from hil.executor import Context, Publisher, Sample
+
+__all__ = ["Deliverer", "Injection", "InjectionStats", "Injector", "add_arguments", "from_args", "inject"]
 
 T = TypeVar("T")
 
@@ -101,7 +103,7 @@ class InjectionStats:
 class Injector(Generic[T]):
     """Decides the fate of each sample pushed in and holds the ones due later; pops them when due.
 
-    Not thread-safe: `Deliverer` serialises access to it.
+    Not thread-safe: a `Deliverer` uses it on its executor's thread.
     """
 
     def __init__(self, spec: Injection, stream: int = 0) -> None:
@@ -168,53 +170,48 @@ class Injector(Generic[T]):
 
 
 class Deliverer(Generic[T]):
-    """Puts what an injector lets through: at once if due now, else from its own thread when due.
+    """Hands on what an injector lets through: at once if it is due now, else at its time, by a timer of
+    the node's executor (`hil.executor.Context.at`), on the executor's thread like everything else."""
 
-    `sink` is the publish (or hand-over) function; it is called from the pushing thread or the
-    deliverer's, never both at a time.
-    """
-
-    def __init__(
-        self,
-        spec: Injection,
-        sink: Callable[[T], None],
-        stream: int = 0,
-        now_ns: Callable[[], int] = time.time_ns,
-    ) -> None:
+    def __init__(self, spec: Injection, sink: Callable[[T], None], ctx: Context, stream: int = 0) -> None:
         self.injector: Injector[T] = Injector(spec, stream)
-        self._sink = sink
-        self._now = now_ns
-        self._lock = threading.Lock()
-        self._wake = threading.Condition(self._lock)
+        self._sink, self._ctx = sink, ctx
+        self._timer = -1
+        """When the timer set for the next item held is due (-1: none set)."""
         self._closed = False
-        self._thread = threading.Thread(target=self._run, name="inject", daemon=True)
-        self._thread.start()
 
     def push(self, item: T) -> None:
-        now = self._now()
-        with self._lock:
-            self.injector.push(now, item)
-            for due in self.injector.pop_due(now):
-                self._sink(due)
-            if self.injector.next_due_ns() is not None:
-                self._wake.notify()
+        self.injector.push(self._ctx.now_ns(), item)
+        self._release()
 
-    def _run(self) -> None:
-        with self._lock:
-            while not self._closed:
-                due = self.injector.next_due_ns()
-                wait = None if due is None else max(0.0, (due - self._now()) * 1e-9)
-                if wait is None or wait > 0:
-                    self._wake.wait(wait)
-                for item in self.injector.pop_due(self._now()):
-                    self._sink(item)
+    def _release(self) -> None:
+        if self._closed:
+            return
+        now = self._ctx.now_ns()
+        for item in self.injector.pop_due(now):
+            self._sink(item)
+        due = self.injector.next_due_ns()
+        if due is not None and due != self._timer:
+            self._timer = due
+            self._ctx.at(due, self._on_timer)
+
+    def _on_timer(self) -> None:
+        self._timer = -1
+        self._release()
 
     def close(self) -> None:
-        """Stops the thread; what is still held is lost, as on a link that goes down."""
-        with self._lock:
-            self._closed = True
-            self._wake.notify()
-        self._thread.join(timeout=1.0)
+        """What is still held is lost, as on a link that goes down."""
+        self._closed = True
+
+
+def inject(publisher: Publisher, spec: Injection, ctx: Context) -> Deliverer[Sample]:
+    """Bus faults on `publisher`'s samples, numbered before them (a duplicate carries its original's number)."""
+    executor_publish = ctx.release
+    deliverer: Deliverer[Sample] = Deliverer(
+        spec, lambda s: executor_publish(*s), ctx, zlib.crc32(publisher.key.encode())
+    )
+    publisher.route = deliverer.push
+    return deliverer
 
 
 SPEC_HELP = "NAME=VALUE,... with NAME one of drop, burst, burst_length, duplicate, reorder, delay, delay_max_s, seed"

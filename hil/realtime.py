@@ -3,7 +3,7 @@
 A service on the wall clock keeps a `Pacer` per periodic loop (ticks its schedule asked for, ticks it
 ran, how late each ran) and `Lateness` figures for what it reacts to. It reports them as a
 `diagnostic_msgs/DiagnosticArray` on `<ns>/diagnostics` once a second and as it stops (see
-`hil.runtime.HealthReporter`); the recorder keeps them with everything else. `assess` turns the last
+`hil.runtime.HealthNode`); the recorder keeps them with everything else. `assess` turns the last
 report of each service into the run's `Realtime` verdict, from a live run or from its recording alone.
 
 A run kept real time when

@@ -1,7 +1,7 @@
 """A controller against the emulated arm and a reference path in one process, in virtual time, with no bus:
 the components a run is made of (`services.arm_emulator.arm.Arm`, `services.controller.loop.ControlLoop`,
-the trajectory's references) as nodes of the virtual-time executor (`hil.executor`), as `hil up --clock sim
---compose all` runs them, without its recorder and its edge to Zenoh.
+the trajectory's references) as nodes of the executor (`hil.executor`) in virtual time, as `hil up --clock
+sim --compose all` runs them, without its recorder and its edge to Zenoh.
 
 It makes controllers testable in seconds, and is what a run's own models cost (`hil bench`). For the
 default bus delay and the same seed, its steps and errors are those of `hil up --clock sim` for the
@@ -19,17 +19,17 @@ import numpy as np
 import numpy.typing as npt
 
 from hil.bus import SIM_DELAY_S
-from hil.executor import Context, Delivery, Node, VirtualExecutor
+from hil.clock import SIM_EPOCH_NS, VirtualClock
+from hil.executor import Context, Delivery, Executor, Node
 from hil.keys import Keys
-from hil.messages import pose_layout
-from hil.simtime import SIM_EPOCH_NS
+from hil.messages import joint_state_layout, pose_layout
 from services.arm_emulator.arm import arm_parts
 from services.arm_emulator.node import ArmNode
 from services.arm_emulator.profile import EmulatorProfile, Publishing
 from services.controller.interface import Controller
 from services.controller.loop import LoopConfig
 from services.controller.matching import AckMatcher
-from services.controller.node import ControlNode
+from services.controller.node import CommandOut, ControlNode
 from services.trajectory.node import TrajectoryNode
 from services.trajectory.paths import Path3
 
@@ -96,9 +96,10 @@ def simulate(
     # measurements without them
     profile = dataclasses.replace(profile, publishing=Publishing(tf_rate_hz=0.0, description_period_s=3600.0))
     parts = arm_parts(profile, urdf)
+    command = CommandOut(keys.command, joint_state_layout(parts.arm.joint_names, with_velocity=False))
     control = ControlNode(
-        LoopConfig(name, keys.reference_pose, keys.joints, keys.ee_pose, virtual=True),
-        controller, parts.arm, AckMatcher(), keys, delay, settle=False, log=logging.getLogger("simulation"),
+        LoopConfig(name, keys.reference_pose, keys.joints, keys.ee_pose), lambda timer: controller, parts.arm,
+        AckMatcher(), keys, delay, settle=False, command=command, log=logging.getLogger("simulation"),
     )  # fmt: skip
     arm = ArmNode(parts, profile, keys, delay)
     truth = _Truth()
@@ -108,9 +109,9 @@ def simulate(
         control,
         truth,
     ]
-    VirtualExecutor(SIM_EPOCH_NS, SIM_EPOCH_NS + round(duration_s * 1e9)).run(nodes)
+    Executor(VirtualClock(SIM_EPOCH_NS, SIM_EPOCH_NS + round(duration_s * 1e9))).run(nodes)
     loop = control.loop
-    assert loop is not None
+    assert loop is not None and control.command is not None
     t_ns = np.array(truth.stamps, dtype=np.int64) - SIM_EPOCH_NS
     reference = np.array([path.position(t * 1e-9) for t in t_ns])
     error: Vector = np.linalg.norm(np.array(truth.positions) - reference, axis=1)

@@ -58,6 +58,11 @@ def test_the_quick_bench_measures_every_figure(processes: Processes, tmp_path: P
     assert scale["lost"] == 0 and scale["failed"] == {} and r["composed_max_arms"] in (0, 1)
     assert r["composed_cpu_per_arm"] == scale["cpu_percent"]["arm0"] > 0
     assert r["models_arm"]["cpu_percent"] > 0 and r["models_arm"]["commands_per_s"] > 0
+    assert r["composed_cpu_to_models"] == r["composed_cpu_per_arm"] / r["models_arm"]["cpu_percent"]
+    separate = r["separate_cpu_per_arm"]  # each process of the separate arm, and the recorder
+    assert set(separate) == {"emulator", "controller", "trajectory", "recorder"} and all(
+        v > 0 for v in separate.values()
+    )
     sim = r["sim_rectangle_s"]
     assert sim["virtual"] == BenchOptions.quick().sim_s and all(
         0 < sim[f"{k}clock"] < sim[f"{k}up"] for k in ("", "composed_", "composed_pair_")
@@ -66,6 +71,7 @@ def test_the_quick_bench_measures_every_figure(processes: Processes, tmp_path: P
     assert 0 < sim["models"] == pair["models_s"] and sim["composed_up"] == pair["up_s"]
     assert r["composed_up_to_models"] == pair["up_s"] / pair["models_s"]
     assert r["composed_clock_to_models"] == pair["clock_s"] / pair["models_s"] < r["composed_up_to_models"]
+    assert r["separate_up_to_models"] == sim["up"] / sim["models"]
     for name in ("bench-arms.png", "bench-virtual-time.png"):  # drawn from the same figures
         assert (figures / name).stat().st_size > 10_000, name
     view = r["view"]  # a client on every channel of the live view got messages, and the run went on

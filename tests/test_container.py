@@ -11,9 +11,11 @@ from pathlib import Path
 import pytest
 
 from hil.bus import BusConfig
+from hil.clock import VirtualClock, WallClock
 from hil.commands.cli import build_parser
 from hil.commands.launch import Plan, service_parts
-from hil.container import hosts, members_of, parse_members, prefixed
+from hil.container import choose_clock, members_of, parse_members, prefixed
+from hil.lockstep import LockstepClock
 from hil.recording import message_counts
 from tests.conftest import Processes, assert_no_process_left, free_port, hil_command, scaled, wait_for_port
 from tests.test_simtime import messages
@@ -49,14 +51,15 @@ def up_in_virtual_time(record: Path, *extra: str) -> None:
     assert result.returncode == 0, result.stdout + result.stderr
 
 
-def test_composed_and_separate_runs_in_virtual_time_are_the_same_to_the_byte(tmp_path: Path) -> None:
+@pytest.mark.parametrize("wire", ["hil", "rmw_zenoh"])
+def test_composed_and_separate_runs_in_virtual_time_are_the_same_to_the_byte(tmp_path: Path, wire: str) -> None:
     """Every service in one container; and the controller and the arm alone in one (what `hil experiment`
     composes for one run at a time), the recorder receiving their traffic from another process: both
     record what the separate processes publish, every key, every byte, every log time and sequence
-    number."""
-    up_in_virtual_time(tmp_path / "separate.mcap")
-    up_in_virtual_time(tmp_path / "all.mcap", "--compose", "all")
-    up_in_virtual_time(tmp_path / "apart.mcap", "--compose", "controller+emulator")
+    number, on either wire."""
+    up_in_virtual_time(tmp_path / "separate.mcap", "--wire", wire)
+    up_in_virtual_time(tmp_path / "all.mcap", "--compose", "all", "--wire", wire)
+    up_in_virtual_time(tmp_path / "apart.mcap", "--compose", "controller+emulator", "--wire", wire)
     separate = recorded(tmp_path / "separate.mcap")
     assert sum(len(v) for v in separate.values()) > 10_000
     assert recorded(tmp_path / "all.mcap") == separate
@@ -96,17 +99,25 @@ def test_a_bad_composition_is_one_error_line_and_starts_nothing(tmp_path: Path, 
     assert_no_process_left(str(port))
 
 
-def test_on_the_wall_clock_the_arm_and_the_trajectory_run_on_the_controllers_thread() -> None:
-    """`HOSTED_BY`: the arm's loop and the trajectory's are guests of the controller's thread on the wall
-    clock (no interpreter lock handed between threads per reference); in virtual time the arm alone is,
-    and the trajectory takes its rounds on its own thread."""
-    names = ("trajectory", "emulator", "controller")
-    _, parsed = parse_members(names, [])
-    guests = {}
-    for clock in ("real", "sim"):
-        members = members_of(names, parsed, BusConfig(clock=clock))
-        guests[clock] = {host: [g.name for g in those] for host, those in hosts(members).items()}
-    assert guests == {"real": {"controller": ["trajectory", "emulator"]}, "sim": {"controller": ["emulator"]}}
+def test_a_container_runs_its_nodes_on_the_clock_its_place_in_the_run_calls_for() -> None:
+    """One executor, whatever the clock: the wall clock; virtual time in the process when it holds the
+    owner of time and every service it waits for; else virtual time with the other processes, in which
+    this one is named by its components."""
+    names = ("trajectory", "emulator", "controller", "recorder", "clock")
+
+    def clock_of(clock: str, held: tuple[str, ...]) -> object:
+        _, parsed = parse_members(
+            held, prefixed("recorder", ["--out", "/tmp/never.mcap"]) if "recorder" in held else []
+        )
+        return choose_clock(members_of(held, parsed, BusConfig(clock=clock)), BusConfig(clock=clock), None)  # type: ignore[arg-type]
+
+    assert isinstance(clock_of("real", names[:3]), WallClock)
+    assert isinstance(clock_of("sim", names), VirtualClock)
+    apart = clock_of("sim", ("emulator", "controller"))
+    assert isinstance(apart, LockstepClock) and apart.label == "emulator+controller" and apart.coordinator is None
+    owner = clock_of("sim", ("trajectory", "clock"))
+    assert isinstance(owner, LockstepClock) and owner.coordinator is not None
+    assert set(owner.coordinator.services) == {"trajectory", "emulator", "controller"}  # the default participants
 
 
 @pytest.mark.parametrize(
@@ -116,8 +127,8 @@ def test_a_component_that_fails_stops_its_container_named_and_the_recorder_final
     tmp_path: Path, processes: Processes, spec: str
 ) -> None:
     """The emulator loses its state file's folder mid-run: the container stops with one line naming it,
-    and the recorder beside it closes a recording that holds what it received. Beside the controller the
-    emulator runs on the controller's thread (`HOSTED_BY`): what it raises there is still its own."""
+    and the recorder beside it closes a recording that holds what it received. All of them are nodes of
+    one executor, on one thread: what the emulator raises there is still its own."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     processes.start("router", hil_command("router", "--listen", endpoint))

@@ -37,7 +37,7 @@ def run(
     path: object = None,
     bus_delay_s: float = SIM_DELAY_S,
 ) -> SimulationResult:
-    controller = make_controller(name, settings or ControllerSettings(), ARM, seed=1, virtual=True)
+    controller = make_controller(name, settings or ControllerSettings(), ARM, seed=1)
     return simulate(controller, path or rectangle(), profile, seconds, bus_delay_s=bus_delay_s)  # type: ignore[arg-type]
 
 
@@ -130,7 +130,7 @@ def test_the_kalman_variants_filter_and_lead_are_what_hold_it() -> None:
 def test_the_kalman_variant_spends_almost_no_motion_on_antennae() -> None:
     """Its Jacobian is learnt from its steps: once it tracks, it sends an antenna out only where the
     Jacobian has grown uncertain: in fewer than one step in ten, and a few in a hundred once it tracks."""
-    controller = make_controller("baornn-kalman", ControllerSettings(), ARM, seed=1, virtual=True)
+    controller = make_controller("baornn-kalman", ControllerSettings(), ARM, seed=1)
     assert isinstance(controller, BaornnKalman)
     result = simulate(controller, circle(), PROFILES["harsh"], 12.0)
     assert result.motions / result.steps < 1.1  # the approach from the home pose included
@@ -163,7 +163,7 @@ def test_an_orientation_weight_holds_the_flange_orientation_too() -> None:
     errors = {}
     for weight in (0.0, 0.2):
         settings = override(ControllerSettings(), {"pinv": {"objective": {"orientation_weight_m": weight}}})
-        controller = make_controller("pinv", settings, ARM, seed=0, virtual=True)
+        controller = make_controller("pinv", settings, ARM, seed=0)
         controller.reset(np.zeros(7), pose(np.zeros(7)))
         for _ in range(100):
             step = controller.step(target)

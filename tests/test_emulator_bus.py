@@ -17,12 +17,12 @@ import zenoh
 
 from hil.bus import Attachment
 from hil.codec import MsgType, codec
+from hil.edge import SeqPublisher
 from hil.keys import Keys
 from hil.kinematics import Kinematics
 from hil.messages import FaultCode, joint_state, pose_position
 from hil.recording import message_counts, metadata
 from hil.robot import read_urdf
-from hil.runtime import SeqPublisher
 from services.recorder.sink import RECORDED_METADATA, KeyStats
 from tests.conftest import Processes, hil_command, scaled, wait_alive
 

@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import itertools
-import threading
-import time
 
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hil.bus import Attachment
+from hil.clock import SIM_EPOCH_NS as START
+from hil.clock import VirtualClock
 from hil.errors import ConfigError
+from hil.executor import Context, Executor
 from hil.injection import Deliverer, Injection, Injector
 from services.controller.matching import AckMatcher
 
@@ -95,21 +96,29 @@ def test_specs_parse_and_bad_ones_name_their_field() -> None:
         assert err.value.field == field and "\n" not in str(err.value)
 
 
-def test_the_deliverer_puts_delayed_samples_from_its_thread() -> None:
-    got: list[int] = []
-    done = threading.Event()
+def test_the_deliverer_hands_delayed_samples_on_at_their_time_by_the_executors_timers() -> None:
+    got: list[tuple[int, int]] = []
 
-    def sink(i: int) -> None:
-        got.append(i)
-        if len(got) == 50:
-            done.set()
+    class Pusher:
+        name = "pusher"
 
-    deliverer = Deliverer(Injection(delay=1.0, delay_max_s=0.01), sink)
-    for i in range(50):
-        deliverer.push(i)
-    assert done.wait(2.0)
-    deliverer.close()
-    assert sorted(got) == list(range(50))
+        def start(self, ctx: Context) -> None:
+            self.ctx = ctx
+            self.deliverer = Deliverer(Injection(delay=1.0, delay_max_s=0.01), self.sink, ctx)
+            for i in range(50):
+                ctx.at(START + i * 100_000, lambda i=i: self.deliverer.push(i))
+
+        def sink(self, i: int) -> None:
+            got.append((self.ctx.now_ns(), i))
+
+        def close(self) -> int:
+            return 0
+
+    Executor(VirtualClock(START, START + 10**9)).run([Pusher()])
+    assert sorted(i for _, i in got) == list(range(50))
+    assert [t for t, _ in got] == sorted(t for t, _ in got)  # each at its time, in time order
+    assert any(t > START + i * 100_000 for t, i in got)  # some held back, none before they were pushed
+    assert all(START + i * 100_000 <= t <= START + i * 100_000 + 10_000_000 for t, i in got)
 
 
 # The property the controller's safety rests on: whatever the link does to the pose stream, a probe is
@@ -147,7 +156,7 @@ def test_ack_matching_never_pairs_a_probe_with_another_commands_pose(
         t += 10 * period  # the measurement timeout: everything delayed has arrived by now
         for pose in injector.pop_due(t):
             matcher.on_pose(*pose)
-        answer = matcher.wait(0.0)
+        answer = matcher.payload if matcher.matched() else None
         assert answer in (None, f"pose of command {command}".encode())
 
 
@@ -156,8 +165,7 @@ def test_ack_matching_waits_for_its_own_pose_and_takes_the_first() -> None:
     matcher.expect(4, None, 0)  # type: ignore[arg-type]
     matcher.on_pose(b"old", Attachment(10, 3).to_bytes())
     matcher.on_pose(b"no ack", None)
-    started = time.monotonic()
-    assert matcher.wait(0.05) is None and time.monotonic() - started >= 0.05
+    assert not matcher.matched() and matcher.payload is None
     matcher.on_pose(b"mine", Attachment(11, 4).to_bytes())
     matcher.on_pose(b"duplicate", Attachment(11, 4).to_bytes())
-    assert matcher.wait(0.0) == b"mine"
+    assert matcher.matched() and matcher.payload == b"mine"

@@ -25,15 +25,20 @@ def ack(command_seq: int) -> bytes:
     return Attachment(0, command_seq).to_bytes()
 
 
+def answer(m: AckMatcher | SettleMatcher) -> bytes | None:
+    """The pose the loop would take now: the matching one, if it has come."""
+    return m.payload if m.matched() else None
+
+
 def test_ack_takes_the_first_pose_that_reflects_the_command() -> None:
     m = AckMatcher()
     m.expect(4, np.zeros(7), 0)
     m.on_pose(pose(1, 0.1), ack(3))  # reflects the previous command
     m.on_pose(pose(2, 0.2), None)  # no acknowledgement at all
-    assert m.wait(0.01) is None
+    assert answer(m) is None
     m.on_pose(pose(3, 0.3), ack(4))
     m.on_pose(pose(4, 0.4), ack(4))
-    assert m.wait(0.01) == pose(3, 0.3)
+    assert answer(m) == pose(3, 0.3)
 
 
 def test_settle_waits_for_the_joint_state_and_takes_the_first_pose_stamped_after_it() -> None:
@@ -44,19 +49,19 @@ def test_settle_waits_for_the_joint_state_and_takes_the_first_pose_stamped_after
     m.on_joints(joints(95, 0.5), None)  # at the target, but stamped before the command was sent
     m.on_joints(joints(110, 0.3), None)  # still moving
     m.on_pose(pose(120, 0.2), None)
-    assert m.wait(0.01) is None
+    assert answer(m) is None
     m.on_pose(pose(130, 0.5), None)  # arrives before the joint state that proves the arm settled
     m.on_joints(joints(130, 0.5 + 5e-4), None)
-    assert m.wait(0.01) == pose(130, 0.5)
+    assert answer(m) == pose(130, 0.5)
 
 
 def test_settle_with_a_pose_that_comes_after_the_joint_state() -> None:
     m = SettleMatcher(NAMES)
     m.expect(0, np.zeros(7), t_sent_ns=10)
     m.on_joints(joints(20, 0.0), None)
-    assert m.wait(0.01) is None
+    assert answer(m) is None
     m.on_pose(pose(19, 0.1), None)  # stamped before the arm settled
     m.on_pose(pose(21, 0.2), None)
-    assert m.wait(0.01) == pose(21, 0.2)
+    assert answer(m) == pose(21, 0.2)
     m.expect(1, np.ones(7), t_sent_ns=30)
-    assert m.wait(0.01) is None  # a new command starts afresh
+    assert answer(m) is None  # a new command starts afresh

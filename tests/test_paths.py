@@ -8,10 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.clock import NEVER_NS
 from hil.errors import ConfigError
+from hil.executor import NEVER_NS
+from services.trajectory.node import References
 from services.trajectory.paths import RECTANGLE_CORNERS, Polyline, circle, load_scenario, rectangle
-from services.trajectory.service import References, TrajectoryConfig
+from services.trajectory.service import TrajectoryConfig
 
 A, B, C, D = RECTANGLE_CORNERS
 MS = 1_000_000
@@ -92,15 +93,16 @@ def polled(config: TrajectoryConfig, start_ns: int, times_ns: list[int]) -> tupl
     """The references of `config`, one a millisecond from `start_ns`, polled at `times_ns`: (stamp, path
     start) of each one published; asserts each poll names the next time one is due."""
     out: list[tuple[int, int]] = []
-    references = References(lambda t, t0: out.append((t, t0)), config, MS, start_ns)
+    duration_ns = round(config.duration_s * 1e9)
+    references = References(lambda t, t0: out.append((t, t0)), MS, start_ns, config.path_start_ns, duration_ns)
     for now in times_ns:
         wake = references.poll(now)
         assert wake == NEVER_NS or wake > now
     return references, out
 
 
-def test_the_wall_clock_references_come_one_a_period_and_skip_what_was_missed() -> None:
-    """As the trajectory's loop publishes them on a thread it shares (`References.poll`): the first at
+def test_the_references_come_one_a_period_and_skip_what_was_missed() -> None:
+    """As the trajectory's node publishes them (`References.poll`, at each of its timers): the first at
     once, each next a period later, none before it is due, and after a stall of more than a period the
     ones missed are skipped, not published in a burst."""
     references, sent = polled(TrajectoryConfig(), 0, [0, MS // 2, MS, 2 * MS, 7 * MS + 10, 7 * MS + 20, 8 * MS + 10])
@@ -108,7 +110,7 @@ def test_the_wall_clock_references_come_one_a_period_and_skip_what_was_missed() 
     assert references.pacer.done == 5 and references.pacer.due(8 * MS + 10) == 9
 
 
-def test_the_wall_clock_references_start_on_the_given_path_start_and_end_after_the_duration() -> None:
+def test_the_references_start_on_the_given_path_start_and_end_after_the_duration() -> None:
     """A restarted trajectory resumes where the path is (`path_start_ns`), and one with a duration stops
     once it is over: its loop says NEVER_NS, and polled again publishes nothing more."""
     late = TrajectoryConfig(path_start_ns=5 * MS, duration_s=0.0035)

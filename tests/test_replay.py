@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from hil.clock import SIM_EPOCH_NS
 from hil.keys import Keys
 from hil.recording import read_by_key
-from hil.simtime import SIM_EPOCH_NS
 from hil.summary import STEADY_STATE_FROM, stamped_positions, tracking_error
 from tests.conftest import (
     DURATION_S,

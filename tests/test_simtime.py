@@ -1,5 +1,5 @@
-"""Virtual time: the clock owner's schedule (pure), and whole runs in lockstep over Zenoh: as fast as the
-bus allows, and the same messages, to the byte, for the same seed."""
+"""Virtual time across processes: the lockstep protocol's horizons (pure), and whole runs over Zenoh: as
+fast as the bus allows, and the same messages, to the byte, for the same seed."""
 
 from __future__ import annotations
 
@@ -7,7 +7,8 @@ import itertools
 import json
 import subprocess
 import time
-from collections import defaultdict
+from collections import defaultdict, deque
+from collections.abc import Iterable
 from pathlib import Path
 
 import pytest
@@ -15,64 +16,86 @@ from mcap.reader import make_reader
 from mcap.records import Message
 
 from hil.bus import BusConfig, open_session
-from hil.errors import HilError
-from hil.simtime import SIM_EPOCH_NS, Grant, Ready, Schedule, Turn
+from hil.clock import SIM_EPOCH_NS
+from hil.executor import NEVER_NS
+from hil.lockstep import ANY, NOWAKE, Joined, Log, Plan, Promise, horizons
 from tests.conftest import free_port, hil_command, scaled
 
 T0 = SIM_EPOCH_NS
+D = 1_000_000
+"""The bus delay."""
+POSE, COMMAND, REFERENCE = "a/state/ee_pose", "a/command", "a/reference"
+ARM = Joined("arm", (POSE, "a/truth"), ((COMMAND, D),), (), ())
+CONTROLLER = Joined("controller", (COMMAND,), ((POSE, D),), ((REFERENCE, D),), ())
+TRAJECTORY = Joined("trajectory", (REFERENCE,), (), (), ())
+RECORDER = Joined("recorder", (), (), (), ("a/**",))
 
 
-def ready(round_: int, name: str, published: dict[str, int], next_ns: int | None) -> Ready:
-    return Ready(round_, name, published, next_ns)
+def promise(
+    next_ns: int, horizon_ns: int, published: Iterable[int], received: Iterable[int], wakes: Iterable[int]
+) -> Promise:
+    return Promise(1, next_ns, horizon_ns, tuple(published), tuple(received), tuple(wakes))
 
 
-def test_time_jumps_to_the_earliest_due_and_stays_for_a_reaction_asked_for() -> None:
-    s = Schedule(frozenset({"a", "b"}), T0)
-    assert s.first({}) == Grant(0, T0, {})
-    assert s.on_ready(ready(0, "a", {"k": 1}, None), {}) is None  # b not ready yet
-    g = s.on_ready(ready(0, "b", {}, T0 + 500), {})
-    assert g == Grant(1, T0 + 500, {"k": 1})  # the earliest due; what a published travels with it
-    s.on_ready(ready(1, "a", {"k": 2}, T0 + 500), {})  # a published and asks to be reacted to at once
-    g = s.on_ready(ready(1, "b", {}, T0 + 900), {})
-    assert g == Grant(2, T0 + 500, {"k": 2})  # the same instant again
-    s.on_ready(ready(2, "a", {"k": 2}, T0 + 500), {})  # asks again, but published nothing new
-    g = s.on_ready(ready(2, "b", {}, T0 + 900), {})
-    assert g == Grant(3, T0 + 501, {"k": 2})  # a time already granted, with nothing new: the next instant
-    s.on_ready(ready(3, "a", {"k": 2}, None), {})
-    g = s.on_ready(ready(3, "b", {}, None), {})
-    assert g is not None and g.t_ns == T0 + 501 + s.idle_step_ns  # no one has work: time still passes
+def test_the_plan_says_who_feeds_whom_and_whose_samples_are_counted_one_for_one() -> None:
+    plan = Plan(ARM, {"controller": CONTROLLER, "trajectory": TRAJECTORY, "recorder": RECORDER})
+    assert plan.feeders == {"controller": D} and plan.consumers == {"controller"}
+    assert plan.exact == {"controller": [POSE], "trajectory": [], "recorder": []} and plan.logged == {POSE}
+    assert not plan.relayed
+    controller = Plan(CONTROLLER, {"arm": ARM, "trajectory": TRAJECTORY, "recorder": RECORDER})
+    assert controller.feeders == {"arm": D, "trajectory": D} and controller.consumers == {"arm"}
+    recorder = Plan(RECORDER, {"arm": ARM, "controller": CONTROLLER, "trajectory": TRAJECTORY})
+    assert recorder.feeders == {} and recorder.observed == {"arm", "controller", "trajectory"}
 
 
-def test_reports_of_another_round_or_a_stranger_are_ignored_and_time_ends() -> None:
-    s = Schedule(frozenset({"a"}), T0, until_ns=T0 + 1000)
-    assert s.on_ready(ready(3, "a", {}, T0 + 10), {}) is None
-    assert s.on_ready(ready(0, "z", {}, T0 + 10), {}) is None
-    assert s.on_ready(ready(0, "a", {}, T0 + 10), {}) == Grant(1, T0 + 10, {})
-    assert s.on_ready(ready(1, "a", {}, T0 + 5), {}) == Grant(2, T0 + 11, {})  # a time already granted: next ns
-    g = s.on_ready(ready(2, "a", {}, T0 + 5000), {})
-    assert g == Grant(3, T0 + 1000, {})  # past the end: the time up to it is still run
-    g = s.on_ready(ready(3, "a", {}, T0 + 5000), {})
-    assert g is not None and g.end and g.t_ns == T0 + 1000
+def test_an_arm_runs_ahead_until_it_publishes_what_the_controller_waits_for() -> None:
+    """The controller waits for the acknowledgement of command 7, up to its timeout: the arm may run until
+    that timeout plus the delay; once it has published the pose that acknowledges 7, only until that pose
+    has reached the controller and the controller's answer could reach it."""
+    plan = Plan(ARM, {"controller": CONTROLLER})
+    timeout = T0 + 100 * D
+    waiting = {"controller": promise(timeout, T0 + 3 * D, [8], [5], [7])}  # it had 5 poses, waits for 7's
+    log: Log = {POSE: deque([(5, T0 + 4 * D, 6), (6, T0 + 5 * D, 6)])}  # two it has not taken in, for 6
+    assert horizons(plan, waiting, log, NEVER_NS)[0] == timeout + D
+    log[POSE].append((7, T0 + 6 * D, 7))
+    assert horizons(plan, waiting, log, NEVER_NS)[0] == T0 + 6 * D + 2 * D
+    taken = {"controller": promise(timeout, T0 + 7 * D, [9], [8], [8])}  # it has them all, waits for 8's
+    assert horizons(plan, taken, log, NEVER_NS)[0] == timeout + D
+    anything = {"controller": promise(timeout, T0 + 3 * D, [8], [5], [ANY])}  # it reacts to any pose
+    assert horizons(plan, anything, log, NEVER_NS)[0] == T0 + 4 * D + 2 * D
+    asleep = {"controller": promise(T0 + 50 * D, T0 + 3 * D, [8], [5], [NOWAKE])}  # nothing wakes it
+    assert horizons(plan, asleep, log, NEVER_NS)[0] == T0 + 51 * D
 
 
-def test_participants_that_keep_reacting_at_one_instant_are_stopped() -> None:
-    s = Schedule(frozenset({"a"}), T0)
-    with pytest.raises(HilError, match="stuck"):
-        for n in range(20_000):
-            s.on_ready(ready(n, "a", {"k": n + 1}, T0), {})
+def test_a_process_runs_to_what_its_feeders_allow_and_the_end_and_a_sink_settles_what_all_passed() -> None:
+    controller = Plan(CONTROLLER, {"arm": ARM, "trajectory": TRAJECTORY})
+    promises = {
+        "arm": promise(T0 + 10 * D, T0 + 9 * D, [100, 100], [7], [ANY]),
+        "trajectory": promise(T0 + 400 * D, NEVER_NS, [400], [], []),
+    }
+    assert horizons(controller, promises, {}, NEVER_NS) == (T0 + 11 * D, T0 + 11 * D)
+    assert horizons(controller, promises, {}, T0 + 5 * D) == (T0 + 5 * D + 1, T0 + 5 * D + 1)  # time ends at 5 ms
+    unheard = {"arm": promises["arm"]}  # no word from the trajectory yet: it may publish anything, now
+    assert horizons(controller, unheard, {}, NEVER_NS)[0] < T0
+    recorder = Plan(RECORDER, {"arm": ARM, "controller": CONTROLLER, "trajectory": TRAJECTORY})
+    promises["controller"] = promise(T0 + 30 * D, T0 + 11 * D, [7], [100], [7])
+    assert horizons(recorder, promises, {}, NEVER_NS)[1] == T0 + 10 * D  # the arm may still publish at 10 ms
+    done = {
+        label: Promise(2, NEVER_NS, NEVER_NS, p.published, p.received, p.wakes, done=True)
+        for label, p in promises.items()
+    }
+    assert horizons(recorder, done, {}, T0 + 30 * D)[1] == T0 + 30 * D + 1
 
 
-def test_grants_and_reports_round_trip_their_encoding() -> None:
-    g = Grant(7, T0 + 3, {"hil/iiwa14/state/joints": 12}, end=True)
-    assert Grant.decode(g.encode()) == g
-    r = Ready(7, "emulator", {"k": 1}, None)
-    assert Ready.decode(r.encode()) == r
-    for published in ({"k": 3}, {}, {"hil/iiwa14/state/joints": 2**40, "hil/iiwa14/state/ee_pose": 0}):
-        t = Turn(7, T0 + 5, published, until_ns=T0 + 9, on_ack=False)
-        assert Turn.decode(t.encode()) == t
-        assert Turn.decode(t.encode()).published == published  # twice: the second from the keys seen
-    with pytest.raises(ValueError):
-        Turn.decode(Turn(7, T0, {"a": 1, "b": 2}).encode()[:-3])
+def test_promises_round_trip_their_encoding() -> None:
+    for p in (
+        Promise(3, T0 + 5, T0 + 2, (1, 2**40), (7,), (ANY,)),
+        Promise(4, NEVER_NS, NEVER_NS, (), (), (), done=True),
+        Promise(1, T0, T0, (0, 0), (0,), (NOWAKE,), joined=CONTROLLER),
+    ):
+        assert Promise.decode(p.encode()) == p
+    with pytest.raises(Exception):  # noqa: B017 -- struct's or json's, either way refused
+        Promise.decode(Promise(3, T0, T0, (1, 2), (3,), (4,)).encode()[:-3])
 
 
 def sim_run(tmp_path: Path, name: str, seed: int, duration_s: float, *args: str) -> tuple[dict[str, object], Path]:
@@ -145,8 +168,8 @@ def test_the_bus_delay_separates_a_command_from_the_next_by_two_trips_and_the_la
     """A command reaches the arm `--sim-delay` after it is sent, moves it no sooner than the latency
     (default profile: 1 ms, jitter 0.2 ms) after that, and its pose takes the delay again to come back:
     no command follows another sooner than 2 d + 0.8 ms."""
-    fast, rec_fast = sim_run(tmp_path, "fast", 1, 3.0, "--sim-delay", "0")
-    slow, rec_slow = sim_run(tmp_path, "slow", 1, 3.0, "--sim-delay", "0.004")
+    fast, rec_fast = sim_run(tmp_path, "fast", 1, 3.0, "--sim-delay", "0", "--compose", "all")
+    slow, rec_slow = sim_run(tmp_path, "slow", 1, 3.0, "--sim-delay", "0.004", "--compose", "all")
     gaps_fast, gaps_slow = command_gaps_ms(rec_fast), command_gaps_ms(rec_slow)
     assert min(gaps_fast) >= 0.8 and min(gaps_slow) >= 8.8
     assert sorted(gaps_fast)[len(gaps_fast) // 2] < 8.8  # without the delay, probes come faster than that
@@ -163,10 +186,15 @@ def test_a_bus_delay_is_refused_without_virtual_time_and_none_for_an_arm_without
         refused = subprocess.run(hil_command(*argv), capture_output=True, text=True, timeout=scaled(30))
         assert refused.returncode == 2 and refused.stderr.startswith("ERROR: sim_delay"), refused.stderr
         assert len(refused.stderr.strip().splitlines()) == 1
+    # across processes, none at all: a sample must take time to reach another process
+    separate = ("up", "--clock", "sim", "--sim-delay", "0", "--duration", "1", "--record", str(tmp_path / "s.mcap"))
+    refused = subprocess.run(hil_command(*separate), capture_output=True, text=True, timeout=scaled(30))
+    assert refused.returncode == 2 and refused.stderr.startswith("ERROR: sim_delay: virtual time across processes")
+    assert not (tmp_path / "s.mcap").exists()
     # no delay and an arm that moves at once (ideal): a probe would take no time, so the arm refuses
     run = subprocess.run(
         hil_command(
-            "up", "--clock", "sim", "--profile", "ideal", "--sim-delay", "0", "--duration", "1",
+            "up", "--clock", "sim", "--profile", "ideal", "--sim-delay", "0", "--duration", "1", "--compose", "all",
             "--record", str(tmp_path / "r.mcap"), "--router", f"tcp/127.0.0.1:{free_port()}",
         ),
         capture_output=True, text=True, timeout=scaled(60), stdin=subprocess.DEVNULL,

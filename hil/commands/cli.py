@@ -21,7 +21,6 @@ from hil.container import (
     COMPONENTS,
     ComponentError,
     Member,
-    alongside,
     members_of,
     parse_members,
     run_container,
@@ -135,14 +134,17 @@ def run(args: argparse.Namespace, members_args: dict[str, argparse.Namespace] | 
         members = members_of(names, members_args if members_args is not None else parse_members(names, [])[1], bus)
     else:
         members = members_of([args.command], {args.command: args}, bus)
-    if args.command == "replay" and args.view is not None:
+    if args.command == "replay" and args.view is not None:  # the replay and its live view, ending together
         from services.view.service import ViewConfig
         from services.view.service import prepare as prepare_view
 
         taken = listen_conflict(f"tcp/127.0.0.1:{args.view}")
         if taken is not None:
             raise ConfigError("view", f"cannot serve on port {args.view}: {taken}; choose another with --view")
-        members = [alongside(members[0], Member("view", prepare_view(ViewConfig(port=args.view), bus)))]
+        replay, view = members[0], prepare_view(ViewConfig(port=args.view), bus)
+        for node in view:
+            node.follows = replay.nodes[0].name  # type: ignore[attr-defined]
+        members = [replay, Member("view", view)]
     if args.start_on_input and not sys.stdin.readline():
         return 0  # the launcher ended, or stopped waiting for this process, before its turn
     stop = stop_on_signals()

@@ -74,7 +74,7 @@ class Plan:
     path_start_ns: int | None = None
     """Wall-clock time of the path's t = 0, so a restarted trajectory resumes where the path is."""
     clock: str = "real"
-    """`real`, or `sim`: every service in virtual time granted by `hil clock` (`hil.simtime`)."""
+    """`real`, or `sim`: every service in virtual time owned by `hil clock` (`hil.lockstep`)."""
     duration_s: float | None = None
     """With the `sim` clock: the virtual seconds the clock grants."""
     sim_delay_s: float = SIM_DELAY_S

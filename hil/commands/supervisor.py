@@ -23,8 +23,8 @@ from hil.container import SEPARATOR
 from hil.errors import HilError
 from hil.keys import Keys
 from hil.lifetime import spawn
+from hil.lockstep import sync_key
 from hil.runtime import DUMP_SIGNAL
-from hil.simtime import participant_key
 from services.recorder.segments import segment_path
 from services.recorder.service import STANDBY
 
@@ -323,12 +323,12 @@ def check_namespace_free(session: zenoh.Session, keys: Keys, plan: Plan) -> None
     --router-connect, or left running by a run that was not stopped): their samples would mix with
     this run's."""
     names = ["recorder", STANDBY, "controller", "trajectory"] + (["emulator"] if plan.arm == "emulator" else [])
-    ours = {keys.alive(n) for n in names} | {participant_key(plan.ns, n) for n in SIM_PARTICIPANTS}
+    ours = {keys.alive(n) for n in names} | {sync_key(plan.ns, "participant", n) for n in SIM_PARTICIPANTS}
     # through --router-connect, what is on the other side is known once the routers have linked up
     deadline = time.monotonic() + (NAMESPACE_SETTLE_S if plan.router_connect else 0.0)
     while True:
         found = set()
-        for pattern in (keys.alive("*"), participant_key(plan.ns, "*")):
+        for pattern in (keys.alive("*"), sync_key(plan.ns, "participant", "*")):
             found |= {str(r.ok.key_expr) for r in session.liveliness().get(pattern, timeout=1.0) if r.ok}
         taken = sorted(k.rsplit("/", 1)[1] for k in found & ours)
         if taken:

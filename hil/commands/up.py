@@ -29,6 +29,7 @@ from hil.bus import (
     ros_from_args,
     sim_delay_from_args,
 )
+from hil.clock import SIM_EPOCH_NS
 from hil.codec import MsgType, codec, header_stamp_ns
 from hil.commands.launch import COMPOSABLE, SIM_PARTICIPANTS, Plan, compose_groups, with_view
 from hil.commands.supervisor import (
@@ -53,7 +54,6 @@ from hil.recording import metadata
 from hil.runtime import stop_on_signals
 from hil.security import default_identity, tls_files
 from hil.settings import override, read_settings
-from hil.simtime import SIM_EPOCH_NS
 from hil.summary import RunSummary, summarize
 from services.arm_emulator.profile import PROFILES, load_profile
 from services.controller.matching import MATCHING
@@ -458,6 +458,12 @@ def run(args: argparse.Namespace) -> int:
         plan = dataclasses.replace(plan, compose=with_view(plan.compose))
     virtual = plan.clock == "sim"
     composed = {name for group in plan.compose if len(group) > 1 for name in group}
+    whole = any(set(group) >= set(COMPOSABLE) for group in plan.compose)
+    if virtual and plan.sim_delay_s == 0 and not whole:
+        raise ConfigError(
+            "sim_delay", "virtual time across processes needs a bus delay above 0: a sample must take time to "
+            "reach another process (compose the whole run, --compose all, for none)"
+        )  # fmt: skip
     if args.recorder_standby and "recorder" in composed:
         raise ConfigError("compose", "a standby stands in for a recorder of its own: compose the others only")
     if plan.tls and composed:

@@ -83,8 +83,6 @@ class LoopConfig:
     retries: int = 3
     lead_s: float = 0.0
     max_rate_hz: float = 0.0
-    virtual: bool = False
-    """Time is virtual: a step's duration is virtual too, and its compute time has no place in a repeatable run."""
 
 
 class ReferenceVelocity:
@@ -115,8 +113,9 @@ class ControlLoop:
     with the pose measured after it by `matcher`; a pose that does not come within the measurement
     timeout, beyond the motion time the velocity limits imply, is asked for again, and after `retries`
     the loop resynchronises from the arm's newest joint state and pose. A step's status goes out through
-    `soon` (no one waits for it). `refused` holds what the arm's samples broke of the wire, reported
-    from the loop."""
+    `soon` (no one waits for it), with its duration and compute time as `stopwatch` measures them; with
+    none (virtual time), its duration in the clock's time and no compute time, which has no place in a
+    repeatable run. `refused` holds what the arm's samples broke of the wire, reported from the loop."""
 
     def __init__(
         self,
@@ -133,11 +132,12 @@ class ControlLoop:
         soon: Callable[[Callable[[], None]], None],
         log: logging.Logger,
         refused: deque[tuple[str, str, str]] | None = None,
+        stopwatch: Callable[[], float] | None = None,
     ) -> None:
         self.config, self.controller, self.arm, self.matcher = config, controller, arm, matcher
         self.reference, self.joints, self.pose = sources
         self.command, self.command_out, self.status, self.faults = command, command_out, status, faults
-        self.now, self.soon, self.log = now, soon, log
+        self.now, self.soon, self.log, self.stopwatch = now, soon, log, stopwatch
         self.refused: deque[tuple[str, str, str]] = refused if refused is not None else deque()
         self.pose_in = pose_layout()  # as the emulator and the trajectory send them: read in place
         self.joints_codec = codec(MsgType.JOINT_STATE)
@@ -149,7 +149,7 @@ class ControlLoop:
         """From sending a command to having the pose that answers it."""
         self.iteration = 0
         self.step_compute: list[float] = []
-        """Wall time each step spent computing, s, whatever the clock."""
+        """Wall time each step spent computing, s, whatever the clock (what `hil bench` reports)."""
         self._steps: Steps | None = None
 
     def health(self, now: int) -> dict[str, float]:
@@ -295,7 +295,7 @@ class ControlLoop:
             self.iteration += 1
             self.step_compute.append(compute)
             duration = time.perf_counter() - started
-            if self.config.virtual:  # the step's time is virtual; its compute time has no place in a repeatable run
+            if self.stopwatch is None:  # the step's time is virtual; its compute time has no place in a repeatable run
                 duration, compute = (self.now() - started_ns) * 1e-9, 0.0
             at = self.now()
             status = controller_status(at, self.config.name, self.iteration, done.value, duration, compute)

@@ -1,12 +1,11 @@
 """Pairing a command with the pose measured after it: by acknowledgement, or by watching the arm settle.
 
-Both matchers are fed raw samples by Zenoh callbacks and waited on by the control loop; they do no
-I/O themselves, so they are tested with bytes.
+Both matchers are fed the raw samples the controller's node receives, and asked by the control loop
+whether the pose it waits for has come; they do no I/O themselves, so they are tested with bytes.
 """
 
 from __future__ import annotations
 
-import threading
 from collections import deque
 from collections.abc import Sequence
 from typing import Final, Protocol
@@ -15,7 +14,6 @@ import numpy as np
 import numpy.typing as npt
 
 from hil.bus import Attachment
-from hil.clock import Clock, RealClock
 from hil.codec import MsgType, codec, header_stamp_ns
 from hil.errors import DecodeError, MessageError
 from hil.messages import joint_positions
@@ -25,7 +23,6 @@ Vector = npt.NDArray[np.float64]
 __all__ = ["MATCHING", "AckMatcher", "Matcher", "SettleMatcher"]
 
 MATCHING: Final = ("ack", "settle")
-WALL: Final = RealClock()
 
 
 class Matcher(Protocol):
@@ -37,19 +34,16 @@ class Matcher(Protocol):
     def on_joints(self, payload: bytes, attachment: bytes | None) -> None: ...
 
     @property
-    def event(self) -> threading.Event:
-        """Set once the matching pose has come."""
-
-    @property
     def payload(self) -> bytes | None:
         """The matching pose, once it has come."""
 
     def matched(self) -> bool:
         """Whether the matching pose has come."""
 
-    def wait(self, timeout_s: float, clock: Clock | None = None) -> bytes | None:
-        """The matching pose payload, or None if it did not come within the timeout (of `clock`'s time,
-        the wall clock's by default)."""
+    @property
+    def acknowledged(self) -> int | None:
+        """The command whose acknowledgement is the matching pose (its sequence number); None where the
+        pose is matched otherwise (by the joint state settling)."""
 
 
 class AckMatcher:
@@ -58,31 +52,28 @@ class AckMatcher:
     def __init__(self) -> None:
         self.expected = -2  # never a command_seq: nothing matches before the first command
         self.payload: bytes | None = None
-        self._event = threading.Event()
+        self._matched = False
 
     def expect(self, seq: int, theta: Vector, t_sent_ns: int) -> None:
-        self._event.clear()
+        self._matched = False
         self.payload = None
         self.expected = seq
 
     def on_pose(self, payload: bytes, attachment: bytes | None) -> None:
         att = Attachment.from_bytes(attachment)
-        if att is not None and att.command_seq == self.expected and not self._event.is_set():
+        if att is not None and att.command_seq == self.expected and not self._matched:
             self.payload = payload
-            self._event.set()
+            self._matched = True
 
     def on_joints(self, payload: bytes, attachment: bytes | None) -> None:
         pass
 
-    def wait(self, timeout_s: float, clock: Clock | None = None) -> bytes | None:
-        return self.payload if (clock or WALL).wait_for(self._event, timeout_s) else None
+    def matched(self) -> bool:
+        return self._matched
 
     @property
-    def event(self) -> threading.Event:
-        return self._event
-
-    def matched(self) -> bool:
-        return self._event.is_set()
+    def acknowledged(self) -> int | None:
+        return self.expected
 
 
 class SettleMatcher:
@@ -98,8 +89,7 @@ class SettleMatcher:
         self.joint_names = tuple(joint_names)
         self.tolerance = tolerance_rad
         self._codec = codec(MsgType.JOINT_STATE)
-        self._lock = threading.Lock()
-        self._event = threading.Event()
+        self._matched = False
         self._poses: deque[tuple[int, bytes]] = deque(maxlen=buffer)
         self._target: Vector | None = None
         self._t_sent = 0
@@ -107,12 +97,11 @@ class SettleMatcher:
         self.payload: bytes | None = None
 
     def expect(self, seq: int, theta: Vector, t_sent_ns: int) -> None:
-        with self._lock:
-            self._event.clear()
-            self.payload = None
-            self._target = np.asarray(theta, dtype=np.float64)
-            self._t_sent = t_sent_ns
-            self._settled_at = None
+        self._matched = False
+        self.payload = None
+        self._target = np.asarray(theta, dtype=np.float64)
+        self._t_sent = t_sent_ns
+        self._settled_at = None
 
     def on_joints(self, payload: bytes, attachment: bytes | None) -> None:
         if self._target is None or self._settled_at is not None:
@@ -124,36 +113,29 @@ class SettleMatcher:
             q = joint_positions(self._codec.decode(payload), self.joint_names)
         except (DecodeError, MessageError):
             return
-        with self._lock:
-            if self._target is None or self._settled_at is not None:
-                return
-            if float(np.max(np.abs(q - self._target))) <= self.tolerance:
-                self._settled_at = stamp
-                for t, pose in self._poses:
-                    if t >= stamp:
-                        self._deliver(pose)
-                        break
+        if float(np.max(np.abs(q - self._target))) <= self.tolerance:
+            self._settled_at = stamp
+            for t, pose in self._poses:
+                if t >= stamp:
+                    self._deliver(pose)
+                    break
 
     def on_pose(self, payload: bytes, attachment: bytes | None) -> None:
         stamp = header_stamp_ns(payload)
         if stamp is None:
             return
-        with self._lock:
-            self._poses.append((stamp, payload))
-            if self._settled_at is not None and stamp >= self._settled_at:
-                self._deliver(payload)
+        self._poses.append((stamp, payload))
+        if self._settled_at is not None and stamp >= self._settled_at:
+            self._deliver(payload)
 
     def _deliver(self, payload: bytes) -> None:
-        if not self._event.is_set():
+        if not self._matched:
             self.payload = payload
-            self._event.set()
-
-    def wait(self, timeout_s: float, clock: Clock | None = None) -> bytes | None:
-        return self.payload if (clock or WALL).wait_for(self._event, timeout_s) else None
-
-    @property
-    def event(self) -> threading.Event:
-        return self._event
+            self._matched = True
 
     def matched(self) -> bool:
-        return self._event.is_set()
+        return self._matched
+
+    @property
+    def acknowledged(self) -> int | None:
+        return None

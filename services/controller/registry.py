@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,10 +35,16 @@ class ControllerSettings:
 
 
 def make_controller(
-    name: str, settings: ControllerSettings, arm: ArmSpec, seed: int, urdf: str | None = None, virtual: bool = False
+    name: str,
+    settings: ControllerSettings,
+    arm: ArmSpec,
+    seed: int,
+    urdf: str | None = None,
+    timer: Callable[[], float] | None = None,
 ) -> Controller:
     """Controller `name`; the model-based ones get the nominal kinematics of `urdf` (the project's if None).
-    With `virtual`, no wall-clock time budget bounds a step (`baornn-twin`'s): only iteration counts."""
+    `timer` measures the time budget that bounds a step (`baornn-twin`'s), s: the clock's stopwatch
+    (`hil.executor.Context.stopwatch`); with none, only iteration counts do, as in virtual time."""
     rng = np.random.default_rng(seed)
     if name == "baornn":
         return Baornn(arm, settings.baornn, rng)
@@ -50,7 +56,7 @@ def make_controller(
         return Broyden(arm, settings.broyden)
     model = Kinematics(urdf if urdf is not None else read_urdf())
     if name == "baornn-twin":
-        return BaornnTwin(arm, model, settings.twin, rng, timer=None if virtual else time.perf_counter)
+        return BaornnTwin(arm, model, settings.twin, rng, timer=timer)
     if name in ("pinv", "dls"):
         return ResolvedRate(name, arm, model, getattr(settings, name))
     raise ConfigError("controller", f"must be one of {', '.join(CONTROLLERS)}, got {name!r}")

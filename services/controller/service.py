@@ -11,39 +11,25 @@ import argparse
 import dataclasses
 import logging
 import math
-import threading
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Final
 
 import numpy as np
 import numpy.typing as npt
-import zenoh
 
 from hil import rmw
-from hil.bus import Attachment, BusConfig
-from hil.clock import NEVER_NS, Clock, SharedClock
-from hil.codec import MsgType, codec, header_stamp_ns, typestore
-from hil.container import Component, Simulable
+from hil.bus import BusConfig
+from hil.codec import codec, typestore
 from hil.errors import ConfigError
-from hil.messages import (
-    joint_state_layout,
-)
+from hil.executor import Node
+from hil.messages import joint_state_layout
 from hil.robot import ArmSpec, read_urdf
-from hil.runtime import (
-    FaultReporter,
-    HealthReporter,
-    SeqPublisher,
-    declare_alive,
-    open_clock,
-    payload_of,
-)
 from hil.settings import override, read_settings
-from hil.simtime import PairClock, SimClock
-from services.controller.loop import CommandEncoder, ControlLoop, LoopConfig
+from services.controller.interface import Controller
+from services.controller.loop import LoopConfig
 from services.controller.matching import MATCHING, AckMatcher, Matcher, SettleMatcher
-from services.controller.node import ControlNode
+from services.controller.node import CommandOut, ControlNode
 from services.controller.registry import CONTROLLERS, DEFAULT_CONTROLLER, ControllerSettings, make_controller
 
 __all__ = ["ControllerConfig", "add_arguments", "config_from_args", "prepare"]
@@ -168,169 +154,6 @@ def config_from_args(args: argparse.Namespace) -> ControllerConfig:
     )
 
 
-class Newest:
-    """The newest payload on one key, as the control loop takes it: `poll` and `forget` per kind."""
-
-    payload: bytes | None = None
-    _clock: Clock
-
-    def poll(self) -> bytes | None:
-        """The newest payload received so far, or None if none has arrived."""
-        raise NotImplementedError
-
-    def forget(self) -> None:
-        """Drop what is held, so that only what arrives from now on counts."""
-        raise NotImplementedError
-
-
-class RingNewest(Newest):
-    """Held in a Zenoh ring of one: no Python runs per sample. `also` is called with each sample's
-    payload and attachment (the pose matcher)."""
-
-    def __init__(
-        self,
-        session: zenoh.Session,
-        key: str,
-        clock: Clock,
-        also: Callable[[bytes, bytes | None], None] | None = None,
-    ) -> None:
-        self._clock = clock
-        self._ring = session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
-        self._also: object = None
-        if also is None:
-            return
-        if not isinstance(clock, SharedClock):
-            self._also = session.declare_subscriber(key, lambda s: also(*payload_of(s)))
-            return
-        # on a thread shared with the arm: taken from a channel whenever the thread waits, after the arm's
-        # loop has run, so the pose that answers a command is matched with no thread hand-off
-        channel = session.declare_subscriber(key, zenoh.handlers.FifoChannel(CHANNEL_CAPACITY))
-
-        def drain(now: int) -> int:
-            while (sample := channel.try_recv()) is not None:
-                also(*payload_of(sample))
-            return NEVER_NS
-
-        self._also = channel
-        clock.share(drain)
-
-    def poll(self) -> bytes | None:
-        sample = self._ring.try_recv()
-        if sample is not None:
-            self.payload = sample.payload.to_bytes()
-        return self.payload
-
-    def forget(self) -> None:
-        self._ring.try_recv()
-        self.payload = None
-
-
-class VirtualNewest(Newest):
-    """In virtual time: a channel keeps the samples until the clock's barrier takes them in. A sample is due
-    once it has been handed over (`visible`), its stamp has come (the trajectory publishes ahead) and
-    the bus delay since it was published has passed; the newest is the newest due, and `also` gets
-    each sample once it is due, in order."""
-
-    def __init__(
-        self,
-        session: zenoh.Session,
-        key: str,
-        clock: SimClock,
-        also: Callable[[bytes, bytes | None], None] | None = None,
-    ) -> None:
-        self._clock = self._sim = clock
-        self._key = key
-        self._also_fn = also
-        self._held: deque[tuple[int, int, bytes, bytes | None]] = deque(maxlen=HELD)  # index, due, sample
-        self._count = self._fed = self._next = 0  # all taken in and read by the control loop's thread
-        self._channel = session.declare_subscriber(key, zenoh.handlers.FifoChannel(CHANNEL_CAPACITY))
-        clock.drained_by(self._drain)
-        clock.on_round(self._feed)
-
-    def _drain(self) -> None:
-        while (sample := self._channel.try_recv()) is not None:
-            self._on_sample(sample)
-
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        payload, attachment = payload_of(sample)
-        published = Attachment.time_of(attachment) or 0
-        due = max(header_stamp_ns(payload) or 0, published + self._sim.delay_ns)
-        self._held.append((self._count, due, payload, attachment))
-        self._count += 1
-        self._sim.received(self._key)
-
-    def _feed(self) -> None:
-        if self._also_fn is None:
-            return
-        now, visible = self._sim.now_ns(), self._sim.visible(self._key)
-        first = self._held[0][0] if self._held else 0  # indices are consecutive
-        for i in range(max(self._fed, first), min(visible, first + len(self._held))):
-            _, due, payload, attachment = self._held[i - first]
-            if due > now:
-                break
-            self._also_fn(payload, attachment)
-            self._fed = i + 1
-
-    def poll(self) -> bytes | None:
-        """Samples are taken in the order they were published, up to the first one not yet due."""
-        now, visible = self._sim.now_ns(), self._sim.visible(self._key)
-        if self._held:
-            first = self._held[0][0]
-            i = max(self._next, first) - first
-            while i < len(self._held):
-                index, due, payload, _ = self._held[i]
-                if index >= visible or due > now:
-                    break
-                self.payload = payload
-                i += 1
-            self._next = first + i
-        return self.payload
-
-    def forget(self) -> None:
-        """What is due by now is dropped; what comes due later counts, whether or not it has come yet."""
-        now = self._sim.now_ns()
-        if self._held:
-            first = self._held[0][0]
-            i = max(self._next, first) - first
-            while i < len(self._held) and self._held[i][1] <= now:
-                i += 1
-            self._next = first + i
-        self.payload = None
-
-
-def newest(
-    session: zenoh.Session, key: str, clock: Clock, also: Callable[[bytes, bytes | None], None] | None = None
-) -> Newest:
-    """The newest payload on `key`, on the clock's terms."""
-    if isinstance(clock, SimClock):
-        return VirtualNewest(session, key, clock, also)
-    return RingNewest(session, key, clock, also)
-
-
-def checked(
-    check: rmw.SampleCheck,
-    take: Callable[[bytes, bytes | None], None],
-    refused: deque[tuple[str, str, str]],
-) -> Callable[[bytes, bytes | None], None]:
-    """`take`, for the samples `check` finds good; (key, code, reason) of the others into `refused`."""
-
-    def on_sample(payload: bytes, attachment: bytes | None) -> None:
-        refusal = check.refusal(check.key, attachment)
-        if refusal is None:
-            take(payload, attachment)
-        else:
-            refused.append((check.key, *refusal))
-
-    return on_sample
-
-
-HELD = 4096
-"""Samples a virtual-time subscription keeps: more than the trajectory publishes ahead."""
-CHANNEL_CAPACITY = 65_536
-"""Samples a virtual-time subscription's channel holds until taken in: far more than one round brings
-(a full channel would hold up the bus's receiving thread)."""
-
-
 def make_matcher(config: ControllerConfig, arm: ArmSpec) -> Matcher:
     if config.match == "settle":
         return SettleMatcher(arm.joint_names, config.settle_tolerance_rad)
@@ -349,22 +172,7 @@ class PositionArray:
         return self._codec.encode(self._codec.cls(layout=self._layout, data=np.asarray(values, dtype=np.float64)))
 
 
-def drive(loop: ControlLoop, clock: Clock, matcher: Matcher, stop: threading.Event) -> None:
-    """Run `loop` on `clock` until it ends or `stop` is set: each of its waits a wait of the clock's, for
-    the matcher's pose on a wait for it."""
-    wait = loop.start()
-    while wait is not None and not stop.is_set():
-        if wait.on_match:
-            clock.wait_until(matcher.event, wait.until_ns)
-        elif clock.sleep_until(wait.until_ns, stop):
-            break
-        if stop.is_set():
-            break
-        wait = loop.resume()
-    loop.close()
-
-
-def prepare(config: ControllerConfig, bus: BusConfig) -> Component:
+def prepare(config: ControllerConfig, bus: BusConfig) -> list[Node]:
     log = logging.getLogger(NAME)
     if config.match is None:
         config = dataclasses.replace(config, match="settle" if bus.wire == "rmw_zenoh" else "ack")
@@ -374,69 +182,23 @@ def prepare(config: ControllerConfig, bus: BusConfig) -> Component:
         raise ConfigError("command_as", "array commands are ros2_control's: give --wire rmw_zenoh")
     urdf = read_urdf(config.urdf)
     arm = ArmSpec.from_urdf(urdf)
-    virtual = bus.clock == "sim"
-    controller = make_controller(config.controller, config.settings, arm, config.seed, urdf, virtual=virtual)
-    matcher = make_matcher(config, arm)
+    make_controller(config.controller, config.settings, arm, config.seed, urdf)  # a bad setting is refused now
     keys = bus.keys()
-
-    def run(session: zenoh.Session, stop: threading.Event) -> int:
-        clock = open_clock(bus, session, NAME, stop, peer="emulator")
-        if isinstance(clock, PairClock):
-            clock.acknowledged = config.match == "ack"
-        faults = FaultReporter(session, keys, NAME, log, clock)
-        faults.watch_types(session, clock)
-        if config.command_as == "array":
-            array_key = bus.ros_names().key(rmw.COMMAND_ARRAY)
-            pub_command = SeqPublisher(session, array_key, None, clock=clock, node=NAME)
-            command_out: CommandEncoder = PositionArray()
-        else:
-            pub_command = SeqPublisher(session, keys.command, MsgType.JOINT_STATE, clock=clock)
-            command_out = joint_state_layout(arm.joint_names, with_velocity=False)
-        pub_status = SeqPublisher(session, keys.status, MsgType.CONTROLLER_STATUS, clock=clock)
-        reference = newest(session, keys.reference_pose, clock)
-        on_joints: Callable[[bytes, bytes | None], None] | None = (
-            matcher.on_joints if config.match == "settle" else None
-        )
-        on_pose: Callable[[bytes, bytes | None], None] = matcher.on_pose
-        refused: deque[tuple[str, str, str]] = deque()
-        if rmw.graph_of(session) is not None:  # the arm's samples as rmw_zenoh promises them, or a fault
-            on_joints = on_joints and checked(rmw.SampleCheck(keys.joints), on_joints, refused)
-            on_pose = checked(rmw.SampleCheck(keys.ee_pose), on_pose, refused)
-        joints = newest(session, keys.joints, clock, on_joints)
-        pose = newest(session, keys.ee_pose, clock, on_pose)
-        _alive = declare_alive(session, bus, NAME)
-        if isinstance(clock, SimClock):
-            clock.listen([keys.reference_pose, keys.joints, keys.ee_pose])
-            clock.join()
-        log.info(
-            "%s on %s, matching poses by %s, lead %.1f ms", config.controller, bus.ns, config.match, config.lead_s * 1e3
-        )
-        loop = ControlLoop(
-            LoopConfig(
-                name=config.controller, reference_key=keys.reference_pose, joints_key=keys.joints,
-                pose_key=keys.ee_pose, measurement_timeout_s=config.measurement_timeout_s, retries=config.retries,
-                lead_s=config.lead_s, max_rate_hz=config.max_rate_hz, virtual=clock.virtual,
-            ),
-            controller, arm, matcher, (reference, joints, pose), pub_command, command_out, pub_status, faults,
-            clock.now_ns, clock.soon, log, refused,
-        )  # fmt: skip
-        reporter = HealthReporter(session, keys, NAME, clock, loop.health)
-        drive(loop, clock, matcher, stop)
-        reporter.close()
-        log.info("stopping after %d steps, %d commands, %d faults", loop.iteration, pub_command.seq, faults.count)
-        return 0
-
-    on_executor = bus.wire == "hil" and config.command_as == "joint_state"
-    delay_ns = round(bus.sim_delay_s * 1e9)
-    settle = config.match == "settle"
-    loop_config = LoopConfig(
+    if config.command_as == "array":
+        command = CommandOut(bus.ros_names().key(rmw.COMMAND_ARRAY), PositionArray())
+    else:
+        command = CommandOut(keys.command, joint_state_layout(arm.joint_names, with_velocity=False))
+    loop = LoopConfig(
         name=config.controller, reference_key=keys.reference_pose, joints_key=keys.joints, pose_key=keys.ee_pose,
         measurement_timeout_s=config.measurement_timeout_s, retries=config.retries, lead_s=config.lead_s,
-        max_rate_hz=config.max_rate_hz, virtual=True,
+        max_rate_hz=config.max_rate_hz,
     )  # fmt: skip
 
-    def node() -> ControlNode:
-        """The loop as a node of the virtual-time executor runs it."""
-        return ControlNode(loop_config, controller, arm, matcher, keys, delay_ns, settle, log)
+    def make(timer: Callable[[], float] | None) -> Controller:
+        return make_controller(config.controller, config.settings, arm, config.seed, urdf, timer=timer)
 
-    return Simulable(run, node if virtual and on_executor else None)
+    node = ControlNode(
+        loop, make, arm, make_matcher(config, arm), keys, round(bus.sim_delay_s * 1e9), config.match == "settle",
+        command, log,
+    )  # fmt: skip
+    return [node]

@@ -10,21 +10,18 @@ it is a faulty link between an arm in one namespace and its controller in anothe
 from __future__ import annotations
 
 import argparse
+import functools
 import logging
-import threading
 import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import zenoh
-
 from hil import injection
 from hil.bus import Attachment, BusConfig
-from hil.container import Component
 from hil.errors import ConfigError
+from hil.executor import Context, Delivery, Node, Publisher
 from hil.injection import Deliverer, Injection
 from hil.keys import KEY_MAPS, Keys, Role
-from hil.runtime import Alive, payload_of
 
 __all__ = ["RelayConfig", "add_arguments", "config_from_args", "prepare"]
 
@@ -77,67 +74,76 @@ def config_from_args(args: argparse.Namespace) -> RelayConfig:
     )
 
 
-def prepare(config: RelayConfig, bus: BusConfig) -> Component:
-    log = logging.getLogger(NAME)
+def prepare(config: RelayConfig, bus: BusConfig) -> list[Node]:
     served, upstream = bus.keys(), Keys.mapped(config.upstream_ns or bus.ns, config.upstream_keys)
     routes = [(upstream.of(r), served.of(r)) for r in DOWNSTREAM if upstream.of(r) != served.of(r)]
     if served.command != upstream.command:
         routes.append((served.command, upstream.command))
     if not routes:
         raise ConfigError("keys", "the served and upstream key maps are the same: nothing to relay")
-    description: list[bytes] = []
-    block = zenoh.CongestionControl.BLOCK
     faulty = {served.command: config.inject_commands}
     faulty.update({served.of(r): config.inject_state for r in FAULTY_STATE})
-    for what, spec in (("state", config.inject_state), ("commands", config.inject_commands)):
-        if spec.active:
-            log.warning("injecting bus faults on the %s: %s", what, spec.describe())
+    specs = [faulty.get(source, faulty.get(target, Injection())) for source, target in routes]
+    return [RelayNode(routes, specs, served, config)]
 
-    def run(session: zenoh.Session, stop: threading.Event) -> int:
-        subscribers, deliverers = [], []
-        for source, target in routes:
-            publisher = session.declare_publisher(target, congestion_control=block)
-            is_command = source == served.command
-            counter = [0]
 
-            def put(sample: tuple[bytes, bytes | None], pub: zenoh.Publisher = publisher) -> None:
-                pub.put(sample[0], attachment=sample[1])
+class RelayNode:
+    """Each source key's samples on its target key, through bus faults if any: a command renumbered by
+    the relay (the arm behind acknowledges the relay's numbers), the rest without their attachment, as
+    a ROS 2 bridge carries none, unless `forward_acks`. The arm's description is answered from the last
+    one relayed."""
 
-            spec = faulty.get(source, faulty.get(target, Injection()))
-            deliverer = Deliverer(spec, put, stream=zlib.crc32(target.encode())) if spec.active else None
-            deliverers.append(deliverer)
+    name = NAME
 
-            # Forwarding inside the callback, as zenoh-python's z_pong does: one put, no waiting in Python.
-            def forward(
-                sample: zenoh.Sample,
-                send: Callable[[tuple[bytes, bytes | None]], None] = deliverer.push if deliverer else put,
-                command: bool = is_command,
-                n: list[int] = counter,
-                key: str = target,
-            ) -> None:
-                payload, attachment = payload_of(sample)
-                if command and not config.forward_acks:  # the arm behind acknowledges the relay's numbers
-                    attachment = Attachment(n[0], n[0]).to_bytes()
-                    n[0] += 1
-                elif key == served.robot_description:
-                    description[:] = [payload]
-                send((payload, attachment if command or config.forward_acks else None))
+    def __init__(
+        self, routes: list[tuple[str, str]], specs: list[Injection], served: Keys, config: RelayConfig
+    ) -> None:
+        self.routes, self.specs, self.served, self.config = routes, specs, served, config
+        self.log = logging.getLogger(NAME)
+        self._description: list[bytes] = []
+        self._deliverers: list[tuple[str, Deliverer[tuple[bytes, bytes | None]]]] = []
 
-            subscribers.append(session.declare_subscriber(source, forward))
+    def start(self, ctx: Context) -> None:
+        for what, spec in (("state", self.config.inject_state), ("commands", self.config.inject_commands)):
+            if spec.active:
+                self.log.warning("injecting bus faults on the %s: %s", what, spec.describe())
+        for (source, target), spec in zip(self.routes, self.specs, strict=True):
+            publisher = ctx.publisher(target)
+            send: Callable[[tuple[bytes, bytes | None]], None] = functools.partial(_forward, publisher)
+            if spec.active:
+                deliverer = Deliverer(spec, send, ctx, zlib.crc32(target.encode()))
+                self._deliverers.append((target, deliverer))
+                send = deliverer.push
+            ctx.subscribe(source, self._forwarder(source == self.served.command, target, send))
+            self.log.info("relaying %s -> %s", source, target)
+        ctx.queryable(self.served.robot_description, self._described)
 
-        def on_description_query(query: zenoh.Query) -> None:
-            if description:
-                query.reply(served.robot_description, description[0])
+    def _forwarder(
+        self, command: bool, target: str, send: Callable[[tuple[bytes, bytes | None]], None]
+    ) -> Callable[[Delivery], None]:
+        counter = [0]
+        forward_acks = self.config.forward_acks
 
-        _queryable = session.declare_queryable(served.robot_description, on_description_query)
-        _alive = Alive(session, bus, served.alive(NAME))
-        for source, target in routes:
-            log.info("relaying %s -> %s", source, target)
-        stop.wait()
-        for (_, target), deliverer in zip(routes, deliverers, strict=True):
-            if deliverer is not None:
-                deliverer.close()
-                log.info("bus faults on %s: %s", target, deliverer.injector.stats)
+        def forward(sample: Delivery) -> None:
+            payload, attachment = sample.payload, sample.attachment
+            if command and not forward_acks:  # the arm behind acknowledges the relay's numbers
+                attachment = Attachment(counter[0], counter[0]).to_bytes()
+                counter[0] += 1
+            elif target == self.served.robot_description:
+                self._description[:] = [payload]
+            send((payload, attachment if command or forward_acks else None))
+
+        return forward
+
+    def _described(self) -> bytes | None:
+        return self._description[0] if self._description else None
+
+    def close(self) -> int:
+        for target, deliverer in self._deliverers:
+            deliverer.close()
+            self.log.info("bus faults on %s: %s", target, deliverer.injector.stats)
         return 0
 
-    return run
+
+def _forward(publisher: Publisher, sample: tuple[bytes, bytes | None]) -> None:
+    publisher.forward(*sample)

@@ -11,27 +11,24 @@ import logging
 import queue
 import sys
 import threading
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import zenoh
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
-from hil.bus import Attachment, BusConfig
+from hil.bus import BusConfig
 from hil.codec import header_stamp_ns, with_header_stamp
-from hil.container import Component
 from hil.contents import recorded_keys
 from hil.errors import ConfigError, RecordingError
+from hil.executor import Context, Node, Publisher
 from hil.keys import DEFAULT_NS, TOPICS, Keys
 from hil.progress import ProgressBar
 from hil.recording import read_summary
-from hil.runtime import Alive, SeqPublisher, open_clock, publisher_matched, wait_for_listeners
-from hil.simtime import LOOKAHEAD_NS, SimClock
-from services.replay.plan import RawMessage, ReplayPlan
+from hil.runtime import LISTENERS_WAIT_NS, LISTENING_POLL_NS
+from services.replay.plan import RawMessage, ReplayPlan, Selected
 
 __all__ = ["ReplayConfig", "add_arguments", "config_from_args", "prepare", "recorded_namespace"]
 
@@ -183,84 +180,7 @@ def recorded_namespace(keys: list[str]) -> str:
     return DEFAULT_NS
 
 
-def _replay_virtual(
-    config: ReplayConfig,
-    plan: ReplayPlan,
-    selected: list[str],
-    first_ns: int,
-    session: zenoh.Session,
-    bus: BusConfig,
-    sim: SimClock,
-    stop: threading.Event,
-    log: logging.Logger,
-) -> int:
-    """In virtual time: each message published at its due time from the first grant on, `LOOKAHEAD_NS`
-    ahead of the time granted as the trajectory does, so the rest of the system sees the recording as
-    it was recorded, to the nanosecond. Once it has run out (and does not loop), time goes on without it."""
-    publishers = {plan.rename(k): SeqPublisher(session, plan.rename(k), None, clock=sim) for k in selected}
-    _alive = Alive(session, bus, Keys(bus.ns).alive(plan.replace or NAME))  # as on the wall clock
-    sim.join()
-    log.info("replaying %s in virtual time: %d keys at rate %g", config.recording, len(publishers), plan.rate)
-    start = sim.now_ns()
-    count, passes, exhausted = 0, 0, False
-    recording_start_ns = replay_start_ns = None
-    schedule = plan.schedule(_read_ahead(_messages(config.recording, selected), stop), first_ns)
-    m = next(schedule, None)
-    last_at = start
-    while not stop.is_set():
-        while m is not None and (at := start + plan.due_ns(m.log_time_ns, first_ns)) <= sim.now_ns() + LOOKAHEAD_NS:
-            payload = m.payload
-            if recording_start_ns is None:
-                recording_start_ns, replay_start_ns = m.log_time_ns, at
-            if plan.restamp and (stamp := header_stamp_ns(payload)) is not None:
-                assert replay_start_ns is not None
-                payload = with_header_stamp(payload, plan.restamped(stamp, recording_start_ns, replay_start_ns))
-            publishers[m.key].put_raw(payload, at_ns=at)
-            last_at, count = at, count + 1
-            m = next(schedule, None)
-        if m is None and not exhausted:
-            passes += 1
-            if config.loop and count:  # again, from just after the last message
-                schedule = plan.schedule(_read_ahead(_messages(config.recording, selected), stop), first_ns)
-                m, start, recording_start_ns = next(schedule, None), last_at + 1, None
-                continue
-            exhausted = True
-            log.info("replayed %d messages in virtual time; time goes on without more", count)
-        wake = None if m is None else max(last_at, start + plan.due_ns(m.log_time_ns, first_ns) - LOOKAHEAD_NS)
-        if sim.step(wake) is None:
-            break
-    log.info("replayed %d messages in %d pass(es)", count, max(passes, 1))
-    return 0
-
-
-class _Recorded:
-    """On the hil wire: a sample goes out with the sequence number it was recorded with."""
-
-    def __init__(self, publisher: zenoh.Publisher) -> None:
-        self._publisher = publisher
-
-    def put(self, payload: bytes, sequence: int) -> None:
-        self._publisher.put(payload, attachment=Attachment(sequence).to_bytes())
-
-    def matched(self) -> bool:
-        return publisher_matched(self._publisher)
-
-
-class _Numbered:
-    """On the rmw_zenoh wire: the replay's own numbers, in rmw_zenoh's attachment."""
-
-    def __init__(self, publisher: SeqPublisher) -> None:
-        self._publisher = publisher
-
-    def put(self, payload: bytes, sequence: int) -> None:
-        self._publisher.put_raw(payload)
-
-    def matched(self) -> bool:
-        return self._publisher.matched()
-
-
-def prepare(config: ReplayConfig, bus: BusConfig) -> Component:
-    log = logging.getLogger(NAME)
+def prepare(config: ReplayConfig, bus: BusConfig) -> list[Node]:
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     if not Path(config.recording).is_file():
         raise RecordingError(f"{config.recording}: no such file")
@@ -280,64 +200,129 @@ def prepare(config: ReplayConfig, bus: BusConfig) -> Component:
     if not selected:
         raise RecordingError(f"{config.recording}: no recorded key is selected (keys: {', '.join(sorted(recorded))})")
     if bus.clock == "sim":
-        if plan.replace not in (None, "trajectory"):  # those two hand each other the turn (PairClock)
+        if plan.replace not in (None, "trajectory"):  # the arm and the controller answer each other at once
             raise ConfigError("replace", "in virtual time a replay stands in for the trajectory only")
         if config.loop and total_s < LOOP_MIN_S:
             raise ConfigError("loop", f"in virtual time each pass must last {LOOP_MIN_S:g} s or more (rate > 0)")
     name = plan.replace or NAME  # standing in for a service, it has its name
+    node = ReplayNode(
+        name, config.recording, plan, selected, first_ns, total_s, loop=config.loop, progress=config.progress,
+        numbered=bus.wire != "hil",
+    )  # fmt: skip
+    return [node]
 
-    def run(session: zenoh.Session, stop: threading.Event) -> int:
-        clock = open_clock(bus, session, name, stop)
-        if isinstance(clock, SimClock):
-            return _replay_virtual(config, plan, selected, first_ns, session, bus, clock, stop, log)
-        if bus.wire == "rmw_zenoh":  # a publisher of the replaying node, numbering from 1 as rmw_zenoh does
-            sequenced = {plan.rename(k): SeqPublisher(session, plan.rename(k), None, node=name) for k in selected}
-            publishers: dict[str, _Numbered | _Recorded] = {k: _Numbered(p) for k, p in sequenced.items()}
-        else:
-            publishers = {
-                plan.rename(k): _Recorded(
-                    session.declare_publisher(plan.rename(k), congestion_control=zenoh.CongestionControl.BLOCK)
-                )
-                for k in selected
-            }
-        messages = _read_ahead(_messages(config.recording, selected), stop)
-        _alive = Alive(session, bus, Keys(bus.ns).alive(name))  # once ready
-        log.info("replaying %s: %d keys at rate %g", config.recording, len(publishers), plan.rate)
-        wait_for_listeners(publishers.values(), stop)  # its first messages reach those already listening
-        progress = ProgressBar("replay", total_s, config.progress)
-        count, lateness = 0, array.array("d")
-        while True:
-            started: float | None = None
-            for m in plan.schedule(messages, first_ns):
-                if started is None:  # the clock starts with the first message ready
-                    started = time.monotonic() - m.due_s
-                    recording_start_ns, replay_start_ns = m.log_time_ns, clock.now_ns()
-                if (wait := started + m.due_s - time.monotonic()) > 0 and stop.wait(wait):
-                    break
-                payload = m.payload
-                if plan.restamp and (stamp := header_stamp_ns(payload)) is not None:
-                    payload = with_header_stamp(payload, plan.restamped(stamp, recording_start_ns, replay_start_ns))
-                publishers[m.key].put(payload, m.sequence)
-                lateness.append(time.monotonic() - started - m.due_s)
-                count += 1
-                progress.show(m.due_s, f"{m.due_s:6.1f}/{total_s:.1f} s  {count} messages")
-            if stop.is_set() or not config.loop:
-                break
-            messages = _read_ahead(_messages(config.recording, selected), stop)
-        progress.show(total_s, f"{total_s:6.1f}/{total_s:.1f} s  {count} messages", final=True)
-        late_ms = np.percentile(lateness, [50, 99, 100]) * 1e3 if lateness else np.zeros(3)
-        log.info(
-            "replayed %d messages; published after their time by %.3f ms (median), %.3f ms (p99), %.3f ms (max)",
-            count,
-            *late_ms,
+
+class ReplayNode:
+    """The selected messages of `recording`, each on its key at its time from the replay's start (the
+    first message's): at the recording's own timing scaled by the plan's rate, or all at once at rate 0;
+    again after the end with `loop`. On the hil wire each carries the number it was recorded with; on
+    rmw_zenoh's (`numbered`) the replay numbers them, as rmw_zenoh's publishers do. Once it has run out it
+    ends; the others go on."""
+
+    def __init__(
+        self,
+        name: str,
+        recording: str,
+        plan: ReplayPlan,
+        selected: list[str],
+        first_ns: int,
+        total_s: float,
+        loop: bool = False,
+        progress: bool = True,
+        numbered: bool = False,
+    ) -> None:
+        self.name = self.service = name
+        self.recording, self.plan, self.selected, self.first_ns = recording, plan, selected, first_ns
+        self.total_s, self.loop, self.numbered = total_s, loop, numbered
+        self.log = logging.getLogger(NAME)
+        self._progress = ProgressBar("replay", total_s, progress)
+        self._reading = threading.Event()
+        """Set as the replay ends: its reader stops."""
+        self._ctx: Context | None = None
+        self._publishers: dict[str, Publisher] = {}
+        self._schedule: Iterator[Selected] = iter(())
+        self._next: Selected | None = None
+        self._start_ns = 0
+        self._recording_start_ns: int | None = None
+        self._replay_start_ns = 0
+        self._last_at = 0
+        self._listened_by = 0
+        self.count = self.passes = 0
+        self.lateness = array.array("d")
+
+    def start(self, ctx: Context) -> None:
+        self._ctx = ctx
+        self._publishers = {self.plan.rename(k): ctx.publisher(self.plan.rename(k)) for k in self.selected}
+        self.log.info("replaying %s: %d keys at rate %g", self.recording, len(self._publishers), self.plan.rate)
+        self._open()  # its first messages read ahead before the clock starts with them
+        self._listened_by = ctx.now_ns() + LISTENERS_WAIT_NS
+        ctx.at(ctx.now_ns(), self._begin)
+
+    def _open(self) -> None:
+        messages = _read_ahead(_messages(self.recording, self.selected), self._reading)
+        self._schedule = self.plan.schedule(messages, self.first_ns)
+        self._next = next(self._schedule, None)
+        self._recording_start_ns = None
+
+    def _begin(self) -> None:
+        """Once someone listens (at most `LISTENERS_WAIT_NS`): its first messages reach those listening."""
+        assert self._ctx is not None
+        now = self._ctx.now_ns()
+        if not any(p.matched() for p in self._publishers.values()) and now < self._listened_by:
+            self._ctx.at(now + LISTENING_POLL_NS, self._begin)
+            return
+        self._start_ns = self._last_at = now
+        self._wake()
+
+    def _due(self, m: Selected) -> int:
+        return self._start_ns + self.plan.due_ns(m.log_time_ns, self.first_ns)
+
+    def _wake(self) -> None:
+        assert self._ctx is not None
+        if self._next is not None:
+            self._ctx.at(self._due(self._next), self._publish)
+            return
+        self.passes += 1
+        if self.loop and self.count:  # again, from just after the last message
+            self._open()
+            self._start_ns = self._last_at + 1
+            self._wake()
+            return
+        self._ctx.finish()
+
+    def _publish(self) -> None:
+        """Every message due by now, in order."""
+        assert self._ctx is not None
+        now = self._ctx.now_ns()
+        while (m := self._next) is not None and (at := self._due(m)) <= now:
+            payload = m.payload
+            if self._recording_start_ns is None:
+                self._recording_start_ns, self._replay_start_ns = m.log_time_ns, at
+            if self.plan.restamp and (stamp := header_stamp_ns(payload)) is not None:
+                restamped = self.plan.restamped(stamp, self._recording_start_ns, self._replay_start_ns)
+                payload = with_header_stamp(payload, restamped)
+            publisher = self._publishers[m.key]
+            publisher.put_raw(payload, at_ns=at, seq=None if self.numbered else m.sequence)
+            self.lateness.append((now - at) * 1e-9)
+            self._last_at, self.count = at, self.count + 1
+            self._progress.show(m.due_s, f"{m.due_s:6.1f}/{self.total_s:.1f} s  {self.count} messages")
+            self._next = next(self._schedule, None)
+        self._wake()
+
+    def close(self) -> int:
+        self._reading.set()
+        self._progress.show(
+            self.total_s, f"{self.total_s:6.1f}/{self.total_s:.1f} s  {self.count} messages", final=True
         )
-        if plan.rate and late_ms[0] > KEPT_TIME_S * 1e3:  # at rate 0 every message is due at once
-            log.warning(
+        late_ms = np.percentile(self.lateness, [50, 99, 100]) * 1e3 if self.lateness else np.zeros(3)
+        self.log.info(
+            "replayed %d messages in %d pass(es); published after their time by %.3f ms (median), %.3f ms (p99), "
+            "%.3f ms (max)", self.count, max(self.passes, 1), *late_ms,
+        )  # fmt: skip
+        if self.plan.rate and late_ms[0] > KEPT_TIME_S * 1e3:  # at rate 0 every message is due at once
+            self.log.warning(
                 "did not keep the recording's timing: its messages went out %.1f ms late at the median; "
                 "this machine could not publish them at rate %g (replay with --clock sim for exact timing)",
-                late_ms[0],
-                plan.rate,
-            )
+                late_ms[0], self.plan.rate,
+            )  # fmt: skip
         return 0
-
-    return run

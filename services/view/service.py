@@ -11,9 +11,10 @@ for a browser. A derived channel per arm carries the tracking error and the cont
 from __future__ import annotations
 
 import argparse
+import functools
 import logging
-import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
@@ -21,18 +22,16 @@ from urllib.parse import quote
 
 import foxglove
 import numpy as np
-import zenoh
 
 from hil.bus import BusConfig
 from hil.channels import MESSAGE_ENCODING, SCHEMA_ENCODING, channel_spec
 from hil.codec import MsgType, codec, header_stamp_ns
-from hil.container import Component
 from hil.errors import ConfigError, DecodeError, HilError, MessageError
+from hil.executor import Context, Delivery, Newest, Node
 from hil.keys import TOPICS, Keys, Role
 from hil.messages import joint_positions, pose_layout, read_pose, stamp_ns
 from hil.rmw import EXTRA_TOPICS
 from hil.robot import ArmSpec, read_urdf
-from hil.runtime import declare_alive
 from services.view.front import Front
 from services.view.tracking import TRACKING_SCHEMA, Tracking
 
@@ -145,39 +144,49 @@ def config_from_args(args: argparse.Namespace) -> ViewConfig:
 
 
 class Thinned:
-    """One role's channel, while a client listens: the newest sample on the bus, taken at most `rate_hz`
-    times a second from a ring of one by the view's thread (no Python runs per sample on the bus); a
-    role sent in full (rate 0: faults, diagnostics) is taken from a FIFO."""
+    """One role's channel, while a client listens: the newest sample, taken at most `rate_hz` times a
+    second by the view's timer (no Python runs per sample from the bus); a role sent in full (rate 0:
+    faults, diagnostics) as every sample came."""
 
     def __init__(self, channel: foxglove.Channel, key: str, rate_hz: float) -> None:
         self.channel, self.key = channel, key
         self.period_ns = round(1e9 / rate_hz) if rate_hz else 0
         self._next_ns = 0
-        self.subscriber: Any = None
+        self._ctx: Context | None = None
+        self._newest: Newest | None = None
+        self._sent: bytes | None = None
+        self._every: object = None
+        self._came: deque[bytes] = deque(maxlen=EVENTS_HELD)
 
     @property
     def is_open(self) -> bool:
-        return self.subscriber is not None
+        return self._ctx is not None
 
-    def open(self, session: zenoh.Session) -> None:
+    def open(self, ctx: Context) -> None:
+        self._ctx = ctx
         if self.period_ns:
-            self.subscriber = session.declare_subscriber(self.key, zenoh.handlers.RingChannel(1))
+            self._newest = ctx.newest(self.key)
         else:
-            self.subscriber = session.declare_subscriber(self.key, zenoh.handlers.FifoChannel(EVENTS_HELD))
+            self._every = ctx.observe(self.key, lambda s: self._came.append(s.payload))
 
     def pump(self, now_ns: int) -> None:
-        if self.subscriber is None or now_ns < self._next_ns:
+        if self._ctx is None or now_ns < self._next_ns:
             return
-        while (sample := self.subscriber.try_recv()) is not None:
-            self.channel.log(sample.payload.to_bytes(), log_time=time.time_ns())
-            if self.period_ns:
+        if self._newest is not None:
+            payload = self._newest.poll()
+            if payload is not None and payload is not self._sent:
+                self.channel.log(payload, log_time=time.time_ns())
+                self._sent = payload
                 self._next_ns = now_ns + self.period_ns
-                return
+            return
+        while self._came:
+            self.channel.log(self._came.popleft(), log_time=time.time_ns())
 
     def close(self) -> None:
-        if self.subscriber is not None:
-            self.subscriber.undeclare()
-            self.subscriber = None
+        if self._ctx is not None:
+            self._ctx.drop(self._newest if self._newest is not None else self._every)
+            self._ctx, self._newest, self._every, self._sent = None, None, None, None
+            self._came.clear()
 
 
 class Derived:
@@ -193,28 +202,34 @@ class Derived:
         self._tracking = Tracking()
         self._source: str | None = None
         self._latest: dict[str, Any] | None = None
-        self.subscribers: list[tuple[str, Any]] = []
+        self._ctx: Context | None = None
+        self._handles: list[object] = []
+        self._came: dict[str, deque[bytes]] = {}
 
     @property
     def is_open(self) -> bool:
-        return bool(self.subscribers)
+        return self._ctx is not None
 
-    def open(self, session: zenoh.Session) -> None:
+    def open(self, ctx: Context) -> None:
         self._tracking, self._source, self._latest = Tracking(), None, None
+        self._ctx = ctx
         k = self.keys
-        self.subscribers = [
-            (key, session.declare_subscriber(key, zenoh.handlers.FifoChannel(SAMPLES_HELD)))
-            for key in (k.reference_pose, k.truth_ee_pose, k.ee_pose, k.status)
-        ]
+        self._came = {
+            key: deque(maxlen=SAMPLES_HELD) for key in (k.reference_pose, k.truth_ee_pose, k.ee_pose, k.status)
+        }
+        self._handles = [ctx.observe(key, functools.partial(_hold, held)) for key, held in self._came.items()]
 
     def close(self) -> None:
-        for _, subscriber in self.subscribers:
-            subscriber.undeclare()
-        self.subscribers = []
+        if self._ctx is not None:
+            for handle in self._handles:
+                self._ctx.drop(handle)
+        self._ctx, self._handles = None, []
 
     def pump(self, now_ns: int) -> None:
         k = self.keys
-        taken = {key: _drain(subscriber) for key, subscriber in self.subscribers}
+        taken = {key: list(held) for key, held in self._came.items()}
+        for held in self._came.values():
+            held.clear()
         for payload in taken.get(k.status, []):
             stamp = header_stamp_ns(payload)
             self._tracking.step(stamp if stamp is not None else time.time_ns())
@@ -258,39 +273,44 @@ class Limits:
         self.channel, self.keys = channel, keys
         self.period_ns = round(1e9 / rate_hz) if rate_hz else 0
         self._next_ns = 0
-        self.subscriber: Any = None
+        self._ctx: Context | None = None
+        self._newest: Newest | None = None
+        self._sent: bytes | None = None
         self._arm = ArmSpec.from_urdf(read_urdf())
         self._codec = codec(MsgType.JOINT_STATE)
 
     @property
     def is_open(self) -> bool:
-        return self.subscriber is not None
+        return self._ctx is not None
 
-    def open(self, session: zenoh.Session) -> None:
-        for reply in session.get(self.keys.robot_description, timeout=QUERY_TIMEOUT_S):
-            if reply.ok is not None:
-                try:
-                    text = codec(MsgType.STRING).decode(reply.ok.payload.to_bytes()).data
-                    self._arm = ArmSpec.from_urdf(text)
-                except HilError:
-                    pass  # the project's iiwa 14 stands in
-                break
-        self.subscriber = session.declare_subscriber(self.keys.joints, zenoh.handlers.RingChannel(1))
+    def open(self, ctx: Context) -> None:
+        self._ctx = ctx
+        ctx.query(self.keys.robot_description, self._described, QUERY_TIMEOUT_S)
+        self._newest = ctx.newest(self.keys.joints)
+
+    def _described(self, payload: bytes | None) -> None:
+        if payload is None:
+            return
+        try:
+            self._arm = ArmSpec.from_urdf(codec(MsgType.STRING).decode(payload).data)
+        except HilError:
+            pass  # the project's iiwa 14 stands in
 
     def close(self) -> None:
-        if self.subscriber is not None:
-            self.subscriber.undeclare()
-            self.subscriber = None
+        if self._ctx is not None:
+            self._ctx.drop(self._newest)
+        self._ctx, self._newest, self._sent = None, None, None
 
     def pump(self, now_ns: int) -> None:
-        if self.subscriber is None or now_ns < self._next_ns:
+        if self._newest is None or now_ns < self._next_ns:
             return
-        sample = self.subscriber.try_recv()
-        if sample is None:
+        payload = self._newest.poll()
+        if payload is None or payload is self._sent:
             return
+        self._sent = payload
         self._next_ns = now_ns + self.period_ns
         try:
-            msg = self._codec.decode(sample.payload.to_bytes())
+            msg = self._codec.decode(payload)
             q = joint_positions(msg, self._arm.joint_names)
         except (DecodeError, MessageError):
             return
@@ -309,13 +329,6 @@ class Limits:
         )
 
 
-def _drain(subscriber: Any) -> list[bytes]:
-    payloads = []
-    while (sample := subscriber.try_recv()) is not None:
-        payloads.append(sample.payload.to_bytes())
-    return payloads
-
-
 Feed = Thinned | Derived | Limits
 
 
@@ -325,8 +338,7 @@ class Arm:
     feeds: list[Feed]
 
 
-def prepare(config: ViewConfig, bus: BusConfig) -> Component:
-    log = logging.getLogger(NAME)
+def prepare(config: ViewConfig, bus: BusConfig) -> list[Node]:
     if config.layout_out is not None:
         from services.view.layout import layout_json
 
@@ -334,76 +346,92 @@ def prepare(config: ViewConfig, bus: BusConfig) -> Component:
             Path(config.layout_out).write_text(layout_json(bus.keys()))
         except OSError as exc:
             raise ConfigError("layout_out", f"cannot write {config.layout_out}: {exc.strerror}") from None
+    return [ViewNode(config, bus.keys(), bus.wire != "hil")]
 
-    def run(session: zenoh.Session, stop: threading.Event) -> int:
-        context = foxglove.Context()
+
+class ViewNode:
+    """The view: Foxglove's server behind the front, every arm the bus shows (by its services' tokens; on
+    the rmw_zenoh wire, the arm of `keys`), each channel open while a client listens to it."""
+
+    name = NAME
+
+    def __init__(self, config: ViewConfig, keys: Keys, ros: bool) -> None:
+        self.config, self.keys, self.ros = config, keys, ros
+        self.log = logging.getLogger(NAME)
+        self.arms: dict[str, Arm] = {}
+        self._seen: set[str] = set()
+        """The namespaces of the services on the bus."""
+        self._ctx: Context | None = None
+        self._next_look = 0
+        self._front: Front | None = None
+        self._server: Any = None
+        self.follows: str | None = None
+        """A node whose end ends the view too (a replay's, with `hil replay --view`)."""
+
+    def start(self, ctx: Context) -> None:
+        config = self.config
+        self._ctx = ctx
+        self._context = foxglove.Context()
         try:
             front = Front(config.host, config.port)
         except OSError as exc:
             raise ConfigError("port", f"cannot listen on {config.host}:{config.port}: {exc.strerror}") from None
         try:  # the SDK's server, on loopback behind the front (services.view.front)
             server = foxglove.start_server(
-                name="baornn-hil", host="127.0.0.1", port=0, context=context, message_backlog_size=config.backlog
+                name="baornn-hil", host="127.0.0.1", port=0, context=self._context, message_backlog_size=config.backlog
             )
         except RuntimeError as exc:
             front.stop()
             raise ConfigError("port", f"cannot start Foxglove's server: {exc}") from None
         front.start(server.port)
-        arms: dict[str, Arm] = {}
-        seen: set[str] = set()  # the namespaces of the services on the bus
-        lock = threading.Lock()
-
-        def on_alive(sample: zenoh.Sample) -> None:
-            key = str(sample.key_expr)
-            if sample.kind == zenoh.SampleKind.PUT and "/alive/" in key:
-                with lock:
-                    seen.add(key.rsplit("/alive/", 1)[0])
-
-        watch = None
-        if bus.wire == "hil":  # every arm, by its services' tokens
-            watch = session.liveliness().declare_subscriber("**/alive/*", on_alive, history=True)
-        else:  # on ROS 2's wire, the arm of the names given
-            seen.add(bus.ns)
-        _alive = declare_alive(session, bus, NAME)
+        self._front, self._server = front, server
+        if self.ros:  # on ROS 2's wire, the arm of the names given
+            self._seen.add(self.keys.ns)
+        else:  # every arm, by its services' tokens
+            ctx.liveliness("**/alive/*", self._on_alive)
         url = f"ws://{config.host}:{front.port}"
-        log.info("Foxglove: open a connection to %s (%s%s)", url, APP_URL, quote(url, safe=""))
-        next_look = 0
-        pumping = False  # a client listens to something: take what is due every PUMP_S, else look less often
-        try:
-            while not stop.wait(PUMP_S if pumping else LOOK_S):
-                now = time.monotonic_ns()
-                if now >= next_look:  # new arms, and channels a client has come to or left
-                    next_look = now + round(LOOK_S * 1e9)
-                    with lock:
-                        new = sorted(seen - set(arms))
-                    for ns in new:
-                        keys = bus.keys() if bus.wire != "hil" else Keys(ns)
-                        arms[ns] = Arm(keys, _feeds(keys, config, context, bus.wire != "hil"))
-                        log.info("showing the arm on %s", ns)
-                    for arm in arms.values():
-                        for feed in arm.feeds:
-                            listened = feed.channel.has_sinks()
-                            if listened and not feed.is_open:
-                                feed.open(session)
-                            elif feed.is_open and not listened:
-                                feed.close()
-                pumping = False
-                for arm in arms.values():
-                    for feed in arm.feeds:
-                        if feed.is_open:
-                            feed.pump(now)
-                            pumping = True
-        finally:
-            for arm in arms.values():
-                for feed in arm.feeds:
-                    feed.close()
-            if watch is not None:
-                watch.undeclare()  # type: ignore[no-untyped-call]
-            front.stop()
-            server.stop()
-        return 0
+        self.log.info("Foxglove: open a connection to %s (%s%s)", url, APP_URL, quote(url, safe=""))
+        ctx.at(ctx.now_ns(), self._look)
 
-    return run
+    def _on_alive(self, key: str) -> None:
+        if "/alive/" in key:
+            self._seen.add(key.rsplit("/alive/", 1)[0])
+
+    def _look(self) -> None:
+        """New arms, and channels a client has come to or left; then take what is due every PUMP_S while a
+        client listens to something, else look again in LOOK_S."""
+        assert self._ctx is not None
+        ctx, now = self._ctx, self._ctx.now_ns()
+        if now >= self._next_look:
+            self._next_look = now + round(LOOK_S * 1e9)
+            for ns in sorted(self._seen - set(self.arms)):
+                keys = self.keys if self.ros else Keys(ns)
+                self.arms[ns] = Arm(keys, _feeds(keys, self.config, self._context, self.ros))
+                self.log.info("showing the arm on %s", ns)
+            for arm in self.arms.values():
+                for feed in arm.feeds:
+                    listened = feed.channel.has_sinks()
+                    if listened and not feed.is_open:
+                        feed.open(ctx)
+                    elif feed.is_open and not listened:
+                        feed.close()
+        pumping = False
+        for arm in self.arms.values():
+            for feed in arm.feeds:
+                if feed.is_open:
+                    feed.pump(now)
+                    pumping = True
+        ctx.at(now + round((PUMP_S if pumping else LOOK_S) * 1e9), self._look)
+
+    def close(self) -> int:
+        for arm in self.arms.values():
+            for feed in arm.feeds:
+                feed.close()
+        if self._front is not None:
+            self._front.stop()
+        if self._server is not None:
+            self._server.stop()
+        return 0
 
 
 def _feeds(keys: Keys, config: ViewConfig, context: foxglove.Context, ros: bool) -> list[Feed]:
@@ -421,6 +449,10 @@ def _feeds(keys: Keys, config: ViewConfig, context: foxglove.Context, ros: bool)
     channel = foxglove.Channel(view_topic(keys, "joint_limits"), schema=LIMITS_SCHEMA, context=context)
     feeds.append(Limits(channel, keys, config.rate_hz("joint_limits")))
     return feeds
+
+
+def _hold(held: deque[bytes], sample: Delivery) -> None:
+    held.append(sample.payload)
 
 
 def view_topic(keys: Keys, name: str) -> str:

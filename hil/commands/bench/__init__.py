@@ -46,8 +46,8 @@ __all__ = ["ROWS", "add_arguments", "measure", "run", "table"]
 
 
 PAIR: Final = "controller+emulator"
-"""The control loop composed: the controller and the arm on one thread (`hil.container.HOSTED_BY`), the
-recorder and the trajectory in processes of their own."""
+"""The control loop composed: the controller and the arm nodes of one executor, the recorder and the
+trajectory in processes of their own."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -178,8 +178,14 @@ def measure(options: BenchOptions, work: Path, stop: threading.Event, say: Calla
         lossless = [running(r) for r in scale]
         results[f"{prefix}max_arms_lossless"] = lossless.index(False) if False in lossless else len(lossless)
     results["composed_cpu_per_arm"] = results["composed_scale_runs"][0]["cpu_percent"].get("arm0")
+    one = results["scale_runs"][0]["cpu_percent"]
+    results["separate_cpu_per_arm"] = {
+        part: one.get(f"arm0-{part}") for part in ("emulator", "controller", "trajectory")
+    } | {"recorder": one.get("recorder")}
     stage("(7) one arm's components alone, with no bus")
     results["models_arm"] = models_arm_share(options)
+    if results["composed_cpu_per_arm"] is not None:
+        results["composed_cpu_to_models"] = results["composed_cpu_per_arm"] / results["models_arm"]["cpu_percent"]
     stage("(8) virtual time: the rectangle, separate and composed")
     separate, pair = sim_run(work, options, None, stop), sim_run(work, options, PAIR, stop)
     pairs = []  # the composed run beside its models alone, in turn: the ratio is taken within each pair
@@ -198,6 +204,7 @@ def measure(options: BenchOptions, work: Path, stop: threading.Event, say: Calla
         "composed_pairs": pairs,
     }
     results["composed_up_to_models"] = float(np.median([p["up_s"] / p["models_s"] for p in pairs]))
+    results["separate_up_to_models"] = separate["up_s"] / results["sim_rectangle_s"]["models"]
     results["composed_clock_to_models"] = float(np.median([p["clock_s"] / p["models_s"] for p in pairs]))
     stage("(9) the live view: steps/s with a Foxglove client on every channel, and without a view")
     results["view"] = view_cost(work, options, stop)
@@ -216,7 +223,7 @@ ROWS: Final = (
     ("recorder_max_msgs_per_s", "(5) recorder, highest rate with zero loss (msgs/s)"),
     ("raw_writer_msgs_per_s", "(5) raw mcap writer, same messages (msgs/s)"),
     ("replay_msgs_per_s", "(6) replay --rate 0 (msgs/s)"),
-    ("max_arms", "(7) arms at 1 kHz, zero loss, p99 < 2 ms (target >= 4)"),
+    ("max_arms", "(7) separate: arms at 1 kHz, zero loss, p99 < 2 ms (target >= 1)"),
     ("max_arms_lossless", "(7) arms at 1 kHz with zero loss, any latency"),
     ("composed_hil_rtt_us", "(2) composed: command to state, the emulator in this process, p50 / p99 (us)"),
     ("composed_hil_to_bus_ratio", "(2) composed over (1), p50 (target <= 0.5)"),
@@ -224,9 +231,11 @@ ROWS: Final = (
     ("composed_all_baornn_steps_per_s", "(3) composed all: faithful BAORNN steps/s, ideal"),
     ("composed_baornn_to_separate", "(3) composed over separate, ideal (target >= 4)"),
     ("composed_command_latency_us", "(3) composed: command to acknowledgement in that run, ideal / default (us)"),
-    ("composed_max_arms", "(7) composed: arms at 1 kHz, zero loss, p99 < 2 ms"),
-    ("composed_cpu_per_arm", "(7) composed: one arm's container, % of a core (target <= 25)"),
+    ("composed_max_arms", "(7) composed: arms at 1 kHz, zero loss, p99 < 2 ms (target >= 3)"),
+    ("composed_cpu_per_arm", "(7) composed: one arm's container, % of a core"),
     ("models_arm", "(7) the same arm's components with no bus: % of a core, commands/s"),
+    ("composed_cpu_to_models", "(7) composed: one arm's container over its components alone (target <= 1.5)"),
+    ("separate_cpu_per_arm", "(7) separate, one arm: % of a core of emulator / controller / trajectory / recorder"),
     (
         "sim_rectangle_s",
         "(8) virtual time (s): rectangle; hil up / clock separate; composed all: hil up, its models alone, its "
@@ -234,8 +243,9 @@ ROWS: Final = (
     ),
     (
         "composed_up_to_models",
-        "(8) composed all: the whole hil up over its models alone, pairs' median (target <= 2)",
+        "(8) composed all: the whole hil up over its models alone, pairs' median (target <= 1.5)",
     ),
+    ("separate_up_to_models", "(8) separate: the whole hil up over the models alone (target <= 2.5)"),
     ("composed_clock_to_models", "(8) composed all: the clock's time over the models alone, pairs' median"),
     ("view_ratio", "(9) live view: steps/s with a Foxglove client on every channel over without (target >= 0.95)"),
 )

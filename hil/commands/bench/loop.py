@@ -4,7 +4,6 @@ controllers' compute, and the rectangle in virtual time; separate and composed."
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import re
 import sys
@@ -18,7 +17,7 @@ import numpy as np
 import zenoh
 
 from hil.bus import Attachment, BusConfig
-from hil.clock import NEVER_NS, SharedClock
+from hil.clock import WallClock
 from hil.codec import MsgType
 from hil.commands.bench.cluster import (
     IN_FLIGHT_S,
@@ -32,12 +31,13 @@ from hil.commands.bench.cluster import (
     run_up,
 )
 from hil.commands.echo import ping_key, pong_key
-from hil.container import Hostable, members_of, parse_members, prefixed
+from hil.container import members_of, parse_members, prefixed
+from hil.edge import SeqPublisher, ZenohEdge
 from hil.errors import HilError
+from hil.executor import Context, Delivery, Executor, NodeError
 from hil.keys import Keys
 from hil.messages import joint_state_layout
 from hil.robot import ArmSpec, read_urdf
-from hil.runtime import SeqPublisher
 from services.controller.names import CONTROLLERS
 
 __all__ = [
@@ -66,10 +66,8 @@ def round_trips(
     answers: Callable[[zenoh.Sample, int], bool],
     n: int,
     warmup: int = 50,
-    clock: SharedClock | None = None,
 ) -> Vector:
-    """Times (us) from just before `send(i)` to the sample on `answer_key` that `answers` it, one at a time;
-    with `clock`, waited for on that thread's shared clock, the answer taken from a channel."""
+    """Times (us) from just before `send(i)` to the sample on `answer_key` that `answers` it, one at a time."""
     got = threading.Event()
     expected = -1
 
@@ -77,20 +75,8 @@ def round_trips(
         if answers(sample, expected):
             got.set()
 
-    if clock is None:
-        subscriber: Any = session.declare_subscriber(answer_key, on_sample)
-        wait: Callable[[float], bool] = got.wait
-    else:
-        subscriber = session.declare_subscriber(answer_key, zenoh.handlers.FifoChannel(1024))
-
-        def drain(now: int) -> int:
-            while (sample := subscriber.try_recv()) is not None:
-                on_sample(sample)
-            return NEVER_NS
-
-        clock.share(drain)
-
-        wait = functools.partial(clock.wait_for, got)
+    subscriber: Any = session.declare_subscriber(answer_key, on_sample)
+    wait: Callable[[float], bool] = got.wait
 
     times = []
     try:
@@ -162,33 +148,86 @@ def hil_round_trip(c: Cluster, session: zenoh.Session, options: BenchOptions) ->
 
 
 def composed_round_trip(session: zenoh.Session, bus: BusConfig, options: BenchOptions) -> Vector:
-    """(2) composed: the same round trip with the emulator a component of this process, on its session
-    and on this thread (`hil.container.HOSTED_BY`), as a controller composed with it sees the arm."""
-
+    """(2) composed: the same round trip with the emulator a node of this process, beside the node that
+    commands it, on one executor on the wall clock (`hil.executor`), as a controller composed with it sees
+    the arm."""
     bus = dataclasses.replace(bus, ns=f"{NS}/composed-rtt")
     (emulator,) = members_of(
         ["emulator"], parse_members(["emulator"], prefixed("emulator", ["--profile", "ideal"]))[1], bus
     )
-    assert isinstance(emulator.run, Hostable)
-    clock = SharedClock()
     done = threading.Event()
-    failures: list[BaseException] = []
-    guest = emulator.run.start(session, done, clock, failures.append)
-    assert guest.poll is not None
-    clock.share(guest.poll)
+    pinger = _Pinger(bus.keys(), options.round_trips, done)
     try:
-        rtt = _command_round_trips(session, bus.keys(), options, clock)
-    finally:
-        done.set()
-        guest.close()
-    if failures:
-        raise HilError(f"the composed emulator failed: {failures[0]}")
-    return rtt
+        Executor(WallClock(), ZenohEdge(session)).run([*emulator.nodes, pinger], done)
+    except NodeError as exc:
+        raise HilError(f"the composed round trip failed: {exc}") from None
+    if pinger.failed:
+        raise HilError(pinger.failed)
+    return np.array(pinger.times)
 
 
-def _command_round_trips(
-    session: zenoh.Session, keys: Keys, options: BenchOptions, clock: SharedClock | None = None
-) -> Vector:
+class _Pinger:
+    """A command to the arm, and the time until the pose that acknowledges it, one at a time, `n` times
+    after `warmup`; then it sets `done`."""
+
+    name = "pinger"
+
+    def __init__(self, keys: Keys, n: int, done: threading.Event, warmup: int = 50) -> None:
+        self.keys, self.n, self.done, self.warmup = keys, n, done, warmup
+        arm = ArmSpec.from_urdf(read_urdf())
+        self.layout = joint_state_layout(arm.joint_names, with_velocity=False)  # as the controller sends them
+        self.home, self.moved = np.zeros(arm.dof), np.full(arm.dof, 0.01)
+        self.times: list[float] = []
+        self.failed = ""
+        self._i = self._tries = 0
+        self._t0 = 0
+
+    def start(self, ctx: Context) -> None:
+        self.ctx = ctx
+        self.command = ctx.publisher(self.keys.command)
+        self._expected = -2
+        ctx.subscribe(self.keys.ee_pose, self._on_pose)  # the first pose, as the arm starts: then the first command
+
+    def _send(self) -> None:
+        i, ctx = self._i, self.ctx
+        self._t0 = time.perf_counter_ns()
+        self.command.put_raw(
+            self.layout.encode(ctx.now_ns(), self.moved if i % 2 else self.home), command_seq=self.command.seq
+        )
+        self._expected = self.command.seq - 1
+        sent = self._expected
+        ctx.at(ctx.now_ns() + round(ROUND_TRIP_TIMEOUT_S * 1e9), lambda: self._timed_out(sent))
+
+    def _timed_out(self, sent: int) -> None:
+        if sent != self._expected:
+            return
+        self._tries += 1  # one a stalled machine made stale is refused: sent again
+        if self._tries >= ROUND_TRIP_TRIES:
+            self.failed = f"no answer on {self.keys.ee_pose} within {ROUND_TRIP_TIMEOUT_S:.0f} s, {self._tries} times"
+            self.done.set()
+            return
+        self._send()
+
+    def _on_pose(self, sample: Delivery) -> None:
+        if self._expected == -2 and self.command.seq == 0:  # the arm has started: on with the first
+            self._send()
+            return
+        att = Attachment.from_bytes(sample.attachment)
+        if att is None or att.command_seq != self._expected:
+            return
+        if self._i >= self.warmup:
+            self.times.append((time.perf_counter_ns() - self._t0) * 1e-3)
+        self._i, self._tries, self._expected = self._i + 1, 0, -2
+        if len(self.times) >= self.n:
+            self.done.set()
+        else:
+            self._send()
+
+    def close(self) -> int:
+        return 0
+
+
+def _command_round_trips(session: zenoh.Session, keys: Keys, options: BenchOptions) -> Vector:
     arm = ArmSpec.from_urdf(read_urdf())
     command = SeqPublisher(session, keys.command, MsgType.JOINT_STATE)
     layout = joint_state_layout(arm.joint_names, with_velocity=False)  # as the controller sends them
@@ -202,7 +241,7 @@ def _command_round_trips(
         att = Attachment.from_bytes(raw.to_bytes() if raw is not None else None)
         return att is not None and att.command_seq == i
 
-    return round_trips(session, send, keys.ee_pose, acknowledges, options.round_trips, clock=clock)
+    return round_trips(session, send, keys.ee_pose, acknowledges, options.round_trips)
 
 
 def baornn_steps(
@@ -252,9 +291,7 @@ def models_run(options: BenchOptions) -> float:
     from services.simulation import simulate
     from services.trajectory.paths import rectangle
 
-    controller = make_controller(
-        DEFAULT_CONTROLLER, ControllerSettings(), ArmSpec.from_urdf(read_urdf()), 0, virtual=True
-    )
+    controller = make_controller(DEFAULT_CONTROLLER, ControllerSettings(), ArmSpec.from_urdf(read_urdf()), 0)
     started = time.perf_counter()
     simulate(controller, rectangle(), PROFILES["default"], options.sim_s, name=DEFAULT_CONTROLLER)
     return time.perf_counter() - started
@@ -291,9 +328,7 @@ def models_arm_share(options: BenchOptions) -> dict[str, float]:
     from services.simulation import simulate
     from services.trajectory.paths import circle
 
-    controller = make_controller(
-        options.scale_controller, ControllerSettings(), ArmSpec.from_urdf(read_urdf()), 0, virtual=True
-    )
+    controller = make_controller(options.scale_controller, ControllerSettings(), ArmSpec.from_urdf(read_urdf()), 0)
     started = time.process_time()
     result = simulate(controller, circle(), PROFILES["ideal"], options.scale_s, name=options.scale_controller)
     cpu_s = time.process_time() - started

@@ -15,9 +15,9 @@ import zenoh
 from hil.bus import BusConfig, open_session
 from hil.codec import MsgType
 from hil.commands.bench.cluster import IN_FLIGHT_S, NS, BenchInterruptedError, Cluster, free_endpoint, pose_payload
+from hil.edge import SeqPublisher
 from hil.errors import HilError
 from hil.recording import message_counts, metadata
-from hil.runtime import SeqPublisher
 from services.recorder.sink import CHUNK_SIZE, RECORDED_METADATA, KeyStats
 
 __all__ = ["raw_writer_rate", "recorder_at", "replay_rate", "sustained"]
