@@ -86,11 +86,13 @@ def simulate(
     duration_s: float,
     *,
     bus_delay_s: float = SIM_DELAY_S,
+    max_rate_hz: float = 0.0,
     urdf: str | None = None,
     name: str = "controller",
 ) -> SimulationResult:
     """`controller` (called `name` in its statuses) tracking `path` on the arm of `profile` for
-    `duration_s` of virtual time, each sample taking `bus_delay_s` between the two."""
+    `duration_s` of virtual time, each sample taking `bus_delay_s` between the two, commanding at most
+    `max_rate_hz` times a second (0: as fast as the arm answers)."""
     keys, delay = Keys(), round(bus_delay_s * 1e9)
     # the arm's transforms and description are for viewers, and none looks here: the same motion and
     # measurements without them
@@ -98,7 +100,8 @@ def simulate(
     parts = arm_parts(profile, urdf)
     command = CommandOut(keys.command, joint_state_layout(parts.arm.joint_names, with_velocity=False))
     control = ControlNode(
-        LoopConfig(name, keys.reference_pose, keys.joints, keys.ee_pose), lambda timer: controller, parts.arm,
+        LoopConfig(name, keys.reference_pose, keys.joints, keys.ee_pose, max_rate_hz=max_rate_hz),
+        lambda timer: controller, parts.arm,
         AckMatcher(), keys, delay, settle=False, command=command, log=logging.getLogger("simulation"),
     )  # fmt: skip
     arm = ArmNode(parts, profile, keys, delay)

@@ -143,7 +143,7 @@ class Faults:
             self.by_source[f"{f.source}:{f.key}"].append((f.code, f.reason, f.command_seq))
             self.changed.notify_all()
 
-    def wait(self, source: str, count: int, timeout_s: float = 3.0) -> list[tuple[str, str, int]]:
+    def wait(self, source: str, count: int, timeout_s: float = scaled(3.0)) -> list[tuple[str, str, int]]:
         with self.changed:
             self.changed.wait_for(lambda: len(self.by_source[source]) >= count, timeout_s)
             return list(self.by_source[source])
@@ -159,7 +159,7 @@ class Counter:
             self.n += 1
             self.changed.notify_all()
 
-    def wait_beyond(self, n: int, timeout_s: float = 3.0) -> bool:
+    def wait_beyond(self, n: int, timeout_s: float = scaled(3.0)) -> bool:
         with self.changed:
             return self.changed.wait_for(lambda: self.n > n, timeout_s)
 

@@ -137,9 +137,10 @@ def command_gaps_ms(record: Path) -> list[float]:
 
 
 def test_two_runs_with_one_seed_give_the_same_messages_and_another_seed_does_not(tmp_path: Path) -> None:
-    a, rec_a = sim_run(tmp_path, "a", 7, 4.0)
-    b, rec_b = sim_run(tmp_path, "b", 7, 4.0)
-    c, rec_c = sim_run(tmp_path, "c", 8, 4.0)
+    # composed: that every arrangement gives the same bytes is tests/test_container.py's
+    a, rec_a = sim_run(tmp_path, "a", 7, 4.0, "--compose", "all")
+    b, rec_b = sim_run(tmp_path, "b", 7, 4.0, "--compose", "all")
+    c, rec_c = sim_run(tmp_path, "c", 8, 4.0, "--compose", "all")
     pa, pb, pc = payloads(rec_a), payloads(rec_b), payloads(rec_c)
     assert pa.keys() == pb.keys()
     for topic in pa:

@@ -317,11 +317,17 @@ def sim_run(work: Path, options: BenchOptions, compose: str | None, stop: thread
     return {"up_s": wall_s, "clock_s": float(granted.group(1)) if granted else float("nan")}
 
 
+MODELS_BUS_DELAY_S: Final = 0.25e-3
+"""The bus delay of `models_arm_share`'s arm, each way: about half the composed arm's command-to-state
+time on the wall clock, so that its controller, capped at the same rate, commands as often."""
+
+
 def models_arm_share(options: BenchOptions) -> dict[str, float]:
-    """(7) What one arm of the scale runs costs with no bus: its emulator (`ideal`), controller and trajectory
-    (circle) in this process on the virtual-time executor for `scale_s` of virtual time; the CPU they take
-    per second of the arm's time, in % of a core (the floor of `composed_cpu_per_arm`), and the commands
-    a second the controller sent."""
+    """(7) What one arm of the scale runs costs with no bus: its emulator (`ideal`), controller (capped at
+    `scale_rate_hz`) and trajectory (circle) in this process on the virtual-time executor for `scale_s` of
+    virtual time, doing the work the composed arm does in as long; the CPU they take per second of the
+    arm's time, in % of a core (the floor of `composed_cpu_per_arm`), and the commands a second the
+    controller sent."""
     from hil.robot import ArmSpec, read_urdf
     from services.arm_emulator.profile import PROFILES
     from services.controller.registry import ControllerSettings, make_controller
@@ -330,6 +336,9 @@ def models_arm_share(options: BenchOptions) -> dict[str, float]:
 
     controller = make_controller(options.scale_controller, ControllerSettings(), ArmSpec.from_urdf(read_urdf()), 0)
     started = time.process_time()
-    result = simulate(controller, circle(), PROFILES["ideal"], options.scale_s, name=options.scale_controller)
+    result = simulate(
+        controller, circle(), PROFILES["ideal"], options.scale_s, bus_delay_s=MODELS_BUS_DELAY_S,
+        max_rate_hz=options.scale_rate_hz, name=options.scale_controller,
+    )  # fmt: skip
     cpu_s = time.process_time() - started
     return {"cpu_percent": 100.0 * cpu_s / options.scale_s, "commands_per_s": result.motions / options.scale_s}
