@@ -73,14 +73,19 @@ class NodeError(Exception):
 
 
 class Delivery:
-    """A sample as a node receives it: its key, its bytes, and when it was published (in virtual time, as
-    its attachment says, or as its stamp says for one without; on the wall clock, when it came from the
-    bus, or when a node of this process published it)."""
+    """A sample as a node receives it: its key, its bytes, when it was published (in virtual time, as its
+    attachment says, or as its stamp says for one without; on the wall clock, when it came from the bus,
+    or when a node of this process published it), and when it reached this process (in virtual time, the
+    instant it is delivered at; on the wall clock, when Zenoh's thread handed it over, which the
+    executor's thread may take in a wake-up later)."""
 
-    __slots__ = ("attachment", "key", "payload", "published_ns")
+    __slots__ = ("arrived_ns", "attachment", "key", "payload", "published_ns")
 
-    def __init__(self, key: str, payload: bytes, attachment: bytes | None, published_ns: int) -> None:
+    def __init__(
+        self, key: str, payload: bytes, attachment: bytes | None, published_ns: int, arrived_ns: int | None = None
+    ) -> None:
         self.key, self.payload, self.attachment, self.published_ns = key, payload, attachment, published_ns
+        self.arrived_ns = published_ns if arrived_ns is None else arrived_ns
 
 
 class Node(Protocol):
@@ -751,16 +756,14 @@ class Executor:
             due = at_ns + s.delay_ns
             if s.due_at_stamp:
                 due = max(due, header_stamp_ns(payload) or 0)
+            due = arrived = max(due, self.now_ns)
         else:
-            due = self.now_ns
+            due, arrived = self.now_ns, at_ns
         if s.newest is not None:
             s.newest._take(due, payload)
             return
-        sample = Delivery(key, payload, attachment, at_ns)
-        heapq.heappush(
-            self._queue,
-            (max(due, self.now_ns), s.priority, 0, at_ns, key, seq, next(self._order), s.node, s.deliver, sample),
-        )
+        sample = Delivery(key, payload, attachment, at_ns, arrived)
+        heapq.heappush(self._queue, (due, s.priority, 0, at_ns, key, seq, next(self._order), s.node, s.deliver, sample))
 
     # Running
 

@@ -126,6 +126,37 @@ def test_rectangle_is_tracked_under_10_mm_and_everything_is_recorded(tmp_path: P
     assert run_info["scenario"] == "rectangle" and run_info["seed"] == "0" and run_info["controller"] == "baornn"
 
 
+@pytest.mark.parametrize("compose", [None, "emulator+controller+trajectory"], ids=["separate", "composed"])
+def test_a_wall_clock_run_keeps_its_account_and_the_recorder_every_sample(tmp_path: Path, compose: str | None) -> None:
+    """The same scenario on the wall clock, as separate processes and with the arm's services one
+    container: each reports how it kept its rates, the loop steps, and the recorder in its own process
+    gets every sample each publisher numbered. Whether a 1 kHz loop holds its rate is the machine's:
+    `hil bench` measures it (stage 7), here only that it is measured."""
+    from hil.recording import message_counts
+    from services.recorder.sink import RECORDED_METADATA, KeyStats
+
+    record, summary_path = tmp_path / "run.mcap", tmp_path / "summary.json"
+    argv = ["up", "--duration", "4", "--profile", "default", "--record", str(record)]
+    argv += ["--summary-json", str(summary_path), "--router", f"tcp/127.0.0.1:{free_port()}"]
+    result = subprocess.run(
+        hil_command(*argv, *(["--compose", compose] if compose else [])),
+        capture_output=True, text=True, timeout=scaled(120), stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stdout + result.stderr
+    summary = json.loads(summary_path.read_text())
+    realtime = summary["realtime"]
+    assert realtime is not None and realtime["sensor_rate_ratio"] > 0 and realtime["reference_rate_ratio"] > 0
+    assert realtime["sensor_rate_hz"] == 1000.0 and realtime["command_latency_p50_s"] is not None
+    assert summary["iterations"] > 10
+    recorded = metadata(record)[RECORDED_METADATA]
+    counts = message_counts(record)
+    published = {key: KeyStats.published_of(stats) for key, stats in recorded.items()}
+    for suffix in ("state/joints", "state/ee_pose", "truth/ee_pose", "reference/pose", "command/joint_position"):
+        key = f"{NS}/{suffix}"
+        assert published[key] is not None and counts[key] == published[key] > 0, (key, counts[key], published[key])
+    assert "LOST" not in result.stdout
+
+
 def test_ctrl_c_stops_every_process_and_keeps_the_recording(tmp_path: Path) -> None:
     """Also a harsh-profile recording: its joints never beat the KUKA velocity limits."""
     waypoints = tmp_path / "line.csv"

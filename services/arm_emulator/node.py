@@ -157,11 +157,13 @@ class ArmNode:
         self._set(self.arm.run_due(now))
 
     def _take(self, sample: Delivery) -> None:
-        self._take_now(sample.payload, sample.attachment)
+        # it arrived when it reached the process, not a wake-up of this thread later; and not before the
+        # arm's last events, which have run
+        self._take_now(sample.payload, sample.attachment, max(sample.arrived_ns, self._last))
 
-    def _take_now(self, payload: bytes, attachment: bytes | None) -> None:
+    def _take_now(self, payload: bytes, attachment: bytes | None, arrived_ns: int | None = None) -> None:
         assert self._ctx is not None
-        now = self._ctx.now_ns()
+        now = self._ctx.now_ns() if arrived_ns is None else arrived_ns
         if self.arm is None:
             self._held.append((now, payload, attachment))
             return
